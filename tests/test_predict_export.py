@@ -54,7 +54,7 @@ def images(tmp_path_factory) -> Path:
 def test_loaded_model_runs_only_encoder_and_decoder3(run_dir, tmp_path):
     from mbrig.train.checkpoint import load_checkpoint
 
-    loaded = load_model(run_dir)
+    loaded = load_model(run_dir, graph="plain")
     full, _, _ = load_checkpoint(run_dir)
     n_inf = count_parameters(loaded.module)
     assert n_inf == count_parameters(full.encoder) + count_parameters(full.decoder_multi) < count_parameters(full)
@@ -65,6 +65,10 @@ def test_loaded_model_runs_only_encoder_and_decoder3(run_dir, tmp_path):
     x = torch.rand(1, 3, H, W, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         torch.testing.assert_close(loaded.module(x), full.infer(x))
+        # the default (fast) graph computes the same, to float rounding
+        fast = load_model(run_dir)
+        assert fast.graph == "fast" and loaded.graph == "plain"
+        torch.testing.assert_close(fast.module(x), full.infer(x), rtol=1e-5, atol=1e-6)
     # the single model: its one decoder's left channel
     mc = ModelConfig(kind="single", pair="small", encoder="resnet18")
     torch.manual_seed(4)
@@ -180,7 +184,7 @@ def test_export_torchscript_round_trip(run_dir, tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit is deprecated in favour of torch.export
         graph = torch.jit.load(str(ts))
-    loaded = load_model(run_dir)
+    loaded = load_model(run_dir, graph="plain")  # the exported fast graph computes the trained one
     x = torch.rand(3, 3, H, W, generator=torch.Generator().manual_seed(7))
     with torch.no_grad():
         torch.testing.assert_close(graph(x), loaded.module(x), atol=1e-5, rtol=0)
@@ -192,7 +196,7 @@ def test_export_onnx_matches_torch(run_dir, tmp_path):
     path = tmp_path / "m.onnx"
     assert main(["export", str(run_dir), "--onnx", str(path)]) == 0
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    loaded = load_model(run_dir)
+    loaded = load_model(run_dir, graph="plain")  # the exported fast graph computes the trained one
     # another input and another (dynamic) size than exported
     x = torch.rand(2, 3, 2 * H, W, generator=torch.Generator().manual_seed(3))
     (got,) = sess.run(["disp"], {"image": x.numpy()})

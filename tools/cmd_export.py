@@ -24,6 +24,7 @@ EPILOG = """\
 example:
   mbrig export runs/multi --onnx multi.onnx
   mbrig export runs/multi/model.pt --torchscript multi.ts --size 256x512
+  mbrig export runs/multi --onnx multi-plain.onnx --graph plain
 """
 
 
@@ -32,6 +33,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--onnx", metavar="FILE", help="write an ONNX graph (dynamic batch, height, width)")
     parser.add_argument("--torchscript", metavar="FILE", help="write a frozen TorchScript graph")
     parser.add_argument("--size", metavar="HxW", help="example input size (default: the training size)")
+    parser.add_argument("--graph", choices=("fast", "plain"), default="fast",
+                        help="fast (default): the graph rewritten to do less work (sub-pixel upconvs, folded "
+                             "BatchNorm), same output to float rounding; plain: exactly as trained")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.onnx and not args.torchscript:
         raise UsageError("say what to write: --onnx FILE and/or --torchscript FILE")
-    loaded = load_model(args.checkpoint, device="cpu")
+    loaded = load_model(args.checkpoint, device="cpu", graph=args.graph)
     size = parse_size(args.size)
     checks = []
     if args.torchscript:

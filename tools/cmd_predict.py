@@ -44,6 +44,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calib", metavar="RIG_JSON", help="rig.json: rectify the input and take f and baselines from it")
     parser.add_argument("--out", default="predictions", metavar="DIR", help="output folder (default ./predictions)")
     parser.add_argument("--pp", action="store_true", help="Monodepth's flip-and-blend post-processing")
+    parser.add_argument("--graph", choices=("fast", "plain"), default="fast",
+                        help="fast (default): the inference graph rewritten to do less work, same output to "
+                             "float rounding; plain: the graph exactly as trained")
     add_model_options(parser)
 
 
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--frames must be >= 1")
     size = parse_size(args.size)
     baselines = parse_baselines(args.baselines_mm)
-    loaded = load_model(args.checkpoint, device=pick_device(args.device))
+    loaded = load_model(args.checkpoint, device=pick_device(args.device), graph=args.graph)
     rectifier = Rectifier.from_file(args.calib) if args.calib else None
     geometry = rectifier.geometry if rectifier is not None and rectifier.geometry is not None else loaded.geometry
     if geometry is not None and (args.focal_px is not None or baselines is not None):

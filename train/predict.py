@@ -1,7 +1,8 @@
 """Single-image prediction: disparity, metric depth and a colour picture from a checkpoint.
 
 Only the inference graph runs: the encoder and decoder 3 of the multi model (or the single
-model's one decoder), as ``model.inference_module()`` returns it. An image is resized to the
+model's one decoder), as ``model.inference_module()`` returns it, by default rewritten by
+:mod:`mbrig.train.fast_inference` (the same function, less work). An image is resized to the
 model's input size (its training size, else the image size rounded to the encoder's multiple),
 the disparity (fraction of width) is resized back to the image, and converted to depth with the
 focal length and the baseline of the model's disparity (see :mod:`mbrig.train.geometry`).
@@ -36,6 +37,8 @@ from mbrig.train.postprocess import infer_with_pp
 __all__ = [
     "LoadedModel",
     "load_model",
+    "as_graph",
+    "GRAPHS",
     "build_inference_net",
     "loaded_from_model",
     "choose_input_size",
@@ -54,6 +57,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+GRAPHS: tuple[str, ...] = ("fast", "plain")
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
 
@@ -64,7 +68,8 @@ class LoadedModel:
     ``module``: (B, 3, H, W) float RGB in [0, 1] -> (B, 1, H, W) disparity (fraction of width);
     ``kind``/``pair``: the model config's; ``encoder``; ``input_size``: (H, W) the model was
     trained at, or None; ``multiple``: the input sides' divisor; ``geometry``: rig geometry stored
-    with the checkpoint, or None; ``label``: a name for tables; ``source``: the file.
+    with the checkpoint, or None; ``label``: a name for tables; ``source``: the file;
+    ``graph``: ``"plain"`` (the InferenceNet as trained) or ``"fast"`` (see :func:`as_graph`).
     """
 
     module: nn.Module
@@ -78,6 +83,7 @@ class LoadedModel:
     source: str = ""
     model_config: Any = None
     extra: Mapping[str, Any] = field(default_factory=dict)
+    graph: str = "plain"
 
     @property
     def description(self) -> str:
@@ -123,13 +129,32 @@ def build_inference_net(model_cfg: Any, state_dict: Mapping[str, torch.Tensor]) 
     return net.eval()
 
 
-def load_model(path: str | Path, device: str | torch.device = "cpu", label: str | None = None) -> LoadedModel:
+def as_graph(loaded: LoadedModel, graph: str) -> LoadedModel:
+    """``loaded`` with its module as ``graph``: ``"plain"`` (the InferenceNet as trained) or
+    ``"fast"`` (:func:`mbrig.train.fast_inference.fast_inference_net`: the same function, to
+    float rounding, computed with less work; its weights are a frozen copy)."""
+    if graph not in GRAPHS:
+        raise TrainError(f"graph {graph!r} is unknown; use one of {', '.join(GRAPHS)}")
+    if graph == loaded.graph:
+        return loaded
+    if graph == "plain":
+        raise TrainError("a fast graph cannot be turned back into the plain one; load the model again with graph='plain'")
+    from mbrig.train.fast_inference import fast_inference_net
+
+    return replace(loaded, module=fast_inference_net(loaded.module.eval()), graph="fast")
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu", label: str | None = None,
+               graph: str = "fast") -> LoadedModel:
     """Load the inference graph of a checkpoint file or run folder (``model.pt``, else ``last.pt``).
 
     Only the encoder and decoder 3 (or the single model's decoder) are built and loaded; should
     the weights not fit that layout, the whole model is built with the trainer's
-    ``load_checkpoint`` and its ``inference_module()`` used.
+    ``load_checkpoint`` and its ``inference_module()`` used. ``graph``: ``"fast"`` (default) or
+    ``"plain"``, see :func:`as_graph`.
     """
+    if graph not in GRAPHS:
+        raise TrainError(f"graph {graph!r} is unknown; use one of {', '.join(GRAPHS)}")
     from mbrig.train.checkpoint import load_checkpoint, read_checkpoint, resolve_checkpoint
     from mbrig.train.train_config import TrainConfig
 
@@ -157,7 +182,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", label: str 
             log.warning("%s: ignoring stored rig geometry: %s", path, exc)
     name = label or (path.name if path.is_dir() else (path.parent.name or path.stem))
     loaded = loaded_from_model(model, model_cfg, size, geometry, name, str(meta.get("path", path)))
-    loaded = replace(loaded, extra={"train_config": train_cfg, "meta": meta})
+    loaded = as_graph(replace(loaded, extra={"train_config": train_cfg, "meta": meta}), graph)
     loaded.module.to(device)
     return loaded
 

@@ -1,12 +1,24 @@
 """``mbrig bench infer``: single-image inference speed of the inference graph (encoder + decoder 3).
 
 For each encoder (VGG as the paper, ResNet-18 option) and size (256x512 and the training size)
-it measures frames/s of batch-1 inference with eager torch, TorchScript (traced, frozen,
-optimised for inference) and ONNX Runtime (when installed), and the achieved GFLOP/s as a
-fraction of this machine's dense 3x3 convolution throughput measured in the same run (the
-limit: the best of a few large 3x3 convolutions run alone, as the network's layers are).
-FLOPs are counted by ``torch.utils.flop_counter`` (2 per multiply-add; convolutions and matrix
-products only).
+it measures frames/s of batch-1 inference of
+
+* ``eager``: the graph as trained (``InferenceNet``), eager torch, NCHW: the baseline;
+* ``channels_last``: the same in NHWC memory (opt-in);
+* ``fast``: the fast graph of :mod:`mbrig.train.fast_inference` (the same function to float
+  rounding: sub-pixel upconvs, folded BatchNorm, pre-packed oneDNN convolutions, NHWC), eager;
+  this is what ``mbrig predict`` and ``mbrig eval`` run;
+* ``torchscript``: the fast graph traced and frozen, as ``mbrig export --torchscript`` writes it;
+* ``onnx``: the fast graph in ONNX Runtime, as ``mbrig export --onnx`` writes it (when installed);
+* ``inductor``: the fast graph through ``torch.compile`` with freezing (opt-in; needs a C++ compiler);
+
+and the achieved GFLOP/s as a fraction of this machine's dense 3x3 convolution throughput
+measured in the same run (the limit: the best of a few large 3x3 convolutions run alone, each
+both as ``F.conv2d`` in NCHW and as a pre-packed oneDNN convolution in NHWC). FLOPs are counted
+by ``torch.utils.flop_counter`` (2 per multiply-add; convolutions and matrix products only):
+*executed* FLOPs are those the graph runs (the fast graph runs fewer); *network* FLOPs are those
+of the graph as trained. The fraction of the limit is given for both: executed (how well the
+machine is used) and network (the trained network's work per second).
 
 Targets (goals, not assertions), on a 2-core CPU: VGG >= 2 fps at 256x512 (the paper's Core i5
 figure) and >= 85 % of the convolution limit; ResNet-18 >= 8 fps.
@@ -41,17 +53,20 @@ example:
 """
 
 TARGETS = {"vgg": {"fps": 2.0, "frac": 0.85}, "resnet18": {"fps": 8.0}}
+BACKENDS = ("eager", "channels_last", "fast", "torchscript", "onnx", "inductor")
+DEFAULT_BACKENDS = "eager,fast,torchscript,onnx"
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--encoders", default="vgg,resnet18", help="comma list of vgg, resnet18 (default both)")
-    parser.add_argument("--backends", default="eager,torchscript,onnx",
-                        help="comma list of eager, channels_last (eager, NHWC memory), torchscript, onnx "
-                             "(default eager,torchscript,onnx)")
+    parser.add_argument("--backends", default=DEFAULT_BACKENDS,
+                        help="comma list of eager (the graph as trained), channels_last (the same, NHWC), fast "
+                             "(the fast graph, eager), torchscript, onnx, inductor (these three run the fast graph) "
+                             f"(default {DEFAULT_BACKENDS})")
     parser.add_argument("--size", default="256x512", metavar="HxW", help="the reference size (default 256x512)")
     parser.add_argument("--train-size", metavar="HxW", help="the model's training size (default: the checkpoint's, else 256x512)")
     parser.add_argument("--checkpoint", metavar="RUN", help="time this run's model (its encoder and training size) instead")
-    parser.add_argument("--iters", type=int, default=5, help="timed runs per case (median; default 5)")
+    parser.add_argument("--iters", type=int, default=5, help="timed runs per case (best and median; default 5)")
     parser.add_argument("--warmup", type=int, default=1, help="untimed runs first (default 1)")
     parser.add_argument("--threads", type=int, default=0, help="CPU threads (default: torch's, i.e. the machine's cores)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
@@ -90,7 +105,11 @@ def _time_round_robin(fns: dict[str, Callable[[], object]], iters: int, warmup: 
 
 def conv3x3_probe(device: torch.device) -> tuple[dict[str, Callable[[], object]], dict[str, float]]:
     """Dense 3x3 convolutions shaped like the network's layers: functions to time and their GFLOP.
-    The limit is the best GFLOP/s any of them reaches (timed beside the model, in turns)."""
+    Each runs as ``F.conv2d`` on NCHW tensors and, on CPU, also as a pre-packed oneDNN
+    convolution on NHWC tensors (the fast graph's kernel). The limit is the best GFLOP/s any of
+    them reaches (timed beside the model, in turns)."""
+    from mbrig.train.fast_inference import PackedConv2d
+
     shapes = [(64, 64, 128, 256), (128, 128, 64, 128), (256, 256, 32, 64), (512, 512, 16, 32)]
     fns: dict[str, Callable[[], object]] = {}
     gflop: dict[str, float] = {}
@@ -100,34 +119,43 @@ def conv3x3_probe(device: torch.device) -> tuple[dict[str, Callable[[], object]]
         name = f"conv3x3 {cin}->{cout} at {h}x{w}"
         fns[name] = (lambda c=conv, t=x: c(t))
         gflop[name] = 2.0 * cin * cout * 9 * h * w / 1e9
+        if device.type == "cpu":
+            packed = PackedConv2d(conv)
+            x_cl = x.contiguous(memory_format=torch.channels_last)
+            fns[name + " (packed, NHWC)"] = (lambda c=packed, t=x_cl: c(t))
+            gflop[name + " (packed, NHWC)"] = gflop[name]
     return fns, gflop
 
 
 def count_gflop(module: torch.nn.Module, x: torch.Tensor) -> float:
-    """GFLOP of one forward pass (2 per multiply-add), by torch's FLOP counter."""
+    """GFLOP of one forward pass (2 per multiply-add), by torch's FLOP counter (the fast graph is
+    counted with its standard ops, which do the same arithmetic as its oneDNN calls)."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+    from mbrig.train.fast_inference import plain_ops
+
+    with torch.inference_mode(), plain_ops(), FlopCounterMode(display=False) as fc:
         module(x)
     return fc.get_total_flops() / 1e9
 
 
-def _backends(module: torch.nn.Module, x: torch.Tensor, wanted: list[str], tmp: Path, threads: int,
-              device: torch.device) -> dict[str, Callable[[], object]]:
+def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wanted: list[str], tmp: Path,
+              threads: int, device: torch.device) -> dict[str, Callable[[], object]]:
     out: dict[str, Callable[[], object]] = {}
     if "eager" in wanted:
-        out["eager"] = lambda: module(x)
+        out["eager"] = lambda: plain(x)
     if "channels_last" in wanted:
         import copy
 
-        m_cl = copy.deepcopy(module).to(memory_format=torch.channels_last)
+        m_cl = copy.deepcopy(plain).to(memory_format=torch.channels_last)
         x_cl = x.contiguous(memory_format=torch.channels_last)
         out["channels_last"] = lambda: m_cl(x_cl)
+    if "fast" in wanted:
+        out["fast"] = lambda: fast(x)
     if "torchscript" in wanted:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            ts = torch.jit.trace(module, x, check_trace=False)
-            ts = torch.jit.optimize_for_inference(torch.jit.freeze(ts.eval()))
+            ts = torch.jit.freeze(torch.jit.trace(fast, x, check_trace=False).eval())
         out["torchscript"] = lambda: ts(x)
     if "onnx" in wanted:
         try:
@@ -138,9 +166,8 @@ def _backends(module: torch.nn.Module, x: torch.Tensor, wanted: list[str], tmp: 
             path = tmp / f"m{x.shape[2]}x{x.shape[3]}.onnx"
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                torch.onnx.export(module.cpu(), (x.cpu(),), str(path), dynamo=False, opset_version=17,
+                torch.onnx.export(fast, (x,), str(path), dynamo=False, opset_version=17,
                                   input_names=["image"], output_names=["disp"])
-            module.to(device)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = threads
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # fair turns with torch
@@ -148,6 +175,17 @@ def _backends(module: torch.nn.Module, x: torch.Tensor, wanted: list[str], tmp: 
             sess = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
             feed = {"image": x.cpu().numpy()}
             out["onnx"] = lambda: sess.run(["disp"], feed)
+    if "inductor" in wanted:
+        from mbrig.train.fast_inference import CompileError, compile_inference
+
+        t0 = time.perf_counter()
+        try:
+            compiled = compile_inference(fast, x)
+        except CompileError as exc:
+            print(f"  inductor: skipped ({exc})")
+        else:
+            print(f"  inductor: compiled in {time.perf_counter() - t0:.0f} s")
+            out["inductor"] = lambda: compiled(x)
     return out
 
 
@@ -159,10 +197,35 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(threads_before)  # in-process callers keep their setting
 
 
+Row = tuple[str, float, float]  # backend, best s, median s
+
+
+def _report(label: str, enc: str, hw: tuple[int, int], net_gflop: float, fast_gflop: float, rows: list[Row],
+            limit: float) -> str:
+    print(f"{label}: network {net_gflop:.2f} GFLOP per image as trained; the fast graph executes "
+          f"{fast_gflop:.2f} (a multiply-add counts 2)")
+    tgt = TARGETS.get(enc, {})
+    if hw == (256, 512) and tgt:
+        goal = f">= {tgt['fps']:g} fps" + (f", >= {100 * tgt['frac']:.0f} % of the conv limit" if "frac" in tgt else "")
+        print(f"  target ({enc} at 256x512, 2-core CPU): {goal}")
+    print(f"  {'backend':13s} {'graph':6s} {'best ms':>8s} {'(median)':>9s} {'fps':>7s} {'exec GFLOP/s':>13s} "
+          f"{'% limit':>8s} {'network %':>10s}")
+    parts = []
+    for name, best, med in rows:
+        graph = "plain" if name in ("eager", "channels_last") else "fast"
+        executed = net_gflop if graph == "plain" else fast_gflop
+        frac, net_frac = executed / best / limit, net_gflop / best / limit
+        print(f"  {name:13s} {graph:6s} {best * 1000:8.1f} {f'({med * 1000:.1f})':>9s} {1 / best:7.2f} "
+              f"{executed / best:13.1f} {100 * frac:7.1f}% {100 * net_frac:9.1f}%")
+        parts.append(f"{name} {1 / best:.2f} fps ({100 * frac:.0f}% exec, {100 * net_frac:.0f}% network)")
+    return f"{enc} {hw[0]}x{hw[1]} " + ", ".join(parts)
+
+
 def _run(args: argparse.Namespace) -> int:
     import os
 
     from mbrig.train.config import ModelConfig
+    from mbrig.train.fast_inference import fast_inference_net
     from mbrig.train.models import build_model
 
     if args.threads:
@@ -175,16 +238,16 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError("--device cuda: no CUDA device here")
     device = torch.device(dev_name)
     wanted = [b.strip() for b in args.backends.split(",") if b.strip()]
-    bad = set(wanted) - {"eager", "channels_last", "torchscript", "onnx"}
+    bad = set(wanted) - set(BACKENDS)
     if bad:
-        raise UsageError(f"--backends: unknown {sorted(bad)}; use eager, channels_last, torchscript, onnx")
+        raise UsageError(f"--backends: unknown {sorted(bad)}; use {', '.join(BACKENDS)}")
     ref_size = _parse_hw(args.size, "--size")
 
     cases: list[tuple[str, torch.nn.Module, tuple[int, int]]] = []
     if args.checkpoint:
         from mbrig.train.predict import load_model
 
-        loaded = load_model(args.checkpoint, device=device)
+        loaded = load_model(args.checkpoint, device=device, graph="plain")
         train_size = _parse_hw(args.train_size, "--train-size") if args.train_size else (loaded.input_size or ref_size)
         cases.append((loaded.encoder, loaded.module, train_size))
     else:
@@ -201,43 +264,28 @@ def _run(args: argparse.Namespace) -> int:
           + (" (a busy machine: figures are lower than on an idle one)" if load0 > 0.5 * cores else ""))
     print(f"timing: best of {args.iters} runs per case (median in brackets); backends and dense 3x3 "
           "convolutions timed in turns")
-    results: list[tuple[str, str, tuple[int, int], float, str, float, float]] = []
+    results: list[tuple[str, str, tuple[int, int], float, float, list[Row]]] = []
     limit, limit_name = 0.0, ""
     with tempfile.TemporaryDirectory(prefix="mbrig-bench-infer-") as tmpdir, torch.inference_mode():
-        for enc, module, tsize in cases:
+        for enc, plain, tsize in cases:
+            fast = fast_inference_net(plain)
             sizes = [ref_size] + ([tsize] if tsize != ref_size else [])
             for hw in sizes:
                 x = torch.rand(1, 3, hw[0], hw[1], device=device)
-                gflop = count_gflop(module, x)
+                net_gflop, fast_gflop = count_gflop(plain, x), count_gflop(fast, x)
                 label = f"{enc} {hw[0]}x{hw[1]}" + (" (training size)" if hw == tsize else "")
                 with torch.inference_mode(False):
-                    fns = _backends(module, x, wanted, Path(tmpdir), threads, device)
+                    fns = _backends(plain, fast, x, wanted, Path(tmpdir), threads, device)
                 timed = _time_round_robin({**fns, **probe_fns}, args.iters, args.warmup, device)
                 for name in probe_fns:
                     g = probe_gflop[name] / timed[name][0]
                     if g > limit:
                         limit, limit_name = g, name
-                for name in fns:
-                    results.append((label, enc, hw, gflop, name, *timed[name]))
-    print(f"dense 3x3 convolution limit: {limit:.1f} GFLOP/s (best: {limit_name}, eager torch)")
-    summary: list[str] = []
-    by_label: dict[str, list[tuple[str, str, tuple[int, int], float, str, float, float]]] = {}
-    for r in results:
-        by_label.setdefault(r[0], []).append(r)
-    for label, rows in by_label.items():
-        enc, hw, gflop = rows[0][1], rows[0][2], rows[0][3]
-        print(f"{label}: {gflop:.2f} GFLOP per image (a multiply-add counts 2)")
-        tgt = TARGETS.get(enc, {})
-        if hw == (256, 512) and tgt:
-            goal = f">= {tgt['fps']:g} fps" + (f", >= {100 * tgt['frac']:.0f} % of the conv limit" if "frac" in tgt else "")
-            print(f"  target ({enc} at 256x512, 2-core CPU): {goal}")
-        parts = []
-        for _, _, _, _, name, best, med in rows:
-            frac = gflop / best / limit
-            print(f"  {name:12s} {best * 1000:8.1f} ms ({med * 1000:7.1f})  {1 / best:6.2f} fps  "
-                  f"{gflop / best:7.1f} GFLOP/s  {100 * frac:5.1f} % of conv limit")
-            parts.append(f"{name} {1 / best:.2f} fps ({100 * frac:.0f}%)")
-        summary.append(f"{enc} {hw[0]}x{hw[1]} " + ", ".join(parts))
-    print("(above 100 %: the backend beats a dense direct 3x3 convolution, e.g. by Winograd or fused layers)")
+                rows = [(name, *timed[name]) for name in fns]
+                results.append((label, enc, hw, net_gflop, fast_gflop, rows))
+    print(f"dense 3x3 convolution limit: {limit:.1f} GFLOP/s (best: {limit_name})")
+    summary = [_report(label, enc, hw, net, fastg, rows, limit) for label, enc, hw, net, fastg, rows in results]
+    print("% limit: executed GFLOP/s over the limit; network %: the trained graph's GFLOP per image times fps "
+          "over the limit (above 100 %: less work than the network as written, e.g. sub-pixel upconvs)")
     print(f"SUMMARY infer: {'; '.join(summary)}; conv limit {limit:.1f} GFLOP/s, {device}, {threads} threads")
     return 0
