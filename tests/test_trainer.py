@@ -150,6 +150,14 @@ def test_run_folder_contents(reference):
     assert meta["step"] == 8 and not model.training
     with torch.no_grad():
         assert model.infer(torch.rand(1, 3, 64, 128)).shape == (1, 1, 64, 128)
+    # model.pt: the encoder and decoder 3 only; last.pt: everything a resume needs
+    assert meta["weights"] == "inference"
+    assert {k.split(".")[0] for k in _weights(run / "model.pt")} == {"encoder", "decoder_multi"}
+    last = read_checkpoint(run / "last.pt")
+    assert {k.split(".")[0] for k in last["model"]} == {"encoder", "decoder_small", "decoder_wide", "decoder_multi"}
+    assert {"optimizer", "scheduler", "rng"} <= set(last) and "optimizer" not in read_checkpoint(run / "model.pt")
+    for k, v in _weights(run / "model.pt").items():
+        assert torch.equal(v, last["model"][k]), k
 
 
 def test_corrupt_or_foreign_checkpoints_are_refused(reference, tmp_path):

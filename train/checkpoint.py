@@ -6,7 +6,8 @@ dicts only, so ``weights_only=True`` loads it without unpickling code)::
     format: "mbrig-checkpoint", version: 1
     kind: "train" (last.pt: everything to resume) or "model" (model.pt: weights for eval/predict)
     config: TrainConfig.to_dict()  (model, loss, data, optim, ...)
-    model: the model's state_dict
+    model: the model's state_dict; in model.pt only what inference needs (see below)
+    weights: "full" (the default when absent) or "inference"
     rig: {"baselines_mm": [small, wide] | None, "K_rect": 3x3 | None, "rect_size": [w, h] | None,
           "focal_px": fx at rect_size | None, "focal_px_train": fx at the training width | None,
           "train_size": [w, h], "source": ...}
@@ -17,6 +18,13 @@ dicts only, so ``weights_only=True`` loads it without unpickling code)::
 
 ``RUN/last.pt`` is written during training (and kept when a NaN loss stops it); ``RUN/model.pt``
 when training ends. :func:`load_checkpoint` accepts either, or the RUN folder.
+
+last.pt holds the whole model and the optimiser's two Adam moments (three times the weights: a
+VGG multi last.pt is about 800 MB), all needed to resume. model.pt holds only the weights that
+inference and evaluation use (:func:`inference_state_dict`): for the multi model the encoder and
+decoder 3 (decoders 1 and 2 only shape the training loss): 48 % of the weights with the VGG
+encoder, 69 % with ResNet-18; the single model's one decoder is kept whole. Older model.pt files
+with every weight still load.
 """
 
 from __future__ import annotations
@@ -44,12 +52,24 @@ __all__ = [
     "resolve_checkpoint",
     "capture_rng_state",
     "restore_rng_state",
+    "TRAINING_ONLY_MODULES",
+    "inference_state_dict",
 ]
 
 log = logging.getLogger(__name__)
 
 FORMAT = "mbrig-checkpoint"
 VERSION = 1
+
+#: Submodules of each model kind that only the training loss uses (model.pt leaves them out).
+TRAINING_ONLY_MODULES: dict[str, tuple[str, ...]] = {"multi": ("decoder_small", "decoder_wide"), "single": ()}
+
+
+def inference_state_dict(state_dict: dict[str, torch.Tensor], kind: str) -> dict[str, torch.Tensor]:
+    """``state_dict`` without the submodules only training uses (:data:`TRAINING_ONLY_MODULES`):
+    for ``multi`` the encoder and decoder 3 (``decoder_multi``) stay; ``single`` keeps all."""
+    drop = tuple(f"{m}." for m in TRAINING_ONLY_MODULES.get(kind, ()))
+    return {k: v for k, v in state_dict.items() if not k.startswith(drop)}
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -153,7 +173,9 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     """(model in eval mode, TrainConfig, meta) from a checkpoint file or RUN folder.
 
     meta holds everything else evaluation and prediction need: "rig" (baselines_mm, focal_px,
-    focal_px_train, rect_size, train_size), "data", "epoch", "step", "path", "kind".
+    focal_px_train, rect_size, train_size), "data", "epoch", "step", "path", "kind", and
+    "weights": "full", or "inference" for a model.pt without the training-only decoders (then
+    ``model.infer`` works and ``model(L)``, which needs decoders 1 and 2, raises CheckpointError).
     """
     from mbrig.train.models import build_model
     from mbrig.train.train_config import TrainConfig
@@ -161,6 +183,10 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     ckpt = read_checkpoint(path, map_location)
     cfg = TrainConfig.from_dict(ckpt["config"])
     model = build_model(cfg.model)
+    inference_only = ckpt.get("weights") == "inference"
+    if inference_only:  # model.pt: the training-only decoders are not stored; forward() would need them
+        for name in TRAINING_ONLY_MODULES.get(cfg.model.kind, ()):
+            setattr(model, name, _NotStored(name, ckpt["path"]))
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as exc:
@@ -168,4 +194,18 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
                               f"({str(exc).splitlines()[0][:120]})") from None
     model.to(map_location).eval()
     meta = {k: v for k, v in ckpt.items() if k not in ("model", "optimizer", "scheduler", "scaler", "rng", "config")}
+    meta["weights"] = "inference" if inference_only else "full"
     return model, cfg, meta
+
+
+class _NotStored(torch.nn.Module):
+    """Stands in for a training-only submodule that an inference checkpoint (model.pt) leaves out:
+    ``model.infer`` and ``model.inference_module()`` work; calling this raises a clear error."""
+
+    def __init__(self, name: str, path: str) -> None:
+        super().__init__()
+        self.name, self.path = name, path
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        raise CheckpointError(f"{self.path}: holds only the inference weights (encoder and decoder 3), not {self.name}; "
+                              "load the run's last.pt for the whole training model")

@@ -6,6 +6,7 @@ The data contract (written by ``mbrig rectify``, or by :mod:`mbrig.train.synthet
                                                  both to the right of L (x_R = x_L - disp_px)
     SESSION/rectified/NNNN/depth.png             optional: uint16 millimetres of L, 0 = invalid
     SESSION/rig.json                             optional: "baselines_mm", "K_rect", "rect_size"
+                                                 (read by mbrig.train.geometry.parse_rig)
     SESSION/session.json                         optional: the capture plan "positions_mm"
 
 A scene is named by its key ``<session folder name>/<NNNN>``. A split file is JSON
@@ -18,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +31,7 @@ from torch.utils.data import Dataset
 
 from mbrig.fileio import atomic_write_json
 from mbrig.train.errors import DatasetError
+from mbrig.train.geometry import RigInfo, parse_rig
 
 __all__ = [
     "VIEWS",
@@ -75,43 +76,6 @@ class SceneRef:
         return f"{self.session.name}/{self.scene_id}"
 
 
-@dataclass(frozen=True)
-class RigInfo:
-    """What the rig tells training and evaluation about a session.
-
-    baselines_mm: (small, wide) true baselines in mm, or None when unknown;
-    K_rect: 3x3 rectified intrinsics (px, at ``rect_size``) or None; rect_size: (w, h) px or None;
-    source: where the baselines came from ("rig.json", "session.json plan", "none").
-    """
-
-    baselines_mm: tuple[float, float] | None
-    K_rect: tuple[tuple[float, float, float], ...] | None
-    rect_size: tuple[int, int] | None
-    source: str
-
-    @property
-    def baseline_ratio(self) -> float | None:
-        """wide / small, or None."""
-        if self.baselines_mm is None:
-            return None
-        return self.baselines_mm[1] / self.baselines_mm[0]
-
-    @property
-    def focal_px(self) -> float | None:
-        """fx of K_rect at ``rect_size``, or None."""
-        return None if self.K_rect is None else float(self.K_rect[0][0])
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict (checkpoint-safe)."""
-        return {
-            "baselines_mm": None if self.baselines_mm is None else list(self.baselines_mm),
-            "K_rect": None if self.K_rect is None else [list(r) for r in self.K_rect],
-            "rect_size": None if self.rect_size is None else list(self.rect_size),
-            "focal_px": self.focal_px,
-            "source": self.source,
-        }
-
-
 # ----------------------------------------------------------------------------------- discovery
 
 def discover_scenes(session: str | Path) -> list[SceneRef]:
@@ -151,84 +115,31 @@ def _read_json(path: Path) -> dict[str, Any] | None:
     return data if isinstance(data, dict) else None
 
 
-def _number(v: Any) -> float | None:
-    if isinstance(v, dict):
-        for k in ("value", "mm", "mean", "baseline_mm"):
-            if k in v:
-                return _number(v[k])
-        return None
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    return f if math.isfinite(f) else None
-
-
-def _baselines(v: Any) -> tuple[float, float] | None:
-    """Accept [b1, b2], [{"value": b1, "sigma": s}, ...], {"R1": b1, "R2": b2} or {"small":..,"wide":..}."""
-    if isinstance(v, dict):
-        for a, b in (("R1", "R2"), ("small", "wide"), ("1", "2")):
-            if a in v and b in v:
-                v = [v[a], v[b]]
-                break
-        else:
-            return None
-    if not isinstance(v, (list, tuple)):
-        return None
-    nums = [_number(x) for x in v]
-    if any(n is None for n in nums):
-        return None
-    nums = [abs(n) for n in nums if abs(n) > 0]  # a leading 0 (the reference view) is dropped
-    if len(nums) != 2:
-        return None
-    small, wide = sorted(nums)
-    return small, wide
-
-
 _STALE_WARNED: set[str] = set()  # sessions already warned about a rig.json newer than their rectification
 
 
 def read_rig_info(session: str | Path) -> RigInfo:
-    """Baselines and rectified intrinsics of a session, read defensively.
+    """Baselines and rectified intrinsics of a session folder.
 
-    Prefers rig.json ("baselines_mm", "K_rect", "rect_size" or "size"); falls back to the capture
-    plan "positions_mm" of session.json (noted as the source); else everything is None.
+    Reads ``SESSION/rig.json`` and ``SESSION/session.json`` (an unreadable one is a DatasetError)
+    and hands them to :func:`mbrig.train.geometry.parse_rig`, the one reader of the rig format:
+    rig.json's ``baselines_mm``, ``K_rect``, ``rect_size``; else the capture plan
+    ``positions_mm`` of session.json for the baselines (noted as the source); else None.
+    Warns (once per session) when rig.json changed after ``mbrig rectify`` ran.
     """
     session = Path(session)
-    rig = _read_json(session / "rig.json") or {}
+    rig_path = session / "rig.json"
+    rig = _read_json(rig_path) or {}
     stamp = _read_json(session / "rectified" / "rectify.json") or {}
     if (rig and stamp.get("rig_sha256") and str(session) not in _STALE_WARNED
-            and stamp["rig_sha256"] != hashlib.sha256((session / "rig.json").read_bytes()).hexdigest()):
+            and stamp["rig_sha256"] != hashlib.sha256(rig_path.read_bytes()).hexdigest()):
         _STALE_WARNED.add(str(session))
         log.warning("%s: rig.json changed since `mbrig rectify` ran: the rectified views are from the old calibration; "
                     "run `mbrig rectify %s` again", session, session)
-    baselines = _baselines(rig.get("baselines_mm"))
-    source = "rig.json" if baselines else "none"
-    if baselines is None:
-        plan = _read_json(session / "session.json") or {}
-        positions = plan.get("positions_mm") or (plan.get("plan") or {}).get("positions_mm")
-        if isinstance(positions, (list, tuple)) and len(positions) == 3:
-            p = [_number(x) for x in positions]
-            if all(x is not None for x in p):
-                baselines = _baselines([p[1] - p[0], p[2] - p[0]])
-                if baselines:
-                    source = "session.json plan"
-                    log.info("%s: no measured baselines in rig.json; using the capture plan %s mm", session, positions)
-    K = None
-    k_raw = rig.get("K_rect")
-    try:
-        arr = np.asarray(k_raw, dtype=np.float64)
-        if arr.shape == (3, 3) and np.isfinite(arr).all() and arr[0, 0] > 0:
-            K = tuple(tuple(float(x) for x in row) for row in arr)
-    except (TypeError, ValueError):
-        K = None
-    size = None
-    for name in ("rect_size", "size"):
-        s = rig.get(name)
-        if isinstance(s, (list, tuple)) and len(s) == 2 and all(isinstance(x, (int, float)) for x in s):
-            size = (int(s[0]), int(s[1]))
-            break
-    return RigInfo(baselines, K, size, source)
+    info = parse_rig(rig, None, source=str(rig_path))
+    if info.baselines_mm is None:  # only then does the capture plan matter
+        info = parse_rig(rig, _read_json(session / "session.json"), source=str(rig_path))
+    return info
 
 
 def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigInfo:
@@ -246,8 +157,8 @@ def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigIn
                 raise DatasetError(
                     f"sessions disagree on baselines ({ref.baselines_mm} vs {other.baselines_mm} mm); "
                     "train sessions of one rig configuration together")
-    first_k = next((i for i in infos if i.K_rect is not None), ref)
-    return RigInfo(ref.baselines_mm, first_k.K_rect, first_k.rect_size, ref.source)
+    first_k = next((i for i in infos if i.focal_px is not None), ref)
+    return RigInfo(ref.baselines_mm, first_k.K_rect, first_k.rect_size, ref.source, first_k.fx_px)
 
 
 # ----------------------------------------------------------------------------------- splits

@@ -9,7 +9,8 @@ Python API::
 
 A run folder holds train_config.json, split.json (the scenes of each split), log.csv, val.csv,
 samples/epoch_NNN.png, last.pt (everything to resume, rewritten atomically at every epoch end and
-every ``checkpoint_every_steps``), model.pt (weights for eval/predict, when training finishes) and
+every ``checkpoint_every_steps``), model.pt (when training finishes: the weights eval, predict and
+export use, without the training-only decoders; see :mod:`mbrig.train.checkpoint`) and
 summary.json. Resuming reloads model, optimiser, scheduler, scaler and RNG states, replays the same
 sampling order of the interrupted epoch and skips its finished steps, so a resumed run follows the
 uninterrupted one step for step (bit for bit on CPU with the same thread count).
@@ -35,14 +36,16 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from mbrig.fileio import atomic_write_json
 from mbrig.train import data as D
-from mbrig.train.config import ConfigError
-from mbrig.train.checkpoint import capture_rng_state, read_checkpoint, restore_rng_state, save_checkpoint
+from mbrig.train.checkpoint import (capture_rng_state, inference_state_dict, read_checkpoint, restore_rng_state,
+                                    save_checkpoint)
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, broadcast_flag, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
+from mbrig.train.rig_config import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
 from mbrig.train.runlog import CsvLog, TensorBoardLog, disparity_picture, truncate_csv_after_step
 from mbrig.train.train_config import TrainConfig, lr_factor
 
-__all__ = ["RunSummary", "train", "resume", "config_for_data", "StepSchedule"]
+__all__ = ["RunSummary", "train", "resume", "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint",
+           "StepSchedule"]
 
 log = logging.getLogger(__name__)
 
@@ -86,48 +89,6 @@ class StepSchedule:
 
         return lr_factor(step, self.total_steps, OptimConfig(lr_milestones=tuple(self.milestones),
                                                              lr_factors=tuple(self.factors)))
-
-
-def head_ranges_for_rig(rig: D.RigInfo, near_m: float, margin: float = 2.0) -> tuple[float, float]:
-    """Disparity head ranges (small, wide) as fractions of the width, sized to the rig.
-
-    The official code's ranges (0.08 and 0.3 of the width) were set for 10 cm / 54 cm street
-    baselines; on a 2 mm / 10 mm rig the true disparities are a few per cent of that, and
-    heads that start at half their range saturate early in training (docs/training.md, Known
-    behaviour). Here each range is ``margin`` times the disparity of a point at ``near_m``:
-    ``margin * (fx / width) * baseline / near_m``, capped at the official values.
-    """
-    if not near_m > 0:
-        raise ConfigError(f"--near-m {near_m}: the nearest depth must be > 0 m")
-    if rig.baselines_mm is None or rig.focal_px is None or rig.rect_size is None:
-        raise DatasetError("--near-m needs the rig's baselines and rectified focal length (rig.json with "
-                           "baselines_mm, K_rect and rect_size); calibrate the session first or give --max-disp")
-    f_frac = rig.focal_px / rig.rect_size[0]
-    small, wide = (margin * f_frac * b / 1000.0 / near_m for b in rig.baselines_mm)
-    return min(small, 0.08), min(wide, 0.3)
-
-
-def config_for_data(cfg: TrainConfig, data_dirs: Sequence[str | Path], near_m: float | None = None) -> TrainConfig:
-    """``cfg`` with the model's baseline ratio (wide / small) taken from the sessions' rig files
-    (rig.json, else the capture plan); unchanged when the sessions do not say. With ``near_m``
-    the disparity heads are also sized to the rig (:func:`head_ranges_for_rig`)."""
-    for d in data_dirs:
-        if not Path(d).is_dir():
-            raise DatasetError(f"{d}: no such session folder (give SESSION folders holding rectified/)")
-    rig = D.combine_rig_info([D.read_rig_info(d) for d in data_dirs])
-    model = cfg.model
-    if near_m is not None:
-        small, wide = head_ranges_for_rig(rig, near_m)
-        log.info("disparity heads sized to the rig for a nearest depth of %.3g m: small %.4g, wide %.4g of the width",
-                 near_m, small, wide)
-        model = dataclasses.replace(model, max_disp_small=small, max_disp_wide=wide)
-    ratio = rig.baseline_ratio
-    if ratio is None:
-        log.warning("no baselines in %s: keeping baseline ratio %.3g", ", ".join(map(str, data_dirs)),
-                    cfg.model.baseline_ratio)
-    else:
-        model = dataclasses.replace(model, baseline_ratio=float(ratio))
-    return dataclasses.replace(cfg, model=model)
 
 
 @contextlib.contextmanager
@@ -239,15 +200,20 @@ def train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out_dir: str | Path
             raise CheckpointError(f"{split_file}: missing; the run cannot resume with the same scenes")
     elif (out / "last.pt").exists():
         raise TrainError(f"{out} already holds a run (last.pt); resume it with --resume {out} or choose another --out")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
     multiple = cfg.model.input_multiple
     if cfg.data.height % multiple or cfg.data.width % multiple:
         raise TrainError(f"training size {cfg.data.height}x{cfg.data.width} (HxW): both sides must be divisible by "
                          f"{multiple} for the {cfg.model.encoder} encoder, e.g. --size 256x512")
 
-    with distributed_context(cfg.device) as info:
-        return _train(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change)
+    threads_before, cudnn_benchmark_before = torch.get_num_threads(), torch.backends.cudnn.benchmark
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        with distributed_context(cfg.device) as info:
+            return _train(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change)
+    finally:  # the Python API leaves the caller's process settings as it found them
+        torch.set_num_threads(threads_before)
+        torch.backends.cudnn.benchmark = cudnn_benchmark_before
 
 
 def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: DistInfo,
@@ -274,10 +240,7 @@ def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: D
     if rig.baseline_ratio is not None and abs(rig.baseline_ratio - cfg.model.baseline_ratio) > 0.02 * rig.baseline_ratio:
         log.warning("the model's baseline ratio %.3f differs from the data's %.3f (%s)", cfg.model.baseline_ratio,
                     rig.baseline_ratio, rig.source)
-    rig_meta = rig.to_dict()
-    rig_meta["train_size"] = [cfg.data.width, cfg.data.height]
-    rig_meta["focal_px_train"] = (rig.focal_px * cfg.data.width / rig.rect_size[0]
-                                  if rig.focal_px is not None and rig.rect_size else None)
+    rig_meta = rig_meta_for_checkpoint(rig, cfg)
     data_meta = {"fingerprint": fingerprint, "sessions": [str(Path(d).resolve()) for d in data_dirs],
                  **{f"n_{k}": len(v) for k, v in split.items()}}
     if info.is_main:
@@ -463,7 +426,8 @@ def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: D
     model_path = None
     if status == "finished" and info.is_main:
         model_path = out / "model.pt"
-        save_checkpoint(model_path, {"kind": "model", "config": cfg.to_dict(), "model": model.state_dict(),
+        save_checkpoint(model_path, {"kind": "model", "config": cfg.to_dict(), "weights": "inference",
+                                     "model": inference_state_dict(model.state_dict(), cfg.model.kind),
                                      "epoch": epoch, "step": step, "step_in_epoch": 0, "total_steps": total_steps,
                                      "images_seen": images_seen, "loss": last_loss, "val_loss": val_loss,
                                      "rig": rig_meta, "data": data_meta})

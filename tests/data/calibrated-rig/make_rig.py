@@ -1,0 +1,24 @@
+"""Produce tests/data/calibrated-rig/{rig.json,session.json} by a real mbrig calibration of a rendered session."""
+import json, shutil, sys, time
+from pathlib import Path
+import numpy as np
+from mbrig.calibrate.board import BoardSpec, save_board_spec
+from mbrig.calibrate.pipeline import run_intrinsics, run_rectify, run_stage
+from mbrig.calibrate.synthetic import TrueCamera, write_synthetic_session
+from mbrig.capture.session_folder import SessionFolder
+
+t0 = time.time()
+BOARD = BoardSpec()
+CAM = TrueCamera.default((640, 480))
+AXIS = np.array([0.9990, 0.012, 0.043]) / np.linalg.norm([0.9990, 0.012, 0.043])
+folder = Path(sys.argv[1])
+if folder.exists():
+    shutil.rmtree(folder)
+rng = np.random.default_rng(23)
+write_synthetic_session(folder, CAM, BOARD, rng, n_intrinsics=20, n_stage_captures=3, n_scenes=1, axis_cam=AXIS, scale=1.002, noise_dn=1.0, supersample=1)
+save_board_spec(BOARD, folder / "board.toml")
+images = SessionFolder(folder).intrinsics_images()
+run_intrinsics(images, BOARD, folder, workers=1)
+stage, rig = run_stage(folder, BOARD, workers=1)
+summary = run_rectify(folder, workers=1)
+print("done", time.time() - t0, "s", rig.baselines_mm, rig.K_rect[0][0], rig.rect_size, rig.mirrored)
