@@ -119,7 +119,7 @@ def test_predict_pp_differs_and_stays_in_range(run_dir, images, tmp_path):
     assert not np.allclose(a, b) and 0 < b.min() and b.max() <= 0.3
 
 
-def test_predict_from_a_camera_stream(run_dir, images, tmp_path):
+def test_predict_from_a_camera_stream(run_dir, images, tmp_path, capsys):
     # --camera takes a video file too: the real OpenCV capture path, without a camera
     video = tmp_path / "cam.avi"
     vw = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (W, H))
@@ -131,6 +131,14 @@ def test_predict_from_a_camera_stream(run_dir, images, tmp_path):
     out = tmp_path / "cam"
     assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "2", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.glob("*_disp.npy")) == ["frame0000_disp.npy", "frame0001_disp.npy"]
+    # a video file is read from its first frame; asking past its end names the file and the count
+    assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "8", "--out", str(out)]) == 0
+    assert len(list(out.glob("*_disp.npy"))) == 8
+    capsys.readouterr()
+    rc = main(["predict", str(run_dir), "--camera", str(video), "--frames", "9", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc != 0 and not list((tmp_path / "x").glob("*.npy"))
+    assert f"video {video}" in err and "--frames 8" in err and "cable" not in err and "Traceback" not in err
 
 
 def test_predict_rectifies_with_rig_json(run_dir, images, tmp_path, capsys):

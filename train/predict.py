@@ -457,19 +457,29 @@ def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames
                    pp: bool = False, size: tuple[int, int] | None = None) -> list[PredictionFiles]:
     """Grab ``frames`` frames from a camera (index, device path or video file) and predict each.
 
-    ``flush`` frames are read and discarded first (UVC buffers deliver stale frames).
+    ``flush`` frames are read and discarded first from a camera (UVC buffers deliver stale
+    frames), none from a video file, which is read from its first frame.
     """
     src: int | str = int(camera) if camera.isdigit() else camera
+    is_file = isinstance(src, str) and Path(src).is_file()
     cap = cv2.VideoCapture(src)
     try:
         if not cap.isOpened():
             raise DatasetError(f"camera {camera!r}: cannot open it (check the index with `v4l2-ctl --list-devices`, or that the file exists)")
+        n_file = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if is_file else 0
+        if is_file:
+            flush = 0  # a file has no stale buffered frames
+            if n_file > 0 and frames > n_file:
+                raise DatasetError(f"video {camera}: has {n_file} frame(s), --frames asks for {frames}; pass --frames {n_file} or fewer")
         for _ in range(flush):
             cap.grab()
         results = []
         for i in range(frames):
             ok, frame = cap.read()
             if not ok or frame is None:
+                if is_file:
+                    raise DatasetError(f"video {camera}: ended after {i} frame(s) of the {frames} asked; pass --frames {i} or fewer"
+                                       if i else f"video {camera}: no frame could be decoded; check the file with another player")
                 raise DatasetError(f"camera {camera!r}: delivered no frame {i}; check the cable or that no other program holds it")
             rgb = np.ascontiguousarray(frame[:, :, ::-1])
             results.append(_predict_one(loaded, rgb, Path(out_dir), f"frame{i:04d}", rectifier, geometry, pp, size))
