@@ -72,6 +72,20 @@ def test_interleave_phases_places_each_phase():
     assert out[0, 0, :2, :2].tolist() == [[1.0, 2.0], [3.0, 4.0]]
 
 
+@pytest.mark.parametrize("h,w", [(7, 9), (1, 1), (2, 3)])
+def test_taps_head_equals_the_one_channel_conv(h, w):
+    from mbrig.train.fast_inference import TapsHead
+
+    torch.manual_seed(h + w)
+    conv = torch.nn.Conv2d(6, 1, 3, padding=1)
+    head = TapsHead(conv)
+    x = torch.randn(2, 6, h, w, generator=_gen(8)).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        torch.testing.assert_close(head(x), conv(x), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="1 channel"):
+        TapsHead(torch.nn.Conv2d(6, 2, 3, padding=1))
+
+
 def test_fold_batchnorm_equals_conv_then_bn_in_eval():
     torch.manual_seed(0)
     conv = torch.nn.Conv2d(3, 6, 3, stride=2, padding=1, bias=False)

@@ -48,6 +48,7 @@ __all__ = [
     "compile_inference",
     "plain_ops",
     "PackedConv2d",
+    "TapsHead",
     "CompileError",
 ]
 
@@ -232,6 +233,45 @@ class SubpixelUpconv(nn.Module):
         return interleave_phases(F.elu(self.conv(x)), self.out_channels)
 
 
+class TapsHead(nn.Module):
+    """A 3x3 conv with one output channel (a disparity head), done as a 1x1 conv to 9 channels
+    (one per kernel tap, a dense matrix product) and 9 shifted sums. oneDNN runs a 3x3 conv
+    with a single output channel at a few % of its dense speed; this does the same arithmetic.
+
+    forward: (B, C, H, W) -> (B, 1, H, W), equal to the original conv (stride 1, padding 1).
+    While tracing (see :func:`plain_ops`) it is the original conv.
+    """
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        if conv.out_channels != 1 or conv.kernel_size != (3, 3) or conv.stride != (1, 1) \
+                or conv.padding != (1, 1) or conv.dilation != (1, 1) or conv.groups != 1:
+            raise ValueError("TapsHead needs a 3x3 conv to 1 channel with stride 1 and padding 1")
+        self.conv = PackedConv2d(conv)
+        c = conv.in_channels
+        taps = nn.Conv2d(c, 9, 1, bias=False).to(conv.weight.device)
+        with torch.no_grad():  # tap k = 3 * (dy + 1) + (dx + 1)
+            taps.weight.copy_(conv.weight.detach()[0].permute(1, 2, 0).reshape(9, c, 1, 1))
+        self.taps = PackedConv2d(taps)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not _onednn_ok(x):
+            return self.conv(x)
+        t = self.taps(x).contiguous()  # (B, 9, H, W), planes
+        h, w = t.shape[2], t.shape[3]
+        out = t[:, 4:5].clone()
+        if self.conv.bias is not None:
+            out.add_(self.conv.bias.reshape(1, 1, 1, 1))
+        for k in range(9):
+            dy, dx = k // 3 - 1, k % 3 - 1
+            if k == 4:
+                continue
+            y0, y1, x0, x1 = max(0, -dy), h - max(0, dy), max(0, -dx), w - max(0, dx)
+            if y1 > y0 and x1 > x0:  # out[y, x] += t_k[y + dy, x + dx] where that is inside
+                out[:, :, y0:y1, x0:x1].add_(t[:, k:k + 1, y0 + dy:y1 + dy, x0 + dx:x1 + dx])
+        return out
+
+
 def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
     """A conv equal to ``bn(conv(x))`` with ``bn`` in eval mode (its running statistics)."""
     scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
@@ -313,7 +353,7 @@ class FastDisparityDecoder(nn.Module):
         self.max_disp = dec.max_disp
         self.upconvs = nn.ModuleList(SubpixelUpconv(u[0]) for u in dec.upconvs)
         self.iconvs = nn.ModuleList(PackedConv2d(i[0]) for i in dec.iconvs)
-        heads: dict[str, PackedConv2d] = {}
+        heads: dict[str, nn.Module] = {}
         for key, head in dec.heads.items():
             if key == "0":  # only the returned channel
                 one = nn.Conv2d(head.in_channels, 1, 3, padding=1).to(head.weight.device)
@@ -321,7 +361,7 @@ class FastDisparityDecoder(nn.Module):
                     one.weight.copy_(head.weight[channel:channel + 1])
                     one.bias.copy_(head.bias[channel:channel + 1])
                 head = one
-            heads[key] = PackedConv2d(head)
+            heads[key] = TapsHead(head) if head.out_channels == 1 else PackedConv2d(head)
         self.heads = nn.ModuleDict(heads)
 
     def _iconv_input(self, up: Tensor, c_up: int, skip: Tensor | None, disp: Tensor | None) -> Tensor:
