@@ -104,7 +104,7 @@ def load_board_spec(path: str | os.PathLike[str]) -> BoardSpec:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise BoardSpecError(f"{path}: cannot read the board spec ({exc.strerror}); write one with `mbrig board spec`") from exc
+        raise BoardSpecError(f"{path}: cannot read the board spec ({exc.strerror}); write one with `mbrig board spec --out {path}`") from exc
     try:
         data = parse_toml_or_json(text, path)
     except Exception as exc:  # tomllib.TOMLDecodeError, json.JSONDecodeError

@@ -35,11 +35,21 @@ __all__ = [
     "expand_images",
     "is_non_collinear",
     "MIN_CORNERS",
+    "PX_PER_MARKER_CELL",
+    "min_marker_px",
+    "min_board_span_px",
+    "board_size_hint",
 ]
 
 log = logging.getLogger(__name__)
 
 MIN_CORNERS = 6
+
+#: Pixels per marker cell (bits plus the one-cell black border on each side) below which the
+#: ChArUco detection fails. Measured on the virtual rig's webcam renders (MJPG, DICT_5X5: markers
+#: of 12-16 px decode only a few at a time and give almost no ChArUco corners; from about 17 px on
+#: most boards are found): 2.6 px per cell, 18 px for a 5x5 marker.
+PX_PER_MARKER_CELL = 2.6
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
@@ -74,11 +84,52 @@ class Detection:
 
 @dataclass(frozen=True)
 class DetectionFailure:
-    """An image that gave no usable view, and why (one line)."""
+    """An image that gave no usable view, and why (one line).
+
+    ``marker_px``: the median side (px) of the markers that were found, None when none was.
+    """
 
     source: str
     reason: str
     image_size: tuple[int, int] | None = None
+    marker_px: float | None = None
+
+
+def min_marker_px(board: BoardSpec) -> float:
+    """The smallest marker side (px) at which the board's markers are reliably detected: the
+    dictionary's bits plus the one-cell black border on each side, times :data:`PX_PER_MARKER_CELL`."""
+    return PX_PER_MARKER_CELL * (int(board.cv_dictionary().markerSize) + 2)
+
+
+def min_board_span_px(board: BoardSpec) -> float:
+    """Width (px) the board's chessboard must span in the image for its markers to be detected."""
+    return board.squares_x * board.square_mm / board.marker_mm * min_marker_px(board)
+
+
+def board_size_hint(board: BoardSpec, image_size: tuple[int, int], max_fraction: float = 0.6) -> str | None:
+    """One sentence saying what works when ``board`` is too small for ``image_size`` frames, else None.
+
+    Its markers must be about :func:`min_marker_px` across, so the chessboard must span
+    ``squares_x * square / marker * min_marker_px`` px; when that is more than ``max_fraction``
+    of the frame width, there is no room left to move the board over the image.
+    """
+    w, h = (int(v) for v in image_size)
+    marker = min_marker_px(board)
+    need = min_board_span_px(board)
+    if need <= max_fraction * w:
+        return None
+    target = 0.5  # the board at half the frame width leaves room to move it
+    modes = ((640, 480), (800, 600), (1280, 720), (1920, 1080), (2560, 1440), (3840, 2160))
+    mode = next((m for m in modes if need <= target * m[0]), modes[-1])
+    sx = max(3, int(target * w * board.marker_mm / (board.square_mm * marker)))
+    sy = max(3, int(round(sx * board.squares_y / board.squares_x)))
+    square = board.square_mm * board.squares_x / sx
+    return (
+        f"the {board.squares_x}x{board.squares_y} board's markers must be about >= {marker:.0f} px across to be detected, "
+        f"so the board must span >= {need:.0f} px, {100 * need / w:.0f} % of the {w}x{h} frame's width, in every view; "
+        f"capture at {mode[0]}x{mode[1]} or more (--width {mode[0]} --height {mode[1]}), or print a board of the same "
+        f"size with fewer, larger squares ({sx}x{sy} squares of {square:.0f} mm)"
+    )
 
 
 def read_gray(path: str | os.PathLike[str]) -> np.ndarray:
@@ -145,8 +196,17 @@ def detect_board(
     corners, ids, marker_corners, marker_ids = det.detectBoard(gray)
     n_markers = 0 if marker_ids is None else int(len(marker_ids))
     n_corners = 0 if ids is None else int(len(ids))
+    marker_px = _median_marker_px(marker_corners) if n_markers else None
+    small = marker_px is not None and marker_px < min_marker_px(board)
+    too_small = (
+        f"the {n_markers} marker(s) found are only {marker_px:.0f} px across (need about >= {min_marker_px(board):.0f} px): "
+        "bring the board closer or capture at a higher resolution"
+        if small else ""
+    )
     if n_corners == 0:
-        if n_markers >= 4:
+        if small:
+            reason = too_small
+        elif n_markers >= 4:
             size = f"squares_x/squares_y ({board.squares_x}x{board.squares_y}) may not match the printed board"
             if board.squares_y % 2 == 0:
                 flag = "true" if not board.legacy else "false"
@@ -161,20 +221,34 @@ def detect_board(
             reason = f"only {n_markers} marker(s) found: board mostly out of view, too small or blurry"
         else:
             sharp = _sharpness(gray)
+            need = min_board_span_px(board)
             if sharp < 20.0:
                 reason = f"no board found and the image is blurry (Laplacian variance {sharp:.1f}); refocus or hold the board still"
+            elif need > 0.6 * w:
+                reason = (f"no board markers found; in a {w}x{h} frame this {board.squares_x}x{board.squares_y} board is "
+                          f"probably too small to detect (it must span >= {need:.0f} px, {100 * need / w:.0f} % of the width)")
             else:
                 reason = f"no board markers found: board not in view, or the spec's dictionary ({board.dictionary}) is wrong"
-        return DetectionFailure(source, reason, (w, h))
+        return DetectionFailure(source, reason, (w, h), marker_px)
     obj, img = board.cv_board().matchImagePoints(corners, ids)
     obj = np.asarray(obj, dtype=np.float64).reshape(-1, 3)
     img = np.asarray(img, dtype=np.float64).reshape(-1, 2)
     ids = np.asarray(ids, dtype=np.int32).reshape(-1)
     if n_corners < min_corners:
-        return DetectionFailure(source, f"only {n_corners} ChArUco corners (need >= {min_corners})", (w, h))
+        why = f"; {too_small}" if small else ""
+        return DetectionFailure(source, f"only {n_corners} ChArUco corners (need >= {min_corners}){why}", (w, h), marker_px)
     if not is_non_collinear(obj):
-        return DetectionFailure(source, f"the {n_corners} corners lie on one line (need a 2-D spread)", (w, h))
+        return DetectionFailure(source, f"the {n_corners} corners lie on one line (need a 2-D spread)", (w, h), marker_px)
     return Detection(source, (w, h), ids, img, obj, n_markers)
+
+
+def _median_marker_px(marker_corners) -> float:
+    """Median side length (px) of the detected markers (each (1, 4, 2) corners)."""
+    sides = []
+    for m in marker_corners:
+        q = np.asarray(m, np.float64).reshape(4, 2)
+        sides.append(float(np.mean(np.linalg.norm(q - np.roll(q, 1, axis=0), axis=1))))
+    return float(np.median(sides))
 
 
 def _detect_file(path: str, board: BoardSpec, min_corners: int) -> Detection | DetectionFailure:
@@ -234,7 +308,9 @@ def expand_images(session_or_glob: str | os.PathLike[str], subdir: str = "calib/
         folder = p / subdir if (p / subdir).is_dir() else p
         files = sorted(f for f in folder.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES and f.is_file())
         if not files:
-            raise CalibrationError(f"{folder}: no images (.png/.jpg) found; capture calibration views first (`mbrig capture intrinsics`)")
+            if folder != p:  # a session folder
+                raise CalibrationError(f"{folder}: no images (.png/.jpg) found; capture calibration views first (`mbrig capture intrinsics --out {p}`)")
+            raise CalibrationError(f"{folder}: no images (.png/.jpg) found; name a folder or a glob of board photos, or a session folder with calib/intrinsics/")
         return files
     if p.is_file():
         return [p]

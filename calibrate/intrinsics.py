@@ -269,18 +269,29 @@ def calibrate_intrinsics(
     results = detect_images(images, board, workers=workers, progress=progress)
     good, bad = split_results(results)
     dropped = [Dropped(f.source, f.reason) for f in bad]
+    hint = _size_hint(board, bad)
     if not good:
         reasons = sorted({f.reason for f in bad})
         raise CalibrationError(
             f"the board was found in none of the {len(images)} images (e.g. {bad[0].source}: {reasons[0]}); "
-            "check the board spec (--board) and the images"
+            + (hint or "check the board spec (--board) and the images")
         )
     if len(good) < MIN_VIEWS:
         raise CalibrationError(
             f"too few usable views: {len(good)} of {len(images)} images (need >= {MIN_VIEWS}); "
-            + (f"e.g. {bad[0].source}: {bad[0].reason}" if bad else "capture more views")
+            + (hint or (f"e.g. {bad[0].source}: {bad[0].reason}" if bad else "capture more views"))
         )
     return calibrate_detections(good, model=model, reject=reject, dropped=dropped)
+
+
+def _size_hint(board: BoardSpec, bad: Sequence[DetectionFailure]) -> str | None:
+    """What works, when the failed images are too small for the board (see ``board_size_hint``)."""
+    from mbrig.calibrate.detect import board_size_hint
+
+    sizes = [f.image_size for f in bad if f.image_size is not None]
+    if not sizes:
+        return None
+    return board_size_hint(board, min(sizes, key=lambda s: s[0]))
 
 
 def failures_summary(results: Sequence[Detection | DetectionFailure]) -> list[str]:

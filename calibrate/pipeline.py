@@ -40,7 +40,8 @@ def find_board(board: str | os.PathLike[str] | None, session: str | os.PathLike[
             p = Path(session) / name
             if p.is_file():
                 return load_board_spec(p)
-    raise CalibrationError("no board spec: pass --board board.toml (write one with `mbrig board spec --out board.toml`)")
+    where = f"{session} holds no board.toml or board.json; " if session is not None else ""
+    raise CalibrationError(f"no board spec: {where}pass --board FILE (write one with `mbrig board spec --out board.toml`)")
 
 
 def rig_from_intrinsics(result: IntrinsicsResult, figures: dict | None = None) -> Rig:
@@ -164,7 +165,7 @@ def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str
 
     rig_path = Path(rig_path) if rig_path else Path(session) / "rig.json"
     rig = load_rig(rig_path)
-    rect = rectification_from_rig(rig)
+    rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     if rig.positions_mm:  # a rig calibrated for another plan would rectify with the wrong baselines and rotations
         plan = plan_positions(session, default=rig.positions_mm)
         if len(plan) != len(rig.positions_mm) or not np.allclose(plan, rig.positions_mm, atol=1e-6):
@@ -192,7 +193,7 @@ def run_check(
     session = Path(session)
     rig_path = Path(rig_path) if rig_path else session / "rig.json"
     rig = load_rig(rig_path)
-    rect = rectification_from_rig(rig)
+    rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     report: dict = {"rig": str(rig_path)}
     if board is not None and (session / "calib" / "stage").is_dir():
         report["calibration_views"] = check_stage_captures(session, rect, rig, board)

@@ -2,7 +2,8 @@
 
 * reprojection: RMS, per-view errors, residual heatmap over the image;
 * coverage: the fraction of image cells with corners, gaps named in words, and ROS
-  ``camera_calibration``-style X / Y / size / skew coverage of the views;
+  ``camera_calibration``-style X / Y / size / skew coverage of the views (one definition,
+  shared with the capture: :mod:`mbrig.calibrate.coverage`);
 * uncertainty: the intrinsics' covariance from the Jacobian of the full problem (extrinsics
   marginalised by a Schur complement), parameter standard deviations and a projection
   uncertainty map in px;
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mbrig.calibrate.coverage import COVERAGE_RANGES, coverage_progress, view_coverage
 from mbrig.calibrate.detect import Detection
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_detections, estimated_dist_mask
 
@@ -184,42 +186,17 @@ def corner_coverage(detections: Sequence[Detection], size: tuple[int, int], nx: 
     return {"cells": grid.tolist(), "fraction": float((grid > 0).mean()), "gaps": gaps}
 
 
-def _view_params(d: Detection) -> tuple[float, float, float, float]:
-    """ROS-style (x, y, size, skew) of one view, each in [0, 1]."""
-    import cv2
-
-    w, h = d.image_size
-    pts = d.corners_px
-    x = float(np.clip(pts[:, 0].mean() / w, 0, 1))
-    y = float(np.clip(pts[:, 1].mean() / h, 0, 1))
-    hull = cv2.convexHull(pts.astype(np.float32))
-    size = float(np.sqrt(max(cv2.contourArea(hull), 0.0) / (w * h)))
-    skew = 0.0
-    if len(pts) >= 4:
-        H, _ = cv2.findHomography(d.object_m[:, :2], pts, 0)
-        if H is not None:
-            c = d.object_m[:, :2].mean(axis=0)
-            s = max(np.ptp(d.object_m[:, 0]), 1e-6) * 0.1
-            p = cv2.perspectiveTransform(np.array([[c, c + [s, 0], c + [0, s]]], dtype=np.float64), H)[0]
-            ax, ay = p[1] - p[0], p[2] - p[0]
-            cosang = float(np.dot(ax, ay) / (np.linalg.norm(ax) * np.linalg.norm(ay) + 1e-12))
-            angle = float(np.arccos(np.clip(cosang, -1, 1)))
-            skew = float(min(1.0, 2.0 * abs(np.pi / 2 - angle)))
-    return x, y, size, skew
-
-
-ROS_RANGES = {"x": 0.7, "y": 0.7, "size": 0.4, "skew": 0.5}
+#: The ROS ranges (kept under this name; the definition lives in :mod:`mbrig.calibrate.coverage`).
+ROS_RANGES = COVERAGE_RANGES
 
 
 def ros_coverage(detections: Sequence[Detection]) -> dict:
-    """ROS camera_calibration's progress per figure: min(1, (max - min) / range) over the views."""
-    if not detections:
-        return {k: 0.0 for k in ROS_RANGES}
-    params = np.array([_view_params(d) for d in detections])
-    out = {}
-    for i, (k, rng) in enumerate(ROS_RANGES.items()):
-        out[k] = float(min(1.0, np.ptp(params[:, i]) / rng))
-    return out
+    """ROS camera_calibration's progress per figure (x, y, size, skew in 0..1) over the views.
+
+    The same definition as ``mbrig capture intrinsics`` uses (:mod:`mbrig.calibrate.coverage`):
+    from the detected corners of each view.
+    """
+    return coverage_progress(view_coverage(d.corners_px, d.object_m, d.image_size) for d in detections)
 
 
 def cross_validate(result: IntrinsicsResult, nx: int = 32, ny: int = 24) -> dict | None:

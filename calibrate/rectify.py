@@ -12,8 +12,10 @@ R1 and R2 always lie to the right of L: a point at column x in L appears at x - 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -98,10 +100,13 @@ def compute_rectification(
     return Rectification(K, dist, tuple(size), R_rect, K_rect, rect_size, rots, baselines, mirrored)
 
 
-def rectification_from_rig(rig: Rig) -> Rectification:
-    """The rectification stored in a rig.json (needs ``mbrig calibrate stage`` to have run)."""
+def rectification_from_rig(rig: Rig, rig_path: str | os.PathLike[str] | None = None, session: str | os.PathLike[str] | None = None) -> Rectification:
+    """The rectification stored in a rig.json (needs ``mbrig calibrate stage`` to have run).
+
+    ``rig_path`` and ``session`` (where known) go into the error message's command.
+    """
     if not rig.has_rectification or not rig.has_stage:
-        raise CalibrationError("rig.json has no stage calibration / rectification; run `mbrig calibrate stage SESSION` first")
+        raise CalibrationError(_no_stage_message(rig_path, session))
     rots = tuple(np.asarray(R, np.float64) for R in (rig.view_rotations or [np.eye(3)] * len(rig.camera_centres_mm)))
     return Rectification(
         rig.K_array,
@@ -114,6 +119,25 @@ def rectification_from_rig(rig: Rig) -> Rectification:
         tuple([0.0] + [float(b) for b in rig.baselines_mm]),
         bool(rig.mirrored),
     )
+
+
+def _no_stage_message(rig_path: str | os.PathLike[str] | None, session: str | os.PathLike[str] | None) -> str:
+    """What to run when a rig file lacks the stage calibration, with the real paths."""
+    name = os.fspath(rig_path) if rig_path is not None else "the rig file"
+    if session is None and rig_path is not None and Path(rig_path).name == "rig.json":
+        session = Path(rig_path).parent  # calibrate stage writes SESSION/rig.json by default
+    if session is None:
+        with_rig = f" with --rig {name}" if rig_path is not None else ""
+        return (f"{name} has no stage calibration / rectification; run `mbrig calibrate stage` on the session that "
+                f"holds this camera's calib/stage/ views{with_rig}")
+    rig_opt = ""
+    if rig_path is not None and Path(rig_path) != Path(session) / "rig.json":
+        rig_opt = f" --rig {os.fspath(rig_path)}"
+    s = os.fspath(session)
+    if not (Path(session) / "calib" / "stage").is_dir():
+        return (f"{name} has no stage calibration / rectification and {s} holds no calib/stage/ views; run "
+                f"`mbrig capture stage --out {s}` (board fixed), then `mbrig calibrate stage {s}{rig_opt}`")
+    return f"{name} has no stage calibration / rectification; run `mbrig calibrate stage {s}{rig_opt}` first"
 
 
 def view_maps(rect: Rectification, i: int, fixed_point: bool = True) -> tuple[np.ndarray, np.ndarray]:

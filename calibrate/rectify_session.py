@@ -59,13 +59,14 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
     else:
         root = session / "scenes"
         if not root.is_dir():
-            raise CalibrationError(f"{session}: no scenes/ folder; capture scenes first (`mbrig capture scenes`)")
+            raise CalibrationError(f"{session}: no scenes/ folder; capture scenes first (`mbrig capture scenes --out {session}`)")
         for d in sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit()):
             views = tuple(sorted(d.glob("pos*.png"), key=lambda p: int(p.stem[3:]) if p.stem[3:].isdigit() else 1 << 30))
             depth = d / "depth0.npy"
             jobs.append(SceneJob(d.name, views, depth if depth.is_file() else None))
     if not jobs:
-        raise CalibrationError(f"{session}: no completed scenes to rectify")
+        resume = " --resume" if (session / "session.json").is_file() else ""
+        raise CalibrationError(f"{session}: no completed scenes to rectify; capture some (`mbrig capture scenes --out {session}{resume}`)")
     for j in jobs:
         if len(j.views) < n_views:
             raise CalibrationError(f"{session}/scenes/{j.name}: {len(j.views)} views, the rig needs {n_views}; re-capture it or remove it")

@@ -106,6 +106,15 @@ def _jsonable(o: Any) -> Any:
     return o
 
 
+def _no_rig_message(path: Path) -> str:
+    """What to run when a rig file is missing, naming the real folder."""
+    if path.name == "rig.json":
+        s = path.parent
+        return (f"{path}: no rig file; run `mbrig calibrate intrinsics {s}` (it writes {path}), "
+                f"then `mbrig calibrate stage {s}`")
+    return f"{path}: no rig file; pass the rig.json that `mbrig calibrate intrinsics` wrote (into the session folder, or into its --out folder)"
+
+
 def save_rig(rig: Rig, path: str | os.PathLike[str]) -> Path:
     """Write ``rig.json`` atomically."""
     return atomic_write_json(path, rig.to_dict())
@@ -117,7 +126,7 @@ def load_rig(path: str | os.PathLike[str]) -> Rig:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
-        raise CalibrationError(f"{path}: no rig file; run `mbrig calibrate intrinsics` (and `mbrig calibrate stage`) first") from exc
+        raise CalibrationError(_no_rig_message(path)) from exc
     except (OSError, ValueError) as exc:
         raise CalibrationError(f"{path}: not a readable rig.json ({exc}); recalibrate to rewrite it") from exc
     if not isinstance(data, dict) or data.get("format") != RIG_FORMAT:

@@ -138,7 +138,7 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
     session = Path(session)
     root = session / "calib" / "stage"
     if not root.is_dir():
-        raise CalibrationError(f"{session}: no calib/stage/ captures; run `mbrig capture stage` first (board fixed, camera moved)")
+        raise CalibrationError(f"{session}: no calib/stage/ captures; run `mbrig capture stage --out {session}` first (board fixed, camera moved)")
     ids: list[int]
     if (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
         from mbrig.capture.session_folder import SessionFolder
@@ -159,7 +159,7 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
             raise CalibrationError(f"{meta_path}: lists no views (\"views\" or \"positions_mm\"); re-capture stage set {i:04d}")
         views += got
     if not views:
-        raise CalibrationError(f"{root}: no completed stage captures; run `mbrig capture stage` first")
+        raise CalibrationError(f"{root}: no completed stage captures; run `mbrig capture stage --out {session}` (board fixed, camera moved) first")
     return views
 
 
@@ -347,9 +347,11 @@ def calibrate_stage(
     views = read_stage_captures(session)
     results = detect_images([v.path for v in views], board, workers=workers, progress=progress, desc="stage views")
     keep_v, keep_d, dropped = [], [], []
+    small_frame: tuple[int, int] | None = None
     for v, r in zip(views, results):
         if isinstance(r, DetectionFailure):
             dropped.append((v.path, r.reason))
+            small_frame = small_frame or r.image_size
             continue
         if size is not None and tuple(r.image_size) != tuple(size):
             raise CalibrationError(
@@ -359,8 +361,12 @@ def calibrate_stage(
         keep_v.append(v)
         keep_d.append(r)
     if len(keep_v) < 2:
+        from mbrig.calibrate.detect import board_size_hint
+
         why = f" (e.g. {dropped[0][0]}: {dropped[0][1]})" if dropped else ""
-        raise CalibrationError(f"{session}: the board was found in {len(keep_v)} stage view(s){why}; need >= 2 positions")
+        hint = board_size_hint(board, small_frame) if small_frame is not None else None
+        raise CalibrationError(f"{session}: the board was found in {len(keep_v)} stage view(s){why}; need >= 2 positions"
+                               + (f"; {hint}" if hint else ""))
     result = calibrate_stage_views(keep_v, keep_d, K, dist, rotations=rotations)
     from dataclasses import replace
 

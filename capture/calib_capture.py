@@ -3,7 +3,9 @@
 ``intrinsics``: the board is moved by hand (by the randomiser on the virtual rig); a frame is
 kept only when it shows enough ChArUco corners and differs enough from the frames kept so
 far; coverage (as ROS camera_calibration shows it: the spread of the board's x, y, size and
-skew over the views) grows as frames are kept. Files: ``calib/intrinsics/NNNN.png`` and
+skew over the views, from the detected corners; the definition of
+:mod:`mbrig.calibrate.coverage`, which ``calibrate intrinsics`` reports too) grows as frames
+are kept. Files: ``calib/intrinsics/NNNN.png`` and
 ``NNNN.json`` (corners, coverage sample).
 
 ``stage``: the board is fixed; the camera takes a view at every stage position of the plan
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from mbrig.calibrate.board import BoardSpec
+from mbrig.calibrate.coverage import COVERAGE_DEFINITION, COVERAGE_RANGES, coverage_progress, sample_distance, view_coverage
 from mbrig.capture.camera import Camera, grab_average
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.session_run import check_same_camera, software_versions
@@ -44,38 +46,14 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Spread of each parameter that counts as full coverage (ROS camera_calibration's ranges).
-COVERAGE_RANGES: dict[str, float] = {"x": 0.7, "y": 0.7, "size": 0.4, "skew": 0.5}
 
+def board_sample(corners_px: np.ndarray, object_m: np.ndarray, image_size: tuple[int, int], board: BoardSpec | None = None) -> dict[str, float]:
+    """The view's coverage figures ``x``, ``y``, ``size``, ``skew`` (each in [0, 1]).
 
-def board_sample(corners_px: np.ndarray, object_m: np.ndarray, image_size: tuple[int, int], board: BoardSpec) -> dict[str, float]:
-    """The view's coverage parameters, each in [0, 1]: ``x``, ``y`` (centre of the board's
-    outline across the image), ``size`` (sqrt of its area over the image's) and ``skew``
-    (how far the angle at the board's first corner is from 90 degrees).
-
-    The outline is the whole board mapped through the homography of the detected corners,
-    so a partly visible board is measured by where all of it is.
+    The one definition of :func:`mbrig.calibrate.coverage.view_coverage` (ROS style, from the
+    detected corners), which ``mbrig calibrate intrinsics`` reports too; ``board`` is not needed.
     """
-    import cv2
-
-    w, h = image_size
-    H, _ = cv2.findHomography(object_m[:, :2].astype(np.float64), corners_px.astype(np.float64))
-    if H is None:
-        raise ValueError("degenerate corners: no homography")
-    bw, bh = board.size_m
-    outline = cv2.perspectiveTransform(np.array([[[0, 0], [bw, 0], [bw, bh], [0, bh]]], np.float64), H)[0]
-    centre = outline.mean(axis=0)
-    d1, d2 = outline[2] - outline[0], outline[3] - outline[1]
-    area = 0.5 * abs(float(d1[0] * d2[1] - d1[1] * d2[0]))  # quadrilateral from its diagonals
-    a, b = outline[1] - outline[0], outline[3] - outline[0]
-    cos = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b) + 1e-12))
-    angle = math.acos(max(-1.0, min(1.0, cos)))
-    return {
-        "x": float(np.clip(centre[0] / w, 0, 1)),
-        "y": float(np.clip(centre[1] / h, 0, 1)),
-        "size": float(np.clip(math.sqrt(area / (w * h)), 0, 1)),
-        "skew": float(min(1.0, 2.0 * abs(math.pi / 2 - angle))),
-    }
+    return view_coverage(corners_px, object_m, image_size)
 
 
 @dataclass
@@ -86,17 +64,11 @@ class Coverage:
 
     def progress(self) -> dict[str, float]:
         """Per parameter, the covered fraction of :data:`COVERAGE_RANGES` (0..1)."""
-        out = {}
-        for key, need in COVERAGE_RANGES.items():
-            vals = [s[key] for s in self.samples]
-            out[key] = min(1.0, (max(vals) - min(vals)) / need) if len(vals) > 1 else 0.0
-        return out
+        return coverage_progress(self.samples)
 
     def distance(self, sample: dict[str, float]) -> float:
         """Smallest L1 distance from ``sample`` to a kept sample (inf when none is kept)."""
-        if not self.samples:
-            return math.inf
-        return min(sum(abs(sample[k] - s[k]) for k in COVERAGE_RANGES) for s in self.samples)
+        return sample_distance(sample, self.samples)
 
     def good_enough(self) -> bool:
         return all(v >= 1.0 for v in self.progress().values())
@@ -144,35 +116,54 @@ class IntrinsicsCapture:
         self.coverage = Coverage()
         self.kept: list[int] = []
         self.tried = 0
+        self.frame_size: tuple[int, int] | None = None  # (w, h) of the frames looked at
+        self.small_markers = 0  # frames skipped with markers too small to detect reliably
+
+    def give_up_message(self) -> str:
+        """Why no more frames were kept, and what to do (one line)."""
+        from mbrig.calibrate.detect import board_size_hint
+
+        head = f"looked at {self.tried} frames and kept {len(self.kept)} of {self.count}"
+        hint = board_size_hint(self.board, self.frame_size) if self.frame_size is not None else None
+        if hint:
+            return f"{head}: {hint}"
+        if self.small_markers * 2 >= self.tried > 0:
+            return (f"{head}: in {self.small_markers} frames the markers were too small to detect; bring the board closer "
+                    f"(it should fill at least half the frame's width) or capture at a higher resolution")
+        return f"{head}: show the whole board, closer and at more angles, or lower --min-corners ({self.min_corners})"
 
     def run(self) -> list[int]:
         """Capture until ``count`` frames are kept; returns their ids."""
-        from mbrig.calibrate.detect import Detection, detect_board
+        from mbrig.calibrate.detect import Detection, board_size_hint, detect_board, min_marker_px
 
         for i in self.folder.completed("intrinsics"):  # resume: what was kept counts
-            meta = self.folder.intrinsics_image(i).with_suffix(".json")
-            try:
-                self.coverage.samples.append(json.loads(meta.read_text())["sample"])
-            except (OSError, ValueError, KeyError):
-                pass
+            sample = self._kept_sample(i, detect_board)
+            if sample is not None:
+                self.coverage.samples.append(sample)
         next_id = self.folder.next_id("intrinsics")
         try:
             while len(self.kept) < self.count:
                 if self.cancel.is_set():
                     raise KeyboardInterrupt
                 if self.tried >= self.max_tries:
-                    raise CaptureError(
-                        f"looked at {self.tried} frames and kept {len(self.kept)} of {self.count}: show the whole board, "
-                        f"closer and at more angles, or lower --min-corners ({self.min_corners})"
-                    )
+                    raise CaptureError(self.give_up_message())
                 if self.before_frame is not None:
                     self.before_frame(self.tried)
                 self.tried += 1
                 n_flush = self.flush_frames if self.flush_frames is not None else self.camera.buffer_size + 2
                 self.camera.flush(n_flush)
                 image = grab_average(self.camera, self.average_frames)
+                if self.frame_size is None:
+                    self.frame_size = (int(image.shape[1]), int(image.shape[0]))
+                    hint = board_size_hint(self.board, self.frame_size)
+                    if hint and self.on_frame is not None:  # said once: to the user, or to the log
+                        self.on_frame(f"warning: {hint}", self)
+                    elif hint:
+                        log.warning("%s", hint)
                 det = detect_board(image, self.board, source=f"frame {self.tried}", min_corners=self.min_corners)
                 if not isinstance(det, Detection):
+                    if det.marker_px is not None and det.marker_px < min_marker_px(self.board):
+                        self.small_markers += 1
                     self._say(f"frame {self.tried}: skipped ({det.reason})")
                     continue
                 sample = board_sample(det.corners_px, det.object_m, det.image_size, self.board)
@@ -187,6 +178,28 @@ class IntrinsicsCapture:
             ) from None
         return self.kept
 
+    def _kept_sample(self, i: int, detect_board: Callable[..., Any]) -> dict[str, float] | None:
+        """The coverage sample of kept frame ``i``: from its NNNN.json, or recomputed from its
+        image when the json was written with another coverage definition (an older mbrig)."""
+        from mbrig.calibrate.detect import Detection, read_gray
+
+        png = self.folder.intrinsics_image(i)
+        try:
+            meta = json.loads(png.with_suffix(".json").read_text())
+        except (OSError, ValueError):
+            meta = {}
+        sample = meta.get("sample") if isinstance(meta, dict) else None
+        if isinstance(sample, dict) and meta.get("coverage_definition") == COVERAGE_DEFINITION and set(COVERAGE_RANGES) <= set(sample):
+            return {k: float(sample[k]) for k in COVERAGE_RANGES}
+        try:
+            det = detect_board(read_gray(png), self.board, source=str(png), min_corners=4)
+        except Exception as exc:  # an unreadable kept frame: the session check reports it
+            log.warning("%s: coverage not recomputed (%s)", png, exc)
+            return None
+        if not isinstance(det, Detection):
+            return None
+        return board_sample(det.corners_px, det.object_m, det.image_size)
+
     def _keep(self, i: int, image: np.ndarray, n_corners: int, sample: dict[str, float], n_flush: int) -> None:
         png = self.folder.intrinsics_image(i)
         sha = atomic_write_image(png, image)
@@ -194,7 +207,7 @@ class IntrinsicsCapture:
         atomic_write_json(meta_path, {
             "kind": "intrinsics", "id": i, "file": png.name, "sha256": sha,
             "width": int(image.shape[1]), "height": int(image.shape[0]),
-            "corners": n_corners, "sample": sample, "frames_flushed": n_flush,
+            "corners": n_corners, "sample": sample, "coverage_definition": COVERAGE_DEFINITION, "frames_flushed": n_flush,
             "frames_averaged": self.average_frames, "t": utc_now(),
         })
         self.folder.append_journal({"kind": "intrinsics", "id": i, "t": utc_now(), "files": [

@@ -162,4 +162,6 @@ def test_cli(session, tmp_path, capsys):
     assert "--alpha 7" in capsys.readouterr().err
     # a plan beyond the stage captures: its rotations were never measured, said on stderr
     assert main(["calibrate", "stage", str(S), "--positions", "0,2,500", "--workers", "2"]) == 0
-    assert "500 mm lie outside the stage captures" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "500 mm lie outside the stage captures" in err
+    assert f"`mbrig capture stage --out {S} --resume --positions 0:500:50`" in err and "SESSION" not in err

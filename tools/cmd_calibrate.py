@@ -56,6 +56,13 @@ def _positions(text: str | None) -> list[float] | None:
         raise UsageError(f"--positions {text!r}: give millimetres separated by commas, e.g. 0,2,10") from None
 
 
+def _span(lo: float, hi: float, plan: list[float]) -> str:
+    """A --positions START:STOP:STEP covering the stage captures and the plan in about ten steps."""
+    a, b = min(lo, *plan), max(hi, *plan)
+    step = max(1.0, round((b - a) / 10.0))
+    return f"{a:g}:{b:g}:{step:g}"
+
+
 def run(args: argparse.Namespace) -> int:
     from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage
 
@@ -103,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         if outside:  # rotations are interpolated between measured positions and held constant beyond them
             print(f"mbrig: warning: plan position(s) {', '.join(f'{p:g}' for p in outside)} mm lie outside the stage "
                   f"captures ({lo:g}..{hi:g} mm): the camera rotation there was not measured; capture the stage views "
-                  "over the whole plan (`mbrig capture stage --positions ...`)", file=sys.stderr)
+                  f"over the whole plan (`mbrig capture stage --out {args.session} --resume --positions "
+                  f"{_span(lo, hi, rig.positions_mm)}`), then rerun `mbrig calibrate stage {args.session}`", file=sys.stderr)
         print(f"rectified size {rig.rect_size[0]}x{rig.rect_size[1]}, mirrored {'yes' if rig.mirrored else 'no'}; wrote {args.rig or Path(args.session) / 'rig.json'}")
         return 0
     raise UsageError("name a step: intrinsics or stage (see `mbrig calibrate --help`)")
