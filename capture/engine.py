@@ -156,8 +156,8 @@ class CaptureEngine:
         if not events:
             raise CaptureError("a capture needs at least one view")
         self._check_reachable(events)
-        if directory.exists():
-            self.folder.move_aside(directory)
+        if directory.exists():  # left by an earlier run that never finished it
+            self.folder.move_aside(directory, "unfinished")
         t0 = self._clock()
         started = utc_now()
         pending: list[tuple[ViewRecord, Future[Any]]] = []
@@ -196,7 +196,7 @@ class CaptureEngine:
                         f"interrupted: stage stopped, {kind} {self.folder.id_name(capture_id)} completed; "
                         f"to continue, {self.resume_hint}") from exc
                 raise
-            self._abandon(directory, pending)
+            self._abandon(directory, pending, "interrupted" if isinstance(exc, KeyboardInterrupt) else "aborted")
             translated = self._translate(exc, kind, capture_id)
             if translated is exc:
                 raise
@@ -324,8 +324,9 @@ class CaptureEngine:
         except Exception as exc:  # the line may be gone; the original error matters more
             log.warning("could not stop the stage: %s", exc)
 
-    def _abandon(self, directory: Path, pending: list[tuple[ViewRecord, Future[Any]]]) -> None:
-        """Stop the stage, let queued writes finish, move the unfinished capture aside."""
+    def _abandon(self, directory: Path, pending: list[tuple[ViewRecord, Future[Any]]], reason: str) -> None:
+        """Stop the stage, let queued writes finish, move the unfinished capture aside (``reason``:
+        ``interrupted`` for Ctrl-C, ``aborted`` for an error)."""
         self.stop_stage()
         for _, f in pending:
             try:
@@ -334,7 +335,7 @@ class CaptureEngine:
                 pass
         if directory.exists():
             try:
-                self.folder.move_aside(directory)
+                self.folder.move_aside(directory, reason)
             except OSError as exc:
                 log.warning("could not move %s aside: %s (resume moves it)", directory, exc)
 

@@ -187,8 +187,8 @@ class OpenCVCamera:
         self._settings = settings
         self._applied = record
         if record["warnings"]:
-            for w in record["warnings"]:
-                log.warning("%s: %s", self.name, w)
+            for w in record["warnings"]:  # recorded; the caller reports them (the CLI prints each once)
+                log.info("%s: %s", self.name, w)
             if self.strict:
                 raise CameraError(f"{self.name}: {record['warnings'][0]} (strict mode; drop --strict to record it as a warning)")
         return record
@@ -350,7 +350,7 @@ class OpenCVCamera:
                     if exposure != s.exposure:
                         note = f"exposure {s.exposure:g} snapped to {exposure:g} (the camera honours only {', '.join(f'{v:g}' for v in self.exposure_steps)})"
                         notes.append(note)
-                        log.warning("%s: %s", self.name, note)
+                        log.info("%s: %s", self.name, note)
                 take("exposure", cv2.CAP_PROP_EXPOSURE, exposure)
         if s.gain is not None:
             take("gain", cv2.CAP_PROP_GAIN, s.gain)

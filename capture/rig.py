@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from mbrig.capture.camera import Camera, CameraSettings
-from mbrig.capture.errors import CameraError, CaptureError
+from mbrig.capture.errors import CameraError, CaptureError, StageNotHomed
 from mbrig.capture.stage import Stage
 
 __all__ = ["Rig", "SimRigConfig", "open_sim_rig", "open_real_rig", "rebuild_sim_scene", "scene_seed", "stage_record"]
@@ -204,9 +204,12 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
                   strict: bool = False, home: bool = False, loop: bool = False,
                   exposure_steps: tuple[float, ...] | None = None,
                   soft_limits_mm: tuple[float, float] | None = None,
-                  microstep_mm: float | None = None) -> Iterator[Rig]:
+                  microstep_mm: float | None = None, require_homed: bool = False) -> Iterator[Rig]:
     """Open the Zaber stage on ``port`` (None: no stage) and the webcam ``camera_source``
     (index, /dev/videoN, video file or image pattern) and apply ``settings``.
+    ``home``: home the stage first; else with ``require_homed`` a stage without a reference
+    position (flag WR) is a :class:`StageNotHomed` at once, before the camera opens and before
+    any capture is set up (a capture that moves the stage would otherwise fail at its first move).
     ``exposure_steps``: the exposures the camera honours (None: a LifeCam's; ``()``: any).
     ``soft_limits_mm``: the rig's soft limits; ``microstep_mm``: overrides the A-LSQ600D
     profile's microstep size (check it against your unit)."""
@@ -216,8 +219,13 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
     profile = A_LSQ600D if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
     with contextlib.ExitStack() as stack:
         stage = stack.enter_context(ZaberStage(port, profile=profile, soft_limits_mm=soft_limits_mm)) if port else None
-        if home and stage is not None:
-            stage.home()
+        if stage is not None:
+            if home:
+                stage.home()
+            elif require_homed and not stage.check_homed():
+                raise StageNotHomed(
+                    f"the stage on {port} is not homed (flag WR: no reference position); nothing was captured: "
+                    f"home it with `mbrig stage home --port {port}`, or add --home to this command")
         steps = LIFECAM_EXPOSURES if exposure_steps is None else exposure_steps
         camera = OpenCVCamera(camera_source, backend, strict=strict, loop=loop, exposure_steps=steps)
         stack.enter_context(_closing_camera(camera))

@@ -12,7 +12,8 @@ Layout (see docs/capture.md for an example of every JSON file)::
       scenes/NNNN/meta.json            per-view stage positions, settle, frames, exposure, times, SHA-256
       calib/intrinsics/NNNN.png (.json)  board moved by hand
       calib/stage/NNNN/pos{k}.png, meta.json   board fixed, views at many stage positions
-      incomplete/                      folders and files of captures that never completed, moved aside
+      incomplete/                      captures moved aside, named with why: unfinished ones (never
+                                       counted) and the first takes of redos (see session_check)
 
 A journal line is ``{"kind": "scene"|"intrinsics"|"stage", "id": N, "files": [{"path", "sha256",
 ...}], ...}``; a ``{"kind": "discard", "of": KIND, "id": N}`` line retracts an earlier one (the
@@ -28,12 +29,12 @@ import json
 import logging
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from mbrig.capture.errors import CaptureError
-from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, sha256_file
+from mbrig.capture.session_check import CheckReport, Problem, aside_name, check_session
+from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir
 
 __all__ = [
     "SessionFolder",
@@ -52,67 +53,6 @@ _ID_WIDTH = 4
 def utc_now() -> str:
     """ISO 8601 UTC time with milliseconds, e.g. ``2026-12-13T14:41:42.123Z``."""
     return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%f")[:-3] + "Z"
-
-
-@dataclass(frozen=True)
-class Problem:
-    """One thing ``check`` found wrong: ``what`` is ``missing``, ``corrupt``, ``size``, ``hash``,
-    ``unjournaled``, ``duplicate`` or ``torn``."""
-
-    kind: str
-    id: int | None
-    path: str
-    what: str
-    detail: str = ""
-
-    def line(self) -> str:
-        who = f"{self.kind} {self.id:0{_ID_WIDTH}d}" if self.id is not None else self.kind
-        return f"{who}: {self.path}: {self.what}" + (f" ({self.detail})" if self.detail else "")
-
-
-@dataclass
-class CheckReport:
-    """What ``SessionFolder.check`` found."""
-
-    session: Path
-    completed: dict[str, list[int]] = field(default_factory=dict)
-    files_checked: int = 0
-    problems: list[Problem] = field(default_factory=list)
-    aside: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        """True when every journaled capture is intact (unfinished captures and a torn journal
-        line from a crash are reported, but lose nothing that was counted)."""
-        return not [p for p in self.problems if p.what not in ("unjournaled", "torn")]
-
-    @property
-    def bad_ids(self) -> dict[str, list[int]]:
-        out: dict[str, set[int]] = {}
-        for p in self.problems:
-            if p.id is not None and p.what in ("missing", "corrupt", "size", "hash"):
-                out.setdefault(p.kind, set()).add(p.id)
-        return {k: sorted(v) for k, v in out.items()}
-
-    def lines(self) -> list[str]:
-        """The report as a user reads it, ending with what to do."""
-        names = {"scene": "scenes", "intrinsics": "intrinsics frames", "stage": "stage-calibration poses"}
-        counts = ", ".join(f"{len(v)} {names.get(k, k)}" for k, v in self.completed.items() if v) or "nothing"
-        out = [f"{self.session}: journal lists {counts}; {self.files_checked} files checked"]
-        out += ["  " + p.line() for p in self.problems]
-        if self.aside:
-            out.append(f"  {len(self.aside)} incomplete capture(s) moved aside (never counted): " + ", ".join(self.aside[:5])
-                       + (" ..." if len(self.aside) > 5 else ""))
-        bad = self.bad_ids
-        if bad:
-            for kind, ids in bad.items():
-                out.append(f"  re-capture {kind}s {', '.join(f'{i:0{_ID_WIDTH}d}' for i in ids)}: their files are missing or corrupt")
-        if any(p.what == "torn" for p in self.problems):
-            out.append("  a torn journal line (power lost while it was written) is ignored: that capture was not counted")
-        if any(p.what == "unjournaled" for p in self.problems):
-            out.append("  folders not in the journal are unfinished captures: `mbrig capture ... --resume` moves them aside and goes on")
-        out.append("OK" if self.ok else "NOT OK")
-        return out
 
 
 class SessionFolder:
@@ -192,18 +132,22 @@ class SessionFolder:
     # -- journal ---------------------------------------------------------------------------
     def journal(self) -> list[dict[str, Any]]:
         """The journal's valid lines in order (a torn or garbled line is skipped)."""
-        return self._read_journal()[0]
+        return self.journal_lines()[0]
 
-    def _read_journal(self) -> tuple[list[dict[str, Any]], list[int]]:
+    def journal_lines(self) -> tuple[list[dict[str, Any]], list[int], int]:
+        """(the valid entries in order, the numbers of the lines that are not, the number of the
+        last non-empty line; 0 when the journal is empty or missing)."""
         entries: list[dict[str, Any]] = []
         bad: list[int] = []
+        last = 0
         try:
             data = self.journal_path.read_bytes()
         except FileNotFoundError:
-            return entries, bad
+            return entries, bad, last
         for n, raw in enumerate(data.split(b"\n"), start=1):
             if not raw.strip():
                 continue
+            last = n
             try:
                 entry = json.loads(raw)
                 if not isinstance(entry, dict) or "kind" not in entry:
@@ -212,7 +156,7 @@ class SessionFolder:
                 bad.append(n)
                 continue
             entries.append(entry)
-        return entries, bad
+        return entries, bad, last
 
     def append_journal(self, entry: dict[str, Any]) -> None:
         """Append one entry as one fsynced line (call only once every file it names is on disk).
@@ -294,27 +238,49 @@ class SessionFolder:
     # -- recovery --------------------------------------------------------------------------
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
-        """Hold the session's lock (one capture process per session folder)."""
+        """Hold the session's lock (one capture process per session folder).
+
+        An aborted start leaves no trace: when nothing but the lock file is in the folder at the
+        end (an error before session.json was written), the lock file is removed again, and the
+        folder too if this call created it."""
+        created = not self.path.exists()
         self.path.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        lock_file = self.path / ".lock"
+        fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 raise CaptureError(f"{self.path}: another capture is running on this session; wait for it or stop it") from None
-            yield
+            try:
+                yield
+            finally:
+                self._remove_empty_start(lock_file, created)
         finally:
             os.close(fd)
 
-    def move_aside(self, path: Path) -> Path:
-        """Move an incomplete capture's folder or file into ``incomplete/`` (never deleted)."""
+    def _remove_empty_start(self, lock_file: Path, created: bool) -> None:
+        """Undo an aborted start (still holding the lock): nothing but ``.lock`` was written."""
+        try:
+            if [p.name for p in self.path.iterdir()] != [lock_file.name]:
+                return
+            lock_file.unlink()
+            if created:
+                self.path.rmdir()
+        except OSError as exc:  # someone else's file appeared, or permissions: keep what is there
+            log.debug("left %s as it is: %s", self.path, exc)
+
+    def move_aside(self, path: Path, reason: str = "unfinished") -> Path:
+        """Move a capture's folder or file into ``incomplete/`` (never deleted), naming why
+        (``redo``, ``interrupted``, ``aborted``, ``unfinished``: see
+        :mod:`mbrig.capture.session_check`), e.g. ``incomplete/scenes_0003.redo.2026...``."""
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%f")
-        dest = self.aside_dir / f"{self.rel(path).replace('/', '_')}.{stamp}"
+        dest = self.aside_dir / aside_name(self.rel(path), reason, stamp)
         self.aside_dir.mkdir(parents=True, exist_ok=True)
         os.replace(path, dest)
         fsync_dir(self.aside_dir)
         fsync_dir(path.parent)
-        log.warning("moved incomplete %s aside to %s", self.rel(path), self.rel(dest))
+        log.info("moved %s aside to %s (%s)", self.rel(path), self.rel(dest), reason)
         return dest
 
     def recover(self) -> list[Path]:
@@ -322,6 +288,10 @@ class SessionFolder:
         leftover temporary files; returns where things were moved."""
         moved: list[Path] = []
         done = {k: set(self.completed(k)) for k in KINDS}
+        # a redo's discard is journaled before its folder moves: a crash in between leaves a
+        # folder whose last journal word is that discard
+        discarded = {k: {int(e["id"]) for e in self.journal() if e.get("kind") == "discard" and e.get("of") == k}
+                     - done[k] for k in KINDS}
         for kind, parent, is_dir in (
             ("scene", self.path / "scenes", True),
             ("stage", self.path / "calib" / "stage", True),
@@ -337,7 +307,7 @@ class SessionFolder:
                 if not stem.isdigit() or (p.is_dir() != is_dir):
                     continue
                 if int(stem) not in done[kind]:
-                    moved.append(self.move_aside(p))
+                    moved.append(self.move_aside(p, "redo" if int(stem) in discarded[kind] else "unfinished"))
         return moved
 
     def discard(self, kind: str, i: int) -> list[Path]:
@@ -350,77 +320,11 @@ class SessionFolder:
             targets = [image, image.with_suffix(".json")]
         else:
             targets = [(self.path / entry["files"][0]["path"]).parent]
-        return [self.move_aside(p) for p in targets if p.exists()]
+        return [self.move_aside(p, "redo") for p in targets if p.exists()]
 
     # -- check -----------------------------------------------------------------------------
     def check(self, decode: bool = True) -> CheckReport:
-        """Verify the folder against its journal: every file present, decodable, of the recorded
-        size and hash; report unjournaled capture folders and what was moved aside."""
-        import cv2
-        import numpy as np
-
-        self.session_info  # noqa: B018 - raises a clear error for a non-session folder
-        report = CheckReport(session=self.path)
-        entries, bad_lines = self._read_journal()
-        for n in bad_lines:
-            report.problems.append(Problem("journal", None, f"journal.jsonl line {n}", "torn", "ignored"))
-        seen: dict[tuple[str, int], int] = {}
-        for e in entries:
-            if e.get("kind") in KINDS:
-                key = (e["kind"], int(e["id"]))
-                seen[key] = seen.get(key, 0) + 1
-            elif e.get("kind") == "discard":
-                seen.pop((e.get("of"), int(e["id"])), None)
-        for (kind, i), n in seen.items():
-            if n > 1:
-                report.problems.append(Problem(kind, i, "journal.jsonl", "duplicate", f"{n} lines; the last counts"))
-        for kind in KINDS:
-            done = self.completed_entries(kind)
-            report.completed[kind] = list(done)
-            for i, e in done.items():
-                for f in e.get("files", []):
-                    report.files_checked += 1
-                    problem = self._check_file(f, decode, cv2, np)
-                    if problem:
-                        report.problems.append(Problem(kind, i, f["path"], problem[0], problem[1]))
-        for kind, parent in (("scene", self.path / "scenes"), ("stage", self.path / "calib" / "stage"),
-                             ("intrinsics", self.path / "calib" / "intrinsics")):
-            if parent.is_dir():
-                done = set(report.completed[kind])
-                for p in sorted(parent.iterdir()):
-                    stem = p.name.split(".")[0]
-                    if stem.isdigit() and int(stem) not in done and (p.is_dir() == (kind != "intrinsics")):
-                        report.problems.append(Problem(kind, int(stem), self.rel(p), "unjournaled", "incomplete capture"))
-        if self.aside_dir.is_dir():
-            report.aside = sorted(p.name for p in self.aside_dir.iterdir())
-        return report
-
-    def _check_file(self, f: dict[str, Any], decode: bool, cv2: Any, np: Any) -> tuple[str, str] | None:
-        path = self.path / f["path"]
-        if not path.is_file():
-            return "missing", "re-capture"
-        digest = sha256_file(path)
-        if "sha256" in f and digest != f["sha256"]:
-            return "hash", f"SHA-256 {digest[:12]}... != recorded {f['sha256'][:12]}..."
-        if not decode:
-            return None
-        if path.suffix == ".png":
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                return "corrupt", "cannot be decoded"
-            if "width" in f and (img.shape[1], img.shape[0]) != (f["width"], f["height"]):
-                return "size", f"{img.shape[1]}x{img.shape[0]}, recorded {f['width']}x{f['height']}"
-        elif path.suffix == ".npy":
-            try:
-                arr = np.load(path, allow_pickle=False)
-            except Exception as exc:  # any decode failure is corruption
-                return "corrupt", f"cannot be loaded: {exc}"
-            if "shape" in f and list(arr.shape) != list(f["shape"]):
-                return "size", f"shape {list(arr.shape)}, recorded {f['shape']}"
-        elif path.suffix == ".json":
-            try:
-                json.loads(path.read_text())
-            except ValueError:
-                return "corrupt", "not JSON"
-        return None
-
+        """Verify the folder against its journal (:func:`mbrig.capture.session_check.check_session`):
+        every file present, decodable, of the recorded size and hash; unfinished captures; what
+        was moved aside and why (a redo, or an interruption)."""
+        return check_session(self, decode)

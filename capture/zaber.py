@@ -11,6 +11,10 @@ anything is sent (:class:`OutOfRange`); moves are refused until the stage is hom
 ``allow_unhomed``; Ctrl-C or any exception while waiting for a move sends ``stop``; fault
 flags and warnings raise :class:`StageFault` naming the flag and what to do. A reply timeout
 retries idempotent queries (``get``, the empty status command, ``warnings``) and never a move.
+
+The line itself (message IDs, reply matching, alerts, continuations, retries, a dropped line)
+is :class:`mbrig.capture.zaber_link.ZaberLink`; the stage profiles (units) are in
+:mod:`mbrig.capture.zaber_profile`; both are re-exported here.
 """
 
 from __future__ import annotations
@@ -22,29 +26,19 @@ import time
 from dataclasses import dataclass
 from types import TracebackType
 
-import serial
-
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.errors import (
-    OutOfRange,
-    StageConnectionError,
-    StageError,
-    StageFault,
-    StageNotHomed,
-    StageRejected,
-    StageTimeout,
-)
+from mbrig.capture.errors import OutOfRange, StageError, StageFault, StageNotHomed, StageRejected, StageTimeout
 from mbrig.capture.stage import StageIdentity, StageLimits
+from mbrig.capture.zaber_link import ZaberLink
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 from mbrig.errors import UsageError
 
-__all__ = ["ZaberStage", "StageProfile", "A_LSQ600D", "STOPPING_FLAGS"]
+__all__ = ["ZaberStage", "ZaberLink", "StageProfile", "A_LSQ600D", "STOPPING_FLAGS"]
 
 log = logging.getLogger(__name__)
 
 # Flags that end a move with an error (faults, unexpected limit, interrupted).
 STOPPING_FLAGS = frozenset(zp.FAULT_FLAGS | {"WL", "NI"})
-_IDEMPOTENT_PREFIXES = ("get ", "warnings")
 
 
 @dataclass
@@ -79,37 +73,25 @@ class ZaberStage:
         self.allow_unhomed = allow_unhomed
         self.device = device
         self.axis = axis
-        self.reply_timeout_s = float(reply_timeout_s)
         self.time_scale = float(time_scale)
-        self.retries = int(retries)
         self.baudrate = baudrate
         self.reply_checksums = reply_checksums
         self.poll_interval_s = poll_interval_s
-        self.alerts: collections.deque[zp.Alert] = collections.deque(maxlen=100)
-        self._port: serial.SerialBase | None = None
-        self._rx = b""
-        self._next_id = 0
+        self._link = ZaberLink(url, device=device, reply_timeout_s=reply_timeout_s, retries=retries, baudrate=baudrate)
         self._identity: StageIdentity | None = None
         self._ustep_mm = profile.microstep_mm
         self._dev_limits_steps = (0, profile.travel_microsteps())
         self._vmax_steps = profile.default_maxspeed_mm_s / profile.microstep_mm
         self._amax_steps = profile.default_accel_mm_s2 / profile.microstep_mm
         self._homed = False
-        self._broken = False  # the line failed: only close() or a reopen for stop helps
         self._pending: _PendingMove | None = None
 
     # ----- open / close -----------------------------------------------------------------------
     def open(self) -> "ZaberStage":
         """Open the port, flush stale input, enable reply checksums and identify the device."""
-        if self._port is not None:
+        if self._link.is_open:
             return self
-        try:
-            self._port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N",
-                                               stopbits=1, timeout=0.02, write_timeout=2.0)
-            self._port.reset_input_buffer()
-        except (serial.SerialException, OSError, ValueError) as exc:
-            self._port = None
-            raise StageConnectionError(f"cannot open stage port {self.url}: {exc}; check --port and the cable") from exc
+        self._link.open()
         try:
             self._identify()
         except BaseException:
@@ -119,13 +101,7 @@ class ZaberStage:
 
     def close(self) -> None:
         """Release the port (a move in progress goes on; use stop() first to halt it)."""
-        port, self._port = self._port, None
-        self._broken = False
-        if port is not None:
-            try:
-                port.close()
-            except (serial.SerialException, OSError):
-                pass
+        self._link.close()
 
     def __enter__(self) -> "ZaberStage":
         return self.open()
@@ -133,6 +109,34 @@ class ZaberStage:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+    # ----- the line (settings of the link, kept here for callers of the stage) -----------------------
+    @property
+    def reply_timeout_s(self) -> float:
+        """Seconds to wait for each reply."""
+        return self._link.reply_timeout_s
+
+    @reply_timeout_s.setter
+    def reply_timeout_s(self, value: float) -> None:
+        if not value > 0:
+            raise UsageError(f"reply_timeout_s {value} must be > 0")
+        self._link.reply_timeout_s = float(value)
+
+    @property
+    def retries(self) -> int:
+        """Times an idempotent query is sent again after a reply timeout."""
+        return self._link.retries
+
+    @retries.setter
+    def retries(self, value: int) -> None:
+        if value < 0:
+            raise UsageError(f"retries {value} must be >= 0")
+        self._link.retries = int(value)
+
+    @property
+    def alerts(self) -> collections.deque[zp.Alert]:
+        """The ``!`` alerts received so far (the last 100)."""
+        return self._link.alerts
 
     # ----- what the device is -----------------------------------------------------------------
     @property
@@ -156,7 +160,23 @@ class ZaberStage:
 
     @property
     def homed(self) -> bool:
+        """True once the device has a reference position (no WR flag when last asked)."""
         return self._homed
+
+    def check_homed(self) -> bool:
+        """Ask the device now whether it has a reference position (warning flag WR absent) and
+        return that; capture sessions call it before their first scene."""
+        self._homed = "WR" not in self.warnings()
+        return self._homed
+
+    def home_sensor_triggered(self) -> bool | None:
+        """``get limit.home.triggered``: whether a ``home`` found the home sensor since power-up
+        (None when the device does not know the setting). WR is what decides :attr:`homed`:
+        ``set pos`` gives a reference without touching the sensor."""
+        try:
+            return self.get_setting("limit.home.triggered") not in ("0", "")
+        except StageRejected:
+            return None
 
     def _identify(self) -> None:
         if self.reply_checksums:
@@ -244,7 +264,7 @@ class ZaberStage:
 
     def help(self) -> list[str]:
         """The device's ``help`` text (its ``#`` info lines)."""
-        _, info = self._exchange("help", axis=0, idempotent=True, collect_info=True)
+        _, info = self._link.exchange("help", axis=0, idempotent=True, collect_info=True)
         return info
 
     # ----- motion -------------------------------------------------------------------------------
@@ -374,149 +394,17 @@ class ZaberStage:
     def _stop_quietly(self) -> None:
         """Send ``stop`` while another error is on its way; after a dropped line, reopen the port
         once for it (a TCP link or a re-plugged adapter may come back)."""
-        old = None
         try:
-            if self._broken:
-                old, self._port, self._broken = self._port, None, False
-                self._port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.02, write_timeout=2.0)
-                self._port.reset_input_buffer()
-                self._rx = b""
-            self.stop()
+            if self._link.broken:
+                with self._link.reopened():
+                    self.stop()
+            else:
+                self.stop()
         except BaseException as exc:  # noqa: BLE001 - already handling another error
             log.warning("could not stop the stage on %s: %s", self.url, exc)
-        finally:
-            if old is not None:
-                try:
-                    old.close()
-                except (serial.SerialException, OSError):
-                    pass
 
     # ----- the wire -----------------------------------------------------------------------------------
     def command(self, text: str, axis: int | None = None, idempotent: bool | None = None) -> zp.Reply:
-        """Send one command, return its (joined) reply; ``RJ`` raises :class:`StageRejected`."""
-        reply, _ = self._exchange(text, axis=self.axis if axis is None else axis, idempotent=idempotent)
-        if not reply.ok:
-            reason = reply.data.split()[0] if reply.data else "?"
-            advice = zp.REJECT_ADVICE.get(reason, "see the Zaber ASCII manual")
-            raise StageRejected(f"stage on {self.url} rejected `{text or '(status)'}`: {reason}: {advice}", reason=reason)
-        return reply
-
-    def _exchange(self, text: str, axis: int, idempotent: bool | None = None,
-                  collect_info: bool = False) -> tuple[zp.Reply, list[str]]:
-        if self._port is None:
-            raise StageError(f"stage on {self.url} is not open")
-        if self._broken:
-            raise StageConnectionError(f"the line to the stage on {self.url} dropped: close and reopen it")
-        if idempotent is None:
-            idempotent = text == "" or (text.startswith(_IDEMPOTENT_PREFIXES) and text != "warnings clear")
-        attempts = 1 + (self.retries if idempotent else 0)
-        for attempt in range(attempts):
-            msg_id = self._send(text, axis)
-            reply = self._await_reply(axis, msg_id)
-            if reply is not None:
-                info: list[str] = []
-                if collect_info:
-                    info = self._collect_info(axis, msg_id)
-                return reply, info
-            if attempt + 1 < attempts:
-                log.warning("no valid reply to %r from %s in %.2f s; retrying", text, self.url, self.reply_timeout_s)
-        raise StageTimeout(f"no valid reply from the stage on {self.url} (device {self.device}) to "
-                           f"`{text or '(status)'}` within {self.reply_timeout_s:.2f} s"
-                           + (f" after {attempts} tries" if attempts > 1 else "")
-                           + ": check power, cable, --port and the baud rate (115200)")
-
-    def _send(self, text: str, axis: int) -> int:
-        msg_id = self._next_id
-        self._next_id = (self._next_id + 1) % 100
-        data = zp.format_command(self.device, axis, msg_id, text)
-        try:
-            assert self._port is not None
-            self._port.write(data)
-            self._port.flush()
-        except (serial.SerialException, OSError) as exc:
-            self._broken = True
-            raise StageConnectionError(f"lost the stage on {self.url} while sending `{text or '(status)'}`: {exc}; "
-                                       "check the cable and power, and that the stage has stopped") from exc
-        return msg_id
-
-    def _await_reply(self, axis: int, msg_id: int) -> zp.Reply | None:
-        deadline = time.monotonic() + self.reply_timeout_s
-        while True:
-            msg = self._read_message(deadline)
-            if msg is None:
-                return None
-            if isinstance(msg, zp.Alert):
-                self.alerts.append(msg)
-                continue
-            if isinstance(msg, zp.Reply) and msg.device == self.device and msg.axis == axis and msg.msg_id == msg_id:
-                return self._join_continuations(msg, deadline)
-            log.debug("ignored %r while waiting for reply %02d", msg, msg_id)
-
-    def _join_continuations(self, reply: zp.Reply, deadline: float) -> zp.Reply | None:
-        data = reply.data
-        while data.endswith("\\"):
-            msg = self._read_message(deadline)
-            if msg is None:
-                return None
-            if isinstance(msg, zp.Alert):
-                self.alerts.append(msg)
-            elif (isinstance(msg, zp.Info) and msg.is_continuation and msg.msg_id == reply.msg_id
-                  and msg.device == reply.device):
-                data = data[:-1].rstrip() + " " + msg.text[4:].strip()
-        return zp.Reply(reply.device, reply.axis, reply.msg_id, reply.ok, reply.busy, reply.flag, data.strip())
-
-    def _collect_info(self, axis: int, msg_id: int) -> list[str]:
-        """Info lines for ``msg_id`` arrive after its reply: an empty command marks their end."""
-        marker = self._send("", axis)
-        deadline = time.monotonic() + self.reply_timeout_s * 4
-        lines: list[str] = []
-        while True:
-            msg = self._read_message(deadline)
-            if msg is None:
-                raise StageTimeout(f"stage on {self.url} sent no end to its info lines")
-            if isinstance(msg, zp.Info) and msg.msg_id == msg_id and not msg.is_continuation:
-                lines.append(msg.text)
-            elif isinstance(msg, zp.Reply) and msg.msg_id == marker:
-                return lines
-            elif isinstance(msg, zp.Alert):
-                self.alerts.append(msg)
-
-    def _read_message(self, deadline: float) -> zp.Message | None:
-        """The next well-formed message before ``deadline`` (malformed lines are skipped)."""
-        while True:
-            line = self._read_line(deadline)
-            if line is None:
-                return None
-            msg = _parse_resync(line)
-            if msg is not None:
-                return msg
-            log.debug("skipped line %r from %s", line, self.url)
-
-    def _read_line(self, deadline: float) -> str | None:
-        assert self._port is not None
-        while b"\n" not in self._rx:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            try:  # the port's own timeout (20 ms) bounds each read
-                chunk = self._port.read(max(1, self._port.in_waiting))
-            except (serial.SerialException, OSError) as exc:
-                self._broken = True
-                raise StageConnectionError(f"lost the stage on {self.url}: {exc}; check the cable and power, "
-                                           "and that the stage has stopped") from exc
-            self._rx += chunk
-            if len(self._rx) > 65536:
-                self._rx = self._rx[-4096:]
-        line, _, self._rx = self._rx.partition(b"\n")
-        return line.decode("ascii", errors="replace").rstrip("\r")
-
-
-def _parse_resync(line: str) -> zp.Message | None:
-    """Parse ``line``; after line noise, try from each later start character."""
-    for i, ch in enumerate(line):
-        if ch in "@#!":
-            try:
-                return zp.parse_message(line[i:])
-            except zp.ParseError:
-                continue
-    return None
+        """Send one command (to this stage's axis unless ``axis``), return its (joined) reply;
+        ``RJ`` raises :class:`StageRejected`. See :class:`mbrig.capture.zaber_link.ZaberLink`."""
+        return self._link.command(text, axis=self.axis if axis is None else axis, idempotent=idempotent)

@@ -79,6 +79,9 @@ def test_sigkill_at_random_points_then_resume_yields_exactly_the_plan(tmp_path):
             assert sha256_file(d / v["depth_file"]) == v["depth_sha256"]
     assert len(list(out.glob("scenes/*"))) == 5  # nothing partial left among the scenes
     assert len(report.aside) >= len(partial)  # every unfinished scene was moved aside, not counted
+    # each was an interruption (a kill, or SIGTERM), none a redo, and each was captured again
+    assert not report.redos and all(e.reason in ("unfinished", "interrupted") for e in report.interruptions)
+    assert all(e.captured_again for e in report.interruptions) and report.status == "ok"
     assert main(["session", "check", str(out)]) == 0
 
 
@@ -144,7 +147,7 @@ def test_bad_input_is_one_line_and_non_zero(tmp_path, capsys, args, message):
 
 
 @pytest.mark.timeout(60)
-def test_lab_mode_enter_redo_quit(tmp_path):
+def test_lab_mode_enter_redo_quit(tmp_path, capsys):
     out = tmp_path / "S"
     r = _mbrig("capture", "scenes", *SIM, "--out", str(out), stdin="\n\nr\n\nx\nq\n")
     assert r.returncode == 0, r.stderr
@@ -155,6 +158,13 @@ def test_lab_mode_enter_redo_quit(tmp_path):
     assert kinds == ["scene", "scene", "discard", "scene", "scene"]
     report = folder.check()
     assert report.ok and report.problems == [] and len(report.aside) == 1
+    # the redo is intended and done: OK (exit 0), said as a redo, not as an interruption
+    assert [(e.id, e.reason, e.captured_again) for e in report.redos] == [(1, "redo", True)]
+    assert not report.interruptions and report.status == "ok"
+    assert main(["session", "check", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.strip().endswith("OK") and "redone with r" in text
+    assert "interrupt" not in text and "incomplete capture" not in text, text
 
 
 @pytest.mark.timeout(90)
@@ -289,6 +299,10 @@ def test_ctrl_c_stops_discards_and_says_how_to_resume(tmp_path):
     assert sorted(p.name for p in out.glob("scenes/*")) == [folder.id_name(i) for i in done]
     report = folder.check()
     assert report.ok and report.problems == []
+    # an interruption, not a redo: INTERRUPTED, exit 3 (intact; --resume finishes it)
+    assert not report.redos and all(e.reason == "interrupted" and not e.captured_again for e in report.interruptions)
+    assert report.status == "interrupted" and report.exit_code == 3
+    assert main(["session", "check", str(out)]) == 3
 
 
 @pytest.mark.timeout(60)
@@ -298,3 +312,69 @@ def test_a_port_given_with_the_virtual_rig_is_named_as_unused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--port /dev/ttyUSB7 is not used with --rig sim" in err
     assert SessionFolder(tmp_path / "S").completed_scenes() == [0]
+
+
+def _video(path: Path, frames: int, size: tuple[int, int] = (64, 48)) -> Path:
+    """A small MJPG video that OpenCVCamera reads in for the webcam."""
+    import cv2
+    import numpy as np
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 30, size)
+    for i in range(frames):
+        writer.write(np.full((size[1], size[0], 3), 8 * i % 256, np.uint8))
+    writer.release()
+    return path
+
+
+@pytest.mark.timeout(60)
+def test_an_unhomed_real_stage_is_refused_before_the_first_scene(tmp_path, capsys, monkeypatch):
+    """A stage with no reference (WR) ends `capture scenes` / `capture stage` at the start, in one
+    line naming the port and what to do, before the lab-mode prompt and before anything moves;
+    a new session folder is not left behind, an existing session is not touched."""
+    import io
+
+    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+
+    video = _video(tmp_path / "cam.avi", 40)
+    out = tmp_path / "S"
+    cam = ["--camera", str(video), "--width", "64", "--height", "48", "--settle-ms", "0"]
+    with ZaberSimulator(time_scale=20.0, homed=False) as sim:
+        port = sim.start_pty()
+        monkeypatch.setattr(sys, "stdin", io.StringIO("\n\nq\n"))  # the person at the rig: Enter, Enter, q
+        for argv in (["capture", "scenes", "--port", port, *cam, "--out", str(out)],  # lab mode
+                     ["capture", "scenes", "--port", port, *cam, "--count", "2", "--out", str(out)],
+                     ["capture", "stage", "--port", port, *cam, "--positions", "0:2:1", "--out", str(out)]):
+            assert main(argv) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and err[0].startswith("mbrig: error:") and "not homed" in err[0], err
+            assert port in err[0] and "WR" in err[0] and f"mbrig stage home --port {port}" in err[0] and "--home" in err[0]
+            assert not out.exists()  # an aborted start leaves nothing
+        assert not [c for c in sim.commands if " move " in c or c.split(":")[0].endswith(" home")]
+        # --home homes first, then captures
+        assert main(["capture", "scenes", "--port", port, *cam, "--count", "1", "--home", "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in (out / "session.json", out / "journal.jsonl")}
+    with ZaberSimulator(time_scale=20.0, homed=False) as sim:  # power-cycled: no reference again
+        port = sim.start_pty()
+        assert main(["capture", "scenes", "--port", port, *cam, "--count", "2", "--resume", "--out", str(out)]) == 2
+        assert f"mbrig stage home --port {port}" in capsys.readouterr().err
+        assert {p.name: p.read_bytes() for p in (out / "session.json", out / "journal.jsonl")} == before
+        assert sorted(p.name for p in out.iterdir()) == [".lock", "journal.jsonl", "scenes", "session.json"]
+
+
+@pytest.mark.timeout(60)
+def test_each_camera_warning_is_printed_once(tmp_path):
+    """A size the camera does not offer: one warning line (not a log line as well); with
+    --strict one error line. Run in a fresh process, where the command's logging is set up."""
+    code = ("import sys; from mbrig.tools.cli import main; "
+            f"sim = {SIM!r}; "
+            f"a = main(['capture', 'scenes', *sim, '--width', '333', '--count', '1', '--out', {str(tmp_path / 'A')!r}]); "
+            "print('---', file=sys.stderr); "
+            f"b = main(['capture', 'scenes', *sim, '--width', '333', '--strict', '--count', '1', '--out', {str(tmp_path / 'B')!r}]); "
+            "sys.exit(10 * a + b)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=ENV)
+    assert r.returncode == 2, r.stderr  # a = 0, b = 2
+    plain, strict = r.stderr.split("---\n")
+    assert plain.count("333x240 not offered") == 1, plain
+    assert "mbrig: warning: camera: 333x240 not offered by the camera; it chose 320x240" in plain
+    assert strict.count("333x240 not offered") == 1, strict
+    assert strict.strip().startswith("mbrig: error:") and len(strict.strip().splitlines()) == 1, strict

@@ -102,10 +102,18 @@ def test_recover_moves_incomplete_aside_and_check_reports(folder):
     moved = folder.recover()
     assert len(moved) == 1 and moved[0].parent == folder.aside_dir
     assert not folder.scene_dir(1).exists()
+    assert moved[0].name.startswith("scenes_0001.unfinished.")  # says why it is there
     report = folder.check()
     assert report.problems == [] and report.aside and report.completed["scene"] == [0]
     assert report.files_checked == 7
-    assert report.lines()[-1] == "OK"
+    # intact, but the interrupted scene was not captured again: not the same as OK
+    assert report.ok and report.status == "interrupted" and report.exit_code == 3
+    assert report.lines()[-1] == "INTERRUPTED" and report.unfinished == ["scene 0001 was interrupted and not captured again"]
+    _fake_capture(folder, 1)  # what --resume does next
+    report = folder.check()
+    assert report.status == "ok" and report.lines()[-1] == "OK"
+    assert [(e.id, e.reason, e.captured_again) for e in report.interruptions] == [(1, "unfinished", True)]
+    assert any(x.startswith("  interrupted, then captured again on resume: scene 0001 (crash") for x in report.lines())
 
 
 def test_check_finds_missing_corrupt_resized_and_hash(folder):
@@ -163,3 +171,66 @@ def test_not_a_session_and_lock(tmp_path, folder):
                 pass
     with folder.lock():  # released again
         pass
+
+
+def test_check_tells_a_redo_from_an_interruption_in_its_output_and_exit_code(tmp_path, capsys):
+    """A lab-mode redo (intended, captured again) is OK, exit 0; a scene cut off by Ctrl-C and
+    not captured again is INTERRUPTED, exit 3; both are intact, neither is damage (exit 1)."""
+    from mbrig.tools.cli import main
+
+    redo, cut = SessionFolder(tmp_path / "redo"), SessionFolder(tmp_path / "cut")
+    for f in (redo, cut):
+        f.write_session_info({"positions_mm": [0, 2, 10], "rig": {"kind": "real"}, "plan": {"count": None}})
+        _fake_capture(f, 0)
+        _fake_capture(f, 1)
+    redo.discard("scene", 1)  # what `r` does, then the scene is captured again
+    _fake_capture(redo, 1)
+    _fake_capture(cut, 2, journal=False)  # Ctrl-C mid-scene: the engine moves it aside
+    cut.move_aside(cut.scene_dir(2), "interrupted")
+
+    assert main(["session", "check", str(redo.path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "OK" and "  redone with r (intended; the first takes are kept in incomplete/): scene 0001" in out
+    assert not [x for x in out if "interrupt" in x], out
+    assert main(["session", "check", str(cut.path)]) == 3
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "INTERRUPTED" and "  interrupted, not captured again: scene 0002 (Ctrl-C or SIGTERM)" in out
+    assert any("scene 0002 was interrupted and not captured again" in x and "--resume" in x for x in out)
+    assert not [x for x in out if "redone" in x], out
+    assert main(["session", "check", "--json", str(cut.path)]) == 3
+    data = json.loads(capsys.readouterr().out)
+    assert data["status"] == "interrupted" and data["ok"] and data["redone"] == []
+    assert [(e["id"], e["reason"], e["captured_again"]) for e in data["interrupted"]] == [(2, "interrupted", False)]
+    # resumed: scene 2 captured again; the interruption stays on record, the session is OK
+    _fake_capture(cut, 2)
+    assert main(["session", "check", str(cut.path)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[-1] == "OK" and "  interrupted, then captured again on resume: scene 0002 (Ctrl-C or SIGTERM)" in out
+    # a redo whose new take was cut off is an interruption too
+    redo.discard("scene", 1)
+    _fake_capture(redo, 1, journal=False)
+    redo.move_aside(redo.scene_dir(1), "interrupted")
+    assert main(["session", "check", str(redo.path)]) == 3
+    assert "scene 0001 was interrupted and not captured again" in capsys.readouterr().out
+
+
+def test_check_reads_older_aside_names_and_a_short_plan(folder):
+    """Names moved aside before reasons were recorded: a journaled discard makes one a redo.
+    Fewer scenes than the plan's --count is unfinished too."""
+    _fake_capture(folder, 0)
+    _fake_capture(folder, 1)
+    folder.append_journal({"kind": "discard", "of": "scene", "id": 1})
+    folder.aside_dir.mkdir()
+    folder.scene_dir(1).rename(folder.aside_dir / "scenes_0001.20261213T150200123456")
+    _fake_capture(folder, 1)
+    _fake_capture(folder, 2, journal=False)
+    folder.scene_dir(2).rename(folder.aside_dir / "scenes_0002.20261213T150300123456")
+    (folder.aside_dir / "notes.txt").write_text("the user's own file")
+    report = folder.check()
+    assert [(e.id, e.reason) for e in report.redos] == [(1, "redo")]
+    assert [(e.id, e.reason, e.captured_again) for e in report.interruptions] == [(2, None, False)]
+    assert report.status == "interrupted" and "  1 other item(s) in incomplete/ (not moved there by mbrig)" in report.lines()
+    _fake_capture(folder, 2)
+    folder.update_session_info(plan={"count": 5})
+    report = folder.check()
+    assert report.unfinished == ["the plan asks for 5 scenes, the journal lists 3"] and report.exit_code == 3

@@ -141,6 +141,7 @@ def test_info_warnings_and_stop_in_process(capsys):
         assert rc != 0 and len(err) == 1 and "FQ" in err[0] and "encoder" in err[0]
         rc, out, _ = _main_lines(capsys, "stage", "info", "--port", url)
         assert rc == 0 and any("A-LSQ600D" in x for x in out) and any("FQ" in x for x in out)
+        assert "reference   yes (no WR flag); limit.home.triggered 1" in out, out
         rc, out, _ = _main_lines(capsys, "stage", "warnings", "--clear", "--port", url)
         assert rc == 0 and out[0].startswith("FQ")
         rc, out, _ = _main_lines(capsys, "stage", "warnings", "--port", url)

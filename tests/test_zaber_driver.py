@@ -125,6 +125,17 @@ def test_moves_refused_before_homing_unless_allowed(sim):
         assert abs(sim.true_position_mm() - (12.5 + 1.0)) <= USTEP
 
 
+def test_check_homed_asks_the_device_and_the_home_sensor_is_read(sim):
+    url = sim.start_pty()
+    with ZaberStage(url, time_scale=TS, reply_timeout_s=RT) as stage:
+        assert not stage.homed and not stage.check_homed() and stage.home_sensor_triggered() is False
+        stage.command("set pos 0")  # another client gives it a reference meanwhile
+        assert not stage.homed and stage.check_homed() and stage.homed
+        assert stage.home_sensor_triggered() is False  # a declared reference: the sensor was never found
+        stage.home()
+        assert stage.check_homed() and stage.home_sensor_triggered() is True
+
+
 def test_unhomed_move_into_the_end_raises_unexpected_limit(sim):
     url = sim.start_pty()
     with ZaberStage(url, time_scale=TS, allow_unhomed=True, reply_timeout_s=RT) as stage:

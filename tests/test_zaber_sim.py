@@ -91,6 +91,28 @@ def test_warnings_home_alerts_and_interrupt(line):
     assert r.split()[-1] == b"00"
 
 
+def test_reference_flags_as_the_manual_describes(line):
+    """From power-on: WR and limit.home.triggered 0; `warnings clear` keeps WR; `home` sets
+    limit.home.triggered 1 and clears WR. (`set pos` clears WR without the sensor.)"""
+    sim, port = line
+
+    def ask(text: str) -> zp.Reply:
+        (r,) = _ask(port, b"/1 1 %s\n" % text.encode())
+        return zp.parse_message(r.decode())
+
+    assert ask("10 get limit.home.triggered").data == "0" and ask("11").flag == "WR"
+    assert ask("12 warnings clear").data.split() == ["01", "WR"] and ask("13 warnings").data.split() == ["01", "WR"]
+    assert not ask("14 set limit.home.triggered 1").ok  # read-only here
+    assert ask("15 set pos 1000").ok and ask("16 warnings").data == "00"
+    assert ask("17 get limit.home.triggered").data == "0"  # a declared reference, not a found one
+    assert ask("18 home").busy
+    while ask("19").busy:
+        time.sleep(0.01)
+    assert ask("20 get limit.home.triggered pos").data == "1 0" and ask("21 warnings").data == "00"
+    with ZaberSimulator(homed=True) as homed:
+        assert homed.device.handle_line("/1 1 22 get limit.home.triggered")[0].split()[-1] == "1"
+
+
 def test_motion_is_trapezoidal_and_positions_interpolate():
     with ZaberSimulator(time_scale=1.0, homed=True, initial_position_mm=0.0, maxspeed_mm_s=40.0,
                         accel_mm_s2=200.0) as sim:

@@ -57,7 +57,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--port", help="stage port: /dev/ttyUSB0, a pty path or socket://HOST:PORT (real rig)")
     g.add_argument("--camera", default="0", help="camera index, /dev/videoN, a video file or an image pattern (default 0)")
     g.add_argument("--backend", default="auto", help="OpenCV backend: auto (V4L2 on Linux), any, v4l2, dshow, msmf, ...")
-    g.add_argument("--home", action="store_true", help="home the stage before capturing (the virtual rig always homes)")
+    g.add_argument("--home", action="store_true",
+                   help="home the stage before capturing; without it a stage with no reference (WR) is refused "
+                        "at the start (the virtual rig always homes)")
     g.add_argument("--soft-limits", metavar="LO,HI", help="the rig's soft limits in mm, e.g. 0,20: a position outside is refused")
     g.add_argument("--microstep-mm", type=float, help="override the stage profile's microstep size in mm (real rig)")
     g.add_argument("--rig-config", metavar="FILE", help="rig config (TOML/JSON): [stage] microstep_mm, soft_limits_mm")
@@ -200,6 +202,7 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
                            time_scale=args.time_scale, faults=args.faults, board=board, realism=realism,
                            soft_limits_mm=_soft_limits(args))
         with open_sim_rig(cfg, settings, strict=args.strict) as rig:
+            _report_camera(rig.camera_record)
             yield rig
     else:
         if not args.port and args.capture_mode != "intrinsics":  # the board moves by hand: no stage needed
@@ -209,8 +212,17 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
             raise UsageError(f"--microstep-mm must be > 0, got {microstep_mm}")
         with open_real_rig(args.port, args.camera, settings, backend=args.backend, strict=args.strict, home=args.home,
                            exposure_steps=() if args.any_exposure else None, soft_limits_mm=_soft_limits(args),
-                           microstep_mm=microstep_mm) as rig:
+                           microstep_mm=microstep_mm, require_homed=args.capture_mode != "intrinsics") as rig:
+            _report_camera(rig.camera_record)
             yield rig
+
+
+def _report_camera(record: dict[str, Any]) -> None:
+    """Say each camera warning and note once (the drivers only record them, and log at INFO)."""
+    for w in record.get("warnings", []):
+        print(f"mbrig: warning: camera: {w}", file=sys.stderr)
+    for n in record.get("notes", []):
+        print(f"mbrig: note: camera: {n}", file=sys.stderr)
 
 
 def _rig_config(args: argparse.Namespace) -> "RigConfig":
@@ -265,10 +277,6 @@ def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     with _open_rig(args) as rig:
         first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
                                    resume=args.resume, command=_command_text())
-        for w in rig.camera_record.get("warnings", []):
-            print(f"mbrig: warning: camera: {w}", file=sys.stderr)
-        for n in rig.camera_record.get("notes", []):
-            print(f"mbrig: note: camera: {n}", file=sys.stderr)
         with CaptureEngine(rig.stage, rig.camera, folder, plan, depth_source=rig.depth_source,
                            camera_meta=rig.camera_meta, frame_size=rig.frame_size, resume_hint=hint) as engine:
             if args.count is not None:

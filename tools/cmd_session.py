@@ -14,8 +14,12 @@ DESCRIPTION = (
     "A session folder holds session.json, journal.jsonl (the only record of what is complete), "
     "scenes/NNNN/pos{k}.png with meta.json, and the calibration captures under calib/. "
     "`check` verifies every journaled file: present, decodable, of the recorded size and SHA-256; "
-    "it lists missing or corrupt views, unfinished captures and what was moved aside, and says "
-    "what to do. It exits 0 when the journaled captures are intact, 1 otherwise."
+    "it lists missing or corrupt views, unfinished captures and what was moved aside and why: a "
+    "redo (the lab mode's r: intended, captured again) or an interruption (Ctrl-C, a stage or camera "
+    "error, a crash or power loss), and says what to do. Exit status: 0 OK (every journaled capture "
+    "intact, nothing left unfinished; redos and interruptions that were captured again on resume are "
+    "fine), 3 INTERRUPTED (intact, but an interruption left a capture not taken again, or fewer scenes "
+    "than the plan's --count: --resume finishes it), 1 NOT OK (a journaled file is missing or corrupt)."
 )
 EPILOG = """\
 examples:
@@ -51,17 +55,10 @@ def run(args: argparse.Namespace) -> int:
     if action == "check":
         report = folder.check(decode=not args.fast)
         if args.json:
-            print(json.dumps({
-                "session": str(report.session),
-                "ok": report.ok,
-                "completed": report.completed,
-                "files_checked": report.files_checked,
-                "problems": [p.__dict__ for p in report.problems],
-                "aside": report.aside,
-            }, indent=2))
+            print(json.dumps(report.to_json(), indent=2))
         else:
             print("\n".join(report.lines()))
-        return 0 if report.ok else 1
+        return report.exit_code
     info = folder.session_info
     rig = info.get("rig", {})
     cam = info.get("camera", {}).get("readback", {})

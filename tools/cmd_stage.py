@@ -136,6 +136,10 @@ def _drive(args: argparse.Namespace) -> int:
             print(f"limits      {lim.min_mm:.3f} .. {lim.max_mm:.3f} mm")
             print(f"speed       {stage.maxspeed_mm_s():.3f} mm/s, accel {stage.accel_mm_s2():.1f} mm/s^2")
             print(f"position    {stage.position_mm():.3f} mm ({'homed' if stage.homed else 'NOT homed'})")
+            triggered = stage.home_sensor_triggered()
+            sensor = "" if triggered is None else f"; limit.home.triggered {int(triggered)}"
+            print("reference   " + ("yes (no WR flag)" if stage.check_homed() else
+                                    f"NONE (WR): home it with `mbrig stage home --port {args.port}`") + sensor)
             flags = sorted(stage.warnings(), key=zp.flag_priority)
             print("flags       " + (", ".join(f"{f} ({zp.FLAG_INFO.get(f, ('?',))[0]})" for f in flags) or "none"))
         elif action == "home":

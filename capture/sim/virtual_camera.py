@@ -161,8 +161,8 @@ class VirtualCamera:
                 self._fifo.append(self._expose())
         out = self.read_settings()
         out["warnings"] = warnings
-        for w in warnings:
-            log.warning("virtual camera: %s", w)
+        for w in warnings:  # recorded; the caller reports them (the CLI prints each once)
+            log.info("virtual camera: %s", w)
         return out
 
     def read_settings(self) -> dict[str, Any]:

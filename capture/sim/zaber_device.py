@@ -7,6 +7,12 @@ camera) may read :meth:`SimDevice.true_position_mm` from any thread.
 Coordinates: the carriage's physical position ``x`` (microsteps from the home sensor) and
 the device's position counter ``pos = x - offset``. Until homed the counter starts at 0
 wherever the carriage is (power-on), so unhomed positions mean nothing, as on a real stage.
+
+Reference, as the Zaber ASCII manual describes it: from power-on the axis shows warning flag
+WR (no reference position) and ``get limit.home.triggered`` answers 0; ``home`` resets the
+position, sets ``limit.home.triggered`` to 1 and clears WR; ``set pos`` also clears WR (the
+user declares a reference) but leaves ``limit.home.triggered`` as it was. ``warnings clear``
+never clears WR.
 """
 
 from __future__ import annotations
@@ -52,7 +58,7 @@ _DEVICE_SETTINGS = (
 )
 _AXIS_SETTINGS = (
     "resolution", "peripheralid", "peripheral.serial", "peripheral.hw.modified", "limit.min", "limit.max",
-    "maxspeed", "accel", "pos",
+    "maxspeed", "accel", "pos", "limit.home.triggered",
 )
 _WRITABLE = {"comm.alert", "comm.checksum", "maxspeed", "accel", "limit.min", "limit.max", "pos"}
 _HELP = (
@@ -101,6 +107,7 @@ class SimDevice:
         self._x = float(x0)
         self._offset = 0.0 if homed else float(x0)
         self._homed = homed
+        self._home_triggered = homed  # limit.home.triggered: 1 once a `home` found the sensor (not `set pos`)
         self._flags: set[str] = set() if homed else {"WR"}
         self._motion: Motion | None = None
         self._event: tuple[float, str] | None = None
@@ -208,9 +215,10 @@ class SimDevice:
         if now >= m.end:
             self._x = m.target
             self._motion = None
-            if m.kind == "home":
+            if m.kind == "home":  # as the manual says: position reset, limit.home.triggered 1, WR cleared
                 self._offset = 0.0
                 self._homed = True
+                self._home_triggered = True
                 self._flags.discard("WR")
             if m.end_flag:
                 self._flags.add(m.end_flag)
@@ -372,6 +380,8 @@ class SimDevice:
         if name == "pos":
             x, _ = self._state(self.now())
             return str(int(round(x - self._offset)))
+        if name == "limit.home.triggered":
+            return "1" if self._home_triggered else "0"
         return str(self._settings[name])
 
     def _get(self, axis: int, names: list[str]) -> tuple[bool, str, list[str]]:

@@ -1,0 +1,327 @@
+"""``mbrig session check``: a session folder verified against its journal.
+
+Every file the journal lists is checked (present, SHA-256 as recorded, images decodable and of
+the recorded size, depth maps of the recorded shape, JSON parseable). What lies in
+``incomplete/`` is told apart by why it was moved there, which the session folder writes into
+each name (``scenes_0003.redo.20261213T150200123456``; see :data:`ASIDE_REASONS`):
+
+* ``redo``: the lab mode's ``r`` (intended): the first take of a capture that was then
+  captured again;
+* ``interrupted`` (Ctrl-C or SIGTERM), ``aborted`` (a stage, camera or disk error) and
+  ``unfinished`` (found unfinished on ``--resume``: a crash, ``kill -9`` or power loss): real
+  interruptions.
+
+The report's :attr:`CheckReport.status` (and the command's exit code) is ``ok`` (0) when every
+journaled capture is intact and nothing is left unfinished (redos, and interruptions whose
+capture was taken again on resume, are listed but fine); ``interrupted`` (3) when the journaled
+captures are intact but an interruption left a capture that was not taken again (an
+unfinished folder, a capture moved aside and not captured since, a torn last journal line, or
+fewer scenes than the plan's ``--count``): ``--resume`` finishes it; ``damaged`` (1) when a
+journaled file is missing or corrupt.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from mbrig.fileio import sha256_file
+
+if TYPE_CHECKING:
+    from mbrig.capture.session_folder import SessionFolder
+
+__all__ = [
+    "ASIDE_REASONS",
+    "AsideEntry",
+    "CheckReport",
+    "EXIT_CODES",
+    "Problem",
+    "aside_name",
+    "check_session",
+    "parse_aside_name",
+]
+
+#: Why a capture was moved into ``incomplete/`` (the word in its name there).
+ASIDE_REASONS: tuple[str, ...] = ("redo", "interrupted", "aborted", "unfinished")
+#: status -> exit code of ``mbrig session check``.
+EXIT_CODES: dict[str, int] = {"ok": 0, "damaged": 1, "interrupted": 3}
+
+_CAUSE = {
+    "redo": "redo (r)",
+    "interrupted": "Ctrl-C or SIGTERM",
+    "aborted": "stage, camera or disk error",
+    "unfinished": "crash, kill or power loss",
+    None: "cause not recorded",
+}
+_PREFIX_KIND = {"scenes": "scene", "calib_stage": "stage", "calib_intrinsics": "intrinsics"}
+_ASIDE_RE = re.compile(r"^(scenes|calib_stage|calib_intrinsics)_(\d+)((?:\.png|\.json)?)"
+                       r"(?:\.(redo|interrupted|aborted|unfinished))?\.(\d{8}T\d+)$")
+_NAMES = {"scene": "scenes", "intrinsics": "intrinsics frames", "stage": "stage-calibration poses"}
+
+
+def aside_name(rel: str, reason: str, stamp: str) -> str:
+    """The name under ``incomplete/`` of the capture folder or file at ``rel`` moved aside
+    for ``reason`` at ``stamp`` (e.g. ``scenes/0003`` -> ``scenes_0003.redo.2026...``)."""
+    if reason not in ASIDE_REASONS:
+        raise ValueError(f"reason {reason!r} is not one of {', '.join(ASIDE_REASONS)}")
+    return f"{rel.replace('/', '_')}.{reason}.{stamp}"
+
+
+def parse_aside_name(name: str) -> tuple[str, int, str, str | None] | None:
+    """``(kind, id, suffix, reason)`` of a name :func:`aside_name` wrote (``reason`` None for
+    names written before reasons were recorded); None for anything else."""
+    m = _ASIDE_RE.match(name)
+    if m is None:
+        return None
+    return _PREFIX_KIND[m.group(1)], int(m.group(2)), m.group(3), m.group(4)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing ``check`` found wrong: ``what`` is ``missing``, ``corrupt``, ``size``, ``hash``,
+    ``unjournaled``, ``duplicate`` or ``torn``."""
+
+    kind: str
+    id: int | None
+    path: str
+    what: str
+    detail: str = ""
+
+    def line(self) -> str:
+        who = f"{self.kind} {self.id:04d}" if self.id is not None else self.kind
+        return f"{who}: {self.path}: {self.what}" + (f" ({self.detail})" if self.detail else "")
+
+
+@dataclass(frozen=True)
+class AsideEntry:
+    """A capture in ``incomplete/``: why it is there and whether its id was captured again."""
+
+    name: str
+    kind: str
+    id: int
+    reason: str | None  # one of ASIDE_REASONS; None: an older session that did not record it
+    captured_again: bool
+
+    @property
+    def intended(self) -> bool:
+        """A redo (the lab mode's ``r``), not an interruption."""
+        return self.reason == "redo"
+
+    def label(self) -> str:
+        return f"{self.kind} {self.id:04d}" + ("" if self.intended else f" ({_CAUSE[self.reason]})")
+
+
+@dataclass
+class CheckReport:
+    """What :func:`check_session` found."""
+
+    session: Path
+    completed: dict[str, list[int]] = field(default_factory=dict)
+    files_checked: int = 0
+    problems: list[Problem] = field(default_factory=list)
+    aside: list[str] = field(default_factory=list)  # every name under incomplete/
+    aside_entries: list[AsideEntry] = field(default_factory=list)
+    unfinished: list[str] = field(default_factory=list)  # what an interruption left to capture
+
+    @property
+    def ok(self) -> bool:
+        """True when every journaled capture is intact (unfinished captures and a torn journal
+        line from a crash are reported, but lose nothing that was counted)."""
+        return not [p for p in self.problems if p.what not in ("unjournaled", "torn")]
+
+    @property
+    def redos(self) -> list[AsideEntry]:
+        return [e for e in self.aside_entries if e.intended]
+
+    @property
+    def interruptions(self) -> list[AsideEntry]:
+        return [e for e in self.aside_entries if not e.intended]
+
+    @property
+    def status(self) -> str:
+        """``ok``, ``interrupted`` (intact, but a capture was left unfinished) or ``damaged``."""
+        if not self.ok:
+            return "damaged"
+        return "interrupted" if self.unfinished else "ok"
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.status]
+
+    @property
+    def bad_ids(self) -> dict[str, list[int]]:
+        out: dict[str, set[int]] = {}
+        for p in self.problems:
+            if p.id is not None and p.what in ("missing", "corrupt", "size", "hash"):
+                out.setdefault(p.kind, set()).add(p.id)
+        return {k: sorted(v) for k, v in out.items()}
+
+    def lines(self) -> list[str]:
+        """The report as a user reads it, ending with what to do and the status."""
+        counts = ", ".join(f"{len(v)} {_NAMES.get(k, k)}" for k, v in self.completed.items() if v) or "nothing"
+        out = [f"{self.session}: journal lists {counts}; {self.files_checked} files checked"]
+        out += ["  " + p.line() for p in self.problems]
+        if self.redos:
+            out.append("  redone with r (intended; the first takes are kept in incomplete/): "
+                       + _labels(self.redos))
+        again = [e for e in self.interruptions if e.captured_again]
+        if again:
+            out.append("  interrupted, then captured again on resume: " + _labels(again))
+        lost = [e for e in self.interruptions if not e.captured_again]
+        if lost:
+            out.append("  interrupted, not captured again: " + _labels(lost))
+        others = sum(1 for n in self.aside if parse_aside_name(n) is None)
+        if others:
+            out.append(f"  {others} other item(s) in incomplete/ (not moved there by mbrig)")
+        for kind, ids in self.bad_ids.items():
+            out.append(f"  re-capture {kind}s {', '.join(f'{i:04d}' for i in ids)}: their files are missing or corrupt")
+        if any(p.what == "torn" for p in self.problems):
+            out.append("  a torn journal line (power lost while it was written) is ignored: that capture was not counted")
+        if any(p.what == "unjournaled" for p in self.problems):
+            out.append("  folders not in the journal are unfinished captures: `mbrig capture ... --resume` moves them aside and goes on")
+        if self.unfinished:
+            out.append("  the session was interrupted: " + "; ".join(self.unfinished)
+                       + ": run the same `mbrig capture ...` with --resume to finish it")
+        out.append({"ok": "OK", "interrupted": "INTERRUPTED", "damaged": "NOT OK"}[self.status])
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "session": str(self.session),
+            "ok": self.ok,
+            "status": self.status,
+            "exit_code": self.exit_code,
+            "completed": self.completed,
+            "files_checked": self.files_checked,
+            "problems": [asdict(p) for p in self.problems],
+            "aside": self.aside,
+            "redone": [asdict(e) for e in self.redos],
+            "interrupted": [asdict(e) for e in self.interruptions],
+            "unfinished": self.unfinished,
+        }
+
+
+def _labels(entries: list[AsideEntry], limit: int = 8) -> str:
+    text = ", ".join(e.label() for e in entries[:limit])
+    return text + (f" and {len(entries) - limit} more" if len(entries) > limit else "")
+
+
+def check_session(folder: "SessionFolder", decode: bool = True) -> CheckReport:
+    """Verify ``folder`` against its journal; see the module docstring."""
+    import cv2
+    import numpy as np
+
+    from mbrig.capture.session_folder import KINDS
+
+    info = folder.session_info  # raises a clear error for a non-session folder
+    report = CheckReport(session=folder.path)
+    entries, bad_lines, last_line = folder.journal_lines()
+    for n in bad_lines:
+        report.problems.append(Problem("journal", None, f"journal.jsonl line {n}", "torn", "ignored"))
+    seen: dict[tuple[str, int], int] = {}
+    discards: dict[tuple[str, int], int] = {}
+    for e in entries:
+        if e.get("kind") in KINDS:
+            key = (e["kind"], int(e["id"]))
+            seen[key] = seen.get(key, 0) + 1
+        elif e.get("kind") == "discard":
+            key = (str(e.get("of")), int(e["id"]))
+            seen.pop(key, None)
+            discards[key] = discards.get(key, 0) + 1
+    for (kind, i), n in seen.items():
+        if n > 1:
+            report.problems.append(Problem(kind, i, "journal.jsonl", "duplicate", f"{n} lines; the last counts"))
+    for kind in KINDS:
+        done = folder.completed_entries(kind)
+        report.completed[kind] = list(done)
+        for i, e in done.items():
+            for f in e.get("files", []):
+                report.files_checked += 1
+                problem = _check_file(folder.path / f["path"], f, decode, cv2, np)
+                if problem:
+                    report.problems.append(Problem(kind, i, f["path"], problem[0], problem[1]))
+    left: set[tuple[str, int]] = set()  # captures an interruption left to take (one line each)
+    for kind, parent in (("scene", folder.path / "scenes"), ("stage", folder.path / "calib" / "stage"),
+                         ("intrinsics", folder.path / "calib" / "intrinsics")):
+        if parent.is_dir():
+            done_ids = set(report.completed[kind])
+            for p in sorted(parent.iterdir()):
+                stem = p.name.split(".")[0]
+                if stem.isdigit() and int(stem) not in done_ids and (p.is_dir() == (kind != "intrinsics")):
+                    redo = (kind, int(stem)) in discards
+                    detail = "discarded for a redo, not yet moved aside" if redo else "incomplete capture"
+                    report.problems.append(Problem(kind, int(stem), folder.rel(p), "unjournaled", detail))
+                    if (kind, int(stem)) not in left:
+                        left.add((kind, int(stem)))
+                        report.unfinished.append(f"{kind} {int(stem):04d} was left unfinished")
+    if folder.aside_dir.is_dir():
+        report.aside = sorted(p.name for p in folder.aside_dir.iterdir())
+    report.aside_entries = _aside_entries(report.aside, report.completed, discards)
+    latest: dict[tuple[str, int], AsideEntry] = {}
+    for e in report.aside_entries:  # oldest first: the last word on an id counts
+        if not e.captured_again:
+            latest[(e.kind, e.id)] = e
+    for e in (e for key, e in latest.items() if key not in left):
+        what = "discarded for a redo" if e.intended else "interrupted"
+        report.unfinished.append(f"{e.kind} {e.id:04d} was {what} and not captured again")
+    if bad_lines and last_line in bad_lines:
+        report.unfinished.append("the journal's last line is torn (power lost while a capture was journaled)")
+    plan_count = (info.get("plan") or {}).get("count")
+    n_scenes = len(report.completed.get("scene", []))
+    if isinstance(plan_count, int) and n_scenes < plan_count:
+        report.unfinished.append(f"the plan asks for {plan_count} scenes, the journal lists {n_scenes}")
+    return report
+
+
+def _aside_entries(names: list[str], completed: dict[str, list[int]],
+                   discards: dict[tuple[str, int], int]) -> list[AsideEntry]:
+    """One entry per capture moved aside, oldest first (an intrinsics frame's .png and .json
+    are one capture). A name without a recorded reason (older sessions) counts as a redo while
+    the journal has discards of that id left to match, else as an interruption."""
+    parsed = [(n, p) for n in names if (p := parse_aside_name(n)) is not None]
+    pngs = {(p[1], p[3]) for _, p in parsed if p[0] == "intrinsics" and p[2] == ".png"}
+    parsed = [(n, p) for n, p in parsed if not (p[0] == "intrinsics" and p[2] == ".json" and (p[1], p[3]) in pngs)]
+    parsed.sort(key=lambda np_: np_[0].rsplit(".", 1)[-1])  # by the time it was moved
+    left = dict(discards)
+    for _, (kind, i, _, reason) in parsed:
+        if reason == "redo" and left.get((kind, i), 0) > 0:
+            left[(kind, i)] -= 1
+    out: list[AsideEntry] = []
+    for name, (kind, i, _, reason) in parsed:
+        if reason is None and left.get((kind, i), 0) > 0:
+            left[(kind, i)] -= 1
+            reason = "redo"
+        out.append(AsideEntry(name, kind, i, reason, i in completed.get(kind, [])))
+    return out
+
+
+def _check_file(path: Path, f: dict[str, Any], decode: bool, cv2: Any, np: Any) -> tuple[str, str] | None:
+    if not path.is_file():
+        return "missing", "re-capture"
+    digest = sha256_file(path)
+    if "sha256" in f and digest != f["sha256"]:
+        return "hash", f"SHA-256 {digest[:12]}... != recorded {f['sha256'][:12]}..."
+    if not decode:
+        return None
+    if path.suffix == ".png":
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            return "corrupt", "cannot be decoded"
+        if "width" in f and (img.shape[1], img.shape[0]) != (f["width"], f["height"]):
+            return "size", f"{img.shape[1]}x{img.shape[0]}, recorded {f['width']}x{f['height']}"
+    elif path.suffix == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except Exception as exc:  # any decode failure is corruption
+            return "corrupt", f"cannot be loaded: {exc}"
+        if "shape" in f and list(arr.shape) != list(f["shape"]):
+            return "size", f"shape {list(arr.shape)}, recorded {f['shape']}"
+    elif path.suffix == ".json":
+        try:
+            json.loads(path.read_text())
+        except ValueError:
+            return "corrupt", "not JSON"
+    return None

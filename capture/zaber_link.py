@@ -1,0 +1,245 @@
+"""One serial line to one Zaber ASCII device: send a command, read back its reply.
+
+    from mbrig.capture.zaber_link import ZaberLink
+    link = ZaberLink("/dev/ttyUSB0", device=1)     # or a pty path, or socket://HOST:PORT
+    link.open()
+    reply = link.command("get pos", axis=1)         # a zaber_protocol.Reply; RJ raises StageRejected
+    link.close()
+
+The port is opened with ``serial.serial_for_url`` at 115200 8N1. Each command gets the next
+message ID (00-99); its reply is the ``@`` line with this device's address, the command's axis
+and that ID. ``!`` alerts are collected in :attr:`ZaberLink.alerts` and ``#`` info lines are
+never taken for a reply; a reply whose data ends in ``\\`` is joined with its ``#.. cont``
+lines; line noise is skipped (parsing starts again at the next ``@``, ``#`` or ``!``). A reply
+timeout retries idempotent queries (``get``, the empty status command, ``warnings``), never a
+move. A dropped line marks the link broken: only :meth:`reopened` (or close and open) helps.
+
+:class:`mbrig.capture.zaber.ZaberStage` drives a stage through one of these; this module
+knows nothing of motion or units.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import time
+from collections.abc import Iterator
+
+import serial
+
+from mbrig.capture import zaber_protocol as zp
+from mbrig.capture.errors import StageConnectionError, StageError, StageRejected, StageTimeout
+
+__all__ = ["ZaberLink", "IDEMPOTENT_PREFIXES", "parse_resync"]
+
+log = logging.getLogger(__name__)
+
+#: Commands that may be sent again when their reply does not come (``warnings clear`` excepted).
+IDEMPOTENT_PREFIXES = ("get ", "warnings")
+_PORT_TIMEOUT_S = 0.02  # each read() waits at most this long; the reply deadline bounds the loop
+
+
+class ZaberLink:
+    """The serial line to the Zaber device at address ``device`` on ``url``."""
+
+    def __init__(self, url: str, device: int = 1, reply_timeout_s: float = 0.5, retries: int = 2,
+                 baudrate: int = 115200) -> None:
+        self.url = url
+        self.device = device
+        self.reply_timeout_s = float(reply_timeout_s)
+        self.retries = int(retries)
+        self.baudrate = baudrate
+        self.alerts: collections.deque[zp.Alert] = collections.deque(maxlen=100)
+        self._port: serial.SerialBase | None = None
+        self._rx = b""
+        self._next_id = 0
+        self._broken = False
+
+    # ----- the port ---------------------------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        return self._port is not None
+
+    @property
+    def broken(self) -> bool:
+        """The line failed while open (a write or read raised): reopen it before use."""
+        return self._broken
+
+    def open(self) -> None:
+        """Open the port and flush stale input; :class:`StageConnectionError` if it cannot."""
+        if self._port is not None:
+            return
+        try:
+            self._port = self._open_port()
+        except (serial.SerialException, OSError, ValueError) as exc:
+            self._port = None
+            raise StageConnectionError(f"cannot open stage port {self.url}: {exc}; check --port and the cable") from exc
+
+    @contextlib.contextmanager
+    def reopened(self) -> Iterator[None]:
+        """Open the port again after a dropped line (a TCP link or a re-plugged adapter may come
+        back) for what runs inside, e.g. a ``stop``; the dropped port is closed only afterwards
+        (pyserial's ``socket://`` close sleeps 0.3 s, which would delay that stop). Raises like
+        :meth:`open`."""
+        old, self._port = self._port, None
+        try:
+            self._port = self._open_port()
+            self._rx = b""
+            self._broken = False
+            yield
+        finally:
+            if old is not None:
+                _close_quietly(old)
+
+    def close(self) -> None:
+        """Release the port (a move in progress goes on)."""
+        port, self._port = self._port, None
+        self._broken = False
+        if port is not None:
+            _close_quietly(port)
+
+    def _open_port(self) -> serial.SerialBase:
+        port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1,
+                                     timeout=_PORT_TIMEOUT_S, write_timeout=2.0)
+        port.reset_input_buffer()
+        return port
+
+    # ----- commands -----------------------------------------------------------------------------
+    def command(self, text: str, axis: int, idempotent: bool | None = None) -> zp.Reply:
+        """Send one command, return its (joined) reply; ``RJ`` raises :class:`StageRejected`."""
+        reply, _ = self.exchange(text, axis=axis, idempotent=idempotent)
+        if not reply.ok:
+            reason = reply.data.split()[0] if reply.data else "?"
+            advice = zp.REJECT_ADVICE.get(reason, "see the Zaber ASCII manual")
+            raise StageRejected(f"stage on {self.url} rejected `{text or '(status)'}`: {reason}: {advice}", reason=reason)
+        return reply
+
+    def exchange(self, text: str, axis: int, idempotent: bool | None = None,
+                 collect_info: bool = False) -> tuple[zp.Reply, list[str]]:
+        """Send ``text`` to ``axis`` and return its reply (``RJ`` included) and, with
+        ``collect_info``, the ``#`` info lines that follow it. ``idempotent`` (default: a query)
+        allows retries after a reply timeout."""
+        if self._port is None:
+            raise StageError(f"stage on {self.url} is not open")
+        if self._broken:
+            raise StageConnectionError(f"the line to the stage on {self.url} dropped: close and reopen it")
+        if idempotent is None:
+            idempotent = text == "" or (text.startswith(IDEMPOTENT_PREFIXES) and text != "warnings clear")
+        attempts = 1 + (self.retries if idempotent else 0)
+        for attempt in range(attempts):
+            msg_id = self._send(text, axis)
+            reply = self._await_reply(axis, msg_id)
+            if reply is not None:
+                info = self._collect_info(axis, msg_id) if collect_info else []
+                return reply, info
+            if attempt + 1 < attempts:
+                log.warning("no valid reply to %r from %s in %.2f s; retrying", text, self.url, self.reply_timeout_s)
+        raise StageTimeout(f"no valid reply from the stage on {self.url} (device {self.device}) to "
+                           f"`{text or '(status)'}` within {self.reply_timeout_s:.2f} s"
+                           + (f" after {attempts} tries" if attempts > 1 else "")
+                           + ": check power, cable, --port and the baud rate (115200)")
+
+    # ----- the wire -------------------------------------------------------------------------------
+    def _send(self, text: str, axis: int) -> int:
+        msg_id = self._next_id
+        self._next_id = (self._next_id + 1) % 100
+        data = zp.format_command(self.device, axis, msg_id, text)
+        try:
+            assert self._port is not None
+            self._port.write(data)
+            self._port.flush()
+        except (serial.SerialException, OSError) as exc:
+            self._broken = True
+            raise StageConnectionError(f"lost the stage on {self.url} while sending `{text or '(status)'}`: {exc}; "
+                                       "check the cable and power, and that the stage has stopped") from exc
+        return msg_id
+
+    def _await_reply(self, axis: int, msg_id: int) -> zp.Reply | None:
+        deadline = time.monotonic() + self.reply_timeout_s
+        while True:
+            msg = self._read_message(deadline)
+            if msg is None:
+                return None
+            if isinstance(msg, zp.Alert):
+                self.alerts.append(msg)
+                continue
+            if isinstance(msg, zp.Reply) and msg.device == self.device and msg.axis == axis and msg.msg_id == msg_id:
+                return self._join_continuations(msg, deadline)
+            log.debug("ignored %r while waiting for reply %02d", msg, msg_id)
+
+    def _join_continuations(self, reply: zp.Reply, deadline: float) -> zp.Reply | None:
+        data = reply.data
+        while data.endswith("\\"):
+            msg = self._read_message(deadline)
+            if msg is None:
+                return None
+            if isinstance(msg, zp.Alert):
+                self.alerts.append(msg)
+            elif (isinstance(msg, zp.Info) and msg.is_continuation and msg.msg_id == reply.msg_id
+                  and msg.device == reply.device):
+                data = data[:-1].rstrip() + " " + msg.text[4:].strip()
+        return zp.Reply(reply.device, reply.axis, reply.msg_id, reply.ok, reply.busy, reply.flag, data.strip())
+
+    def _collect_info(self, axis: int, msg_id: int) -> list[str]:
+        """Info lines for ``msg_id`` arrive after its reply: an empty command marks their end."""
+        marker = self._send("", axis)
+        deadline = time.monotonic() + self.reply_timeout_s * 4
+        lines: list[str] = []
+        while True:
+            msg = self._read_message(deadline)
+            if msg is None:
+                raise StageTimeout(f"stage on {self.url} sent no end to its info lines")
+            if isinstance(msg, zp.Info) and msg.msg_id == msg_id and not msg.is_continuation:
+                lines.append(msg.text)
+            elif isinstance(msg, zp.Reply) and msg.msg_id == marker:
+                return lines
+            elif isinstance(msg, zp.Alert):
+                self.alerts.append(msg)
+
+    def _read_message(self, deadline: float) -> zp.Message | None:
+        """The next well-formed message before ``deadline`` (malformed lines are skipped)."""
+        while True:
+            line = self._read_line(deadline)
+            if line is None:
+                return None
+            msg = parse_resync(line)
+            if msg is not None:
+                return msg
+            log.debug("skipped line %r from %s", line, self.url)
+
+    def _read_line(self, deadline: float) -> str | None:
+        assert self._port is not None
+        while b"\n" not in self._rx:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            try:  # the port's own timeout (20 ms) bounds each read
+                chunk = self._port.read(max(1, self._port.in_waiting))
+            except (serial.SerialException, OSError) as exc:
+                self._broken = True
+                raise StageConnectionError(f"lost the stage on {self.url}: {exc}; check the cable and power, "
+                                           "and that the stage has stopped") from exc
+            self._rx += chunk
+            if len(self._rx) > 65536:
+                self._rx = self._rx[-4096:]
+        line, _, self._rx = self._rx.partition(b"\n")
+        return line.decode("ascii", errors="replace").rstrip("\r")
+
+
+def parse_resync(line: str) -> zp.Message | None:
+    """Parse ``line``; after line noise, try from each later start character (None: nothing)."""
+    for i, ch in enumerate(line):
+        if ch in "@#!":
+            try:
+                return zp.parse_message(line[i:])
+            except zp.ParseError:
+                continue
+    return None
+
+
+def _close_quietly(port: serial.SerialBase) -> None:
+    try:
+        port.close()
+    except (serial.SerialException, OSError):
+        pass
