@@ -186,14 +186,16 @@ def interleave_phases(y: Tensor, out_channels: int) -> Tensor:
 
 
 def _write_phases_elu(dst: Tensor, y: Tensor, out_channels: int) -> None:
-    """Eager form of ``interleave_phases(elu(y))``: write ELU of the four phases of ``y``
-    (B, 4C, h+1, w+1) straight into ``dst`` (B, C, 2h, 2w), a channel slice of a
-    concatenation buffer (one pass over the data instead of three)."""
+    """Eager form of ``interleave_phases(elu(y))``: ELU on ``y`` (B, 4C, h+1, w+1) in place,
+    then its four phases copied straight into ``dst`` (B, C, 2h, 2w), a channel slice of a
+    concatenation buffer (no pixel-shuffle and concatenation passes). ELU on the contiguous
+    tensor, not while copying into the strided phases: that is 5x slower at full resolution."""
+    F.elu(y, inplace=True)
     b_, _, h2, w2 = dst.shape
     h, w, c = h2 // 2, w2 // 2, out_channels
     view = dst.view(b_, c, h, 2, w, 2)
     for g, (a, b) in enumerate(_PHASES):
-        torch.ops.aten.elu.out(y[:, g * c:(g + 1) * c, a:a + h, b:b + w], 1.0, 1, 1, out=view[:, :, :, a, :, b])
+        view[:, :, :, a, :, b].copy_(y[:, g * c:(g + 1) * c, a:a + h, b:b + w])
 
 
 def _write_upsampled(dst: Tensor, src: Tensor) -> None:
