@@ -331,7 +331,10 @@ class Rectifier:
                         rect_size=tuple(int(v) for v in r.rect_size) if r.rect_size is not None else None)
         except (TypeError, ValueError) as exc:
             raise DatasetError(f"{self.source}: malformed rig file ({exc}); recalibrate to rewrite it") from None
-        m1, m2 = view_maps(rectification_from_rig(r), 0, fixed_point=True)
+        src = Path(self.source)
+        session = src.parent if src.name == "rig.json" and src.parent.joinpath("session.json").is_file() else None
+        m1, m2 = view_maps(rectification_from_rig(r, rig_path=src if src.is_file() else None, session=session),
+                           0, fixed_point=True)
         return m1, m2, False  # view_maps mirrors already
 
     def _own_maps(self, rig: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, bool]:
