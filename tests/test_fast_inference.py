@@ -123,6 +123,11 @@ def test_packed_conv_uses_onednn_and_matches_conv2d(stride, relu, residual):
         with plain_ops():
             torch.testing.assert_close(packed(x, r), want, rtol=1e-5, atol=1e-5)
         assert len(packed._packed) == 2  # the plain path does not pack
+        for side in range(7, 12):  # many shapes: the oldest packed weights are dropped
+            packed(torch.randn(1, 8, side, side).contiguous(memory_format=torch.channels_last),
+                   torch.randn(1, 16, (side + stride - 1) // stride, (side + stride - 1) // stride)
+                   .contiguous(memory_format=torch.channels_last) if residual else None)
+        assert len(packed._packed) == 4 and tuple(x.shape) not in packed._packed
 
 
 @pytest.mark.parametrize("kind,encoder,hw", [("multi", "vgg", (128, 256)), ("single", "resnet18", (64, 96)),

@@ -11,15 +11,22 @@ same output (to float rounding, about 1e-6 relative), by exact rewrites:
    by phase, interleave into the (2h, 2w) result. 16/36 of the multiply-adds, and no
    upsampled tensor is made. The zero padding matches: row -1 of the upsampled image is row -1
    of the low-resolution one.
-2. **BatchNorm folded** into the preceding conv (eval statistics), for the ResNet encoder.
-3. **Channels-last (NHWC) memory** throughout: oneDNN runs the decoder's odd channel counts
-   (17, 65, 129, 385: a skip and a disparity concatenated) at full speed in NHWC, not in NCHW.
-4. Only the returned channel of the last disparity head is computed.
+2. **BatchNorm folded** into the preceding conv (eval statistics), for the ResNet encoder, and
+   its ReLUs and residual adds fused into the convs.
+3. **Pre-packed oneDNN convolutions** (:class:`PackedConv2d`): in eager CPU inference each
+   conv's weight is reordered once per input shape, not on every call, as Inductor does.
+4. **Channels-last (NHWC) memory** throughout: oneDNN runs the decoder's odd channel counts
+   (17, 65, 129, 385: a skip and a disparity concatenated) at full speed in NHWC, not in NCHW;
+   each level's upconv phases, skip and upsampled disparity are written straight into one
+   buffer, the next conv's input.
+5. **One-channel heads** (:class:`TapsHead`) as a 1x1 conv to the 9 kernel taps and shifted
+   sums; only the returned channel of the last disparity head is computed.
 
-The FLOPs executed at 256x512 fall from 29.8 to 26.0 GFLOP (VGG) and from 21.7 to 18.3
-(ResNet-18); ``mbrig bench infer`` measures both graphs. :func:`compile_inference` adds
-``torch.compile`` (Inductor, with freezing: weights pre-packed, elementwise work fused into the
-convolutions' neighbours); it needs a C++ compiler and compiles once per input size.
+The FLOPs executed at 256x512 fall from 29.8 to 26.4 GFLOP (VGG) and from 21.7 to 18.5
+(ResNet-18); ``mbrig bench infer`` measures both graphs. While tracing, exporting or compiling
+(and inside :func:`plain_ops`) the graph uses standard ops only, so TorchScript and ONNX files
+of it need no mbrig. :func:`compile_inference` adds ``torch.compile`` (Inductor, with
+freezing); it needs a C++ compiler and compiles once per input size.
 """
 
 from __future__ import annotations
@@ -56,6 +63,10 @@ log = logging.getLogger(__name__)
 
 # Output phases (row parity a, column parity b) in the order of the sub-pixel conv's filter groups.
 _PHASES: tuple[tuple[int, int], ...] = ((0, 0), (0, 1), (1, 0), (1, 1))
+
+
+# Input shapes a PackedConv2d keeps a packed weight for (each costs one copy of the weight).
+_MAX_PACKED_SHAPES = 4
 
 
 class CompileError(TrainError):
@@ -123,6 +134,8 @@ class PackedConv2d(nn.Module):
             w = torch.ops.mkldnn._reorder_convolution_weight(
                 self.weight.contiguous(memory_format=torch.channels_last), list(self.padding), list(self.stride),
                 list(self.dilation), self.groups, list(x.shape))
+            if len(self._packed) >= _MAX_PACKED_SHAPES:  # many input shapes: keep memory bounded
+                self._packed.pop(next(iter(self._packed)))
             self._packed[key] = w
         return w
 
