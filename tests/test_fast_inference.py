@@ -160,6 +160,19 @@ def test_fast_graph_equals_the_trained_graph(kind, encoder, hw):
         fast_inference_net(model)
 
 
+def test_fast_graph_without_onednn_float64():
+    # float64 (as CUDA) skips the oneDNN kernels: F.conv2d, the eager buffers and the plain heads
+    torch.manual_seed(4)
+    model = build_model(ModelConfig(kind="multi", encoder="resnet18")).eval().double()
+    plain = model.inference_module()
+    fast = fast_inference_net(plain)
+    assert next(fast.parameters()).dtype == torch.float64
+    x = torch.rand(1, 3, 64, 96, generator=_gen(9), dtype=torch.float64)
+    with torch.inference_mode():
+        torch.testing.assert_close(fast(x), plain(x), rtol=1e-10, atol=1e-12)
+    assert all(not m._packed for m in fast.modules() if isinstance(m, PackedConv2d))
+
+
 def _upconv_flops(dec, hw: tuple[int, int]) -> tuple[float, float]:
     """Multiply-adds x 2 of the decoder's upconvs: as trained, and as sub-pixel convs."""
     plain = sub = 0.0

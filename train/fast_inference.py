@@ -234,7 +234,8 @@ class SubpixelUpconv(nn.Module):
                 or conv.dilation != (1, 1) or conv.groups != 1:
             raise ValueError("SubpixelUpconv needs a 3x3 conv with stride 1, padding 1, no dilation or groups")
         self.out_channels = conv.out_channels
-        sub = nn.Conv2d(conv.in_channels, 4 * conv.out_channels, 2, padding=1, bias=conv.bias is not None)
+        sub = nn.Conv2d(conv.in_channels, 4 * conv.out_channels, 2, padding=1, bias=conv.bias is not None,
+                        device=conv.weight.device, dtype=conv.weight.dtype)
         with torch.no_grad():
             sub.weight.copy_(subpixel_upconv_weight(conv.weight.detach()))
             if conv.bias is not None and sub.bias is not None:
@@ -264,7 +265,7 @@ class TapsHead(nn.Module):
             raise ValueError("TapsHead needs a 3x3 conv to 1 channel with stride 1 and padding 1")
         self.conv = PackedConv2d(conv)
         c = conv.in_channels
-        taps = nn.Conv2d(c, 9, 1, bias=False).to(conv.weight.device)
+        taps = nn.Conv2d(c, 9, 1, bias=False, device=conv.weight.device, dtype=conv.weight.dtype)
         with torch.no_grad():  # tap k = 3 * (dy + 1) + (dx + 1)
             taps.weight.copy_(conv.weight.detach()[0].permute(1, 2, 0).reshape(9, c, 1, 1))
         self.taps = PackedConv2d(taps)
@@ -291,12 +292,13 @@ def fold_batchnorm(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
     """A conv equal to ``bn(conv(x))`` with ``bn`` in eval mode (its running statistics)."""
     scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
     fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride,
-                      padding=conv.padding, dilation=conv.dilation, groups=conv.groups, bias=True)
+                      padding=conv.padding, dilation=conv.dilation, groups=conv.groups, bias=True,
+                      device=conv.weight.device, dtype=conv.weight.dtype)
     with torch.no_grad():
         fused.weight.copy_(conv.weight.detach() * scale.reshape(-1, 1, 1, 1))
         bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(bn.running_mean)
         fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias.detach())
-    return fused.to(conv.weight.device)
+    return fused
 
 
 class _FastBasicBlock(nn.Module):
@@ -371,7 +373,7 @@ class FastDisparityDecoder(nn.Module):
         heads: dict[str, nn.Module] = {}
         for key, head in dec.heads.items():
             if key == "0":  # only the returned channel
-                one = nn.Conv2d(head.in_channels, 1, 3, padding=1).to(head.weight.device)
+                one = nn.Conv2d(head.in_channels, 1, 3, padding=1, device=head.weight.device, dtype=head.weight.dtype)
                 with torch.no_grad():
                     one.weight.copy_(head.weight[channel:channel + 1])
                     one.bias.copy_(head.bias[channel:channel + 1])
