@@ -64,7 +64,7 @@ def test_quick_demo_captured_through_the_session_with_the_simulated_stage(quick_
     assert info["rig"]["kind"] == "sim" and info["rig"]["port"].startswith("/dev/")  # a real pty
     assert info["positions_mm"] == [0.0, 2.0, 10.0]
     kinds = [json.loads(line)["kind"] for line in (session / "journal.jsonl").read_text().splitlines()]
-    assert kinds.count("scene") == 6 and kinds.count("intrinsics") == 12 and kinds.count("stage") == 1
+    assert kinds.count("scene") == 6 and kinds.count("intrinsics") == 12 and kinds.count("stage") == 3  # 3 board poses
     for i in range(6):
         meta = json.loads((session / "scenes" / f"{i:04d}" / "meta.json").read_text())
         views = meta["views"]

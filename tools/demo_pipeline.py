@@ -62,6 +62,7 @@ class DemoConfig:
     width, height: virtual camera frame (px); time_scale: simulated stage speed-up;
     settle_ms: wait after IDLE (real time; 300 ms on a real rig, shortened with the speed-up);
     intrinsics_frames: board views kept; stage_positions: the stage-calibration plan (mm);
+    stage_poses: board poses of the stage calibration (the lab workflow's advice: 2-3);
     scenes, test_scenes: small-object scenes captured and how many of them are held out;
     budget: what each model is trained with; models: which models.
     """
@@ -74,6 +75,7 @@ class DemoConfig:
     settle_ms: float = 10.0
     intrinsics_frames: int = 20
     stage_positions: str = "0:10:1"
+    stage_poses: int = 3
     positions_mm: tuple[float, ...] = (0.0, 2.0, 10.0)
     scenes: int = 24
     test_scenes: int = 4
@@ -221,7 +223,8 @@ class _Demo:
                                board=self.board, resume=False, command=command, positions_mm=stage_plan.positions_mm)
             with CaptureEngine(rig.stage, rig.camera, folder, stage_plan, camera_meta=rig.camera_meta,
                                frame_size=rig.frame_size, resume_hint=hint) as engine:
-                poses = capture_stage_calibration(engine, stage_plan.positions_mm, poses=1, before_pose=rig.before_calib)
+                poses = capture_stage_calibration(engine, stage_plan.positions_mm, poses=cfg.stage_poses,
+                                                  before_pose=rig.before_calib)
             line = (f"stage: {len(poses)} board pose(s) at {len(stage_plan.positions_mm)} stage positions "
                     f"({', '.join(f'{p:g}' for p in stage_plan.positions_mm)} mm)")
             say("  " + line)
