@@ -129,7 +129,9 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
 
         def before_calib(i: int) -> dict[str, Any]:
             s = scene_seed(cfg.seed + 7, i)
-            board_scene = _sim_scene(make_scene, calib_preset, s, cfg)
+            # the board placed in the delivered (e.g. 4:3-cropped) view, as a user holds it, not in
+            # the native 16:9 one, where half its corners would fall outside the frame
+            board_scene = _sim_scene(make_scene, calib_preset, s, cfg, place_for=seen.camera)
             camera.set_scene(dataclasses.replace(board_scene, camera=base.camera, mount=base.mount))
             return {"sim": {"preset": calib_preset, "scene_seed": s}}
 
@@ -159,10 +161,15 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
         )
 
 
-def _sim_scene(make_scene: Callable[..., Any], preset: str, seed: int, cfg: SimRigConfig) -> Any:
+def _sim_scene(make_scene: Callable[..., Any], preset: str, seed: int, cfg: SimRigConfig,
+               place_for: Any = None) -> Any:
     # The scene keeps the preset's native lens; the virtual camera delivers the configured
     # frame size as a webcam does (scaled by height, centre-cropped), so pixels stay square.
+    # ``place_for``: the camera model of the delivered frame, to place the objects for what the
+    # user sees (the caller renders with the native lens).
     kwargs: dict[str, Any] = {"seed": seed}
+    if place_for is not None:
+        kwargs["camera"] = place_for
     if preset == "charuco" and cfg.board is not None:
         kwargs["board"] = cfg.board
     if cfg.realism is not None:

@@ -130,6 +130,31 @@ def test_charuco_preset_keeps_the_board_in_view_with_spread():
     assert max(dists) / min(dists) > 1.5
 
 
+def test_charuco_preset_draws_decodable_markers_in_a_cropped_frame():
+    # the virtual rig places the stage board for the delivered 640x480 frame (a 4:3 crop of the
+    # 16:9 lens): all of the default 11x8 board inside it, its markers >= 22 px across
+    from mbrig.capture.sim.presets import DEFAULT_BOARD
+
+    k = 480 / RIG_CAMERA.height
+    crop = (RIG_CAMERA.width * k - 640) / 2
+    cam = RIG_CAMERA.scaled(int(round(RIG_CAMERA.width * k)), 480)
+    from dataclasses import replace
+
+    cam = replace(cam, width=640, cx=cam.cx - crop)
+    b = DEFAULT_BOARD
+    for seed in range(10):
+        s = make_scene("charuco", seed=seed, camera=cam)
+        rvec, tvec = board_pose_in_camera(s)
+        bw, bh = b.squares_x * b.square_m, b.squares_y * b.square_m
+        corners = np.array([[0, 0, 0], [bw, 0, 0], [0, bh, 0], [bw, bh, 0]])
+        uv = cv2.projectPoints(corners, rvec, tvec, cam.K, cam.dist)[0].reshape(-1, 2)
+        assert (uv[:, 0] > 0).all() and (uv[:, 0] < 640).all() and (uv[:, 1] > 0).all() and (uv[:, 1] < 480).all()
+        # a marker's size, fronto-parallel at the board centre's distance
+        z_centre = (cv2.Rodrigues(rvec)[0] @ np.array([bw / 2, bh / 2, 0.0]) + tvec.ravel())[2]
+        marker_px = cam.fx * b.marker_mm / 1000 / z_centre
+        assert marker_px >= 22 * 0.99, (seed, marker_px)
+
+
 def test_textures_are_linear_pyramids():
     for name in SKIMAGE_TEXTURES[:4]:
         tex = get_texture(TextureSpec(kind="skimage", name=name))

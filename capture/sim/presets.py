@@ -8,7 +8,9 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
 * ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 0.5-80 m, for
   10 cm / 54 cm baselines.
 * ``charuco``: the ChArUco board at a random pose that keeps it in view, with the tilt and
-  distance spread a calibration needs, in front of a wall.
+  distance spread a calibration needs, in front of a wall; no smaller than markers of 22 px
+  across allow, where the frame is wide enough (the virtual rig places it for the delivered,
+  possibly cropped, frame).
 
 ``make_scene(name, seed, **overrides)``; overrides: ``width``/``height`` (intrinsics scaled),
 ``camera``, ``mount``, ``lights``, ``realism``, ``ideal`` (no mount rotation, no distortion),
@@ -56,6 +58,7 @@ RIG_CAMERA = CameraModel()
 #: The virtual rig's mount: the camera a fraction of a degree off the stage axis.
 RIG_MOUNT = Mount(rotation_rvec=(0.004, -0.011, 0.006), offset_m=(0.0, 0.0, 0.0), axis=(1.0, 0.0, 0.0))
 BOARD_OBJECT_NAME = "charuco_board"
+_MIN_MARKER_PX = 22.0  # the smallest marker side (px) a charuco scene draws the board at, where it can
 
 _NATURAL = ("brick", "grass", "gravel", "astronaut", "coffee", "rocket", "chelsea", "camera", "coins", "moon",
             "hubble_deep_field", "immunohistochemistry", "cell", "clock", "page", "text", "colorwheel")
@@ -189,8 +192,11 @@ def _charuco(rng: np.random.Generator, cam: CameraModel, board: BoardSpec) -> tu
     bw, bh = board.size_m
     corners = np.array([[0, 0, 0], [bw, 0, 0], [0, bh, 0], [bw, bh, 0]], np.float64)
     pose = None
+    # markers below about 18 px across do not decode (docs/calibration.md): a board no smaller
+    # than that allows, where the frame is wide enough for it
+    fill_min = min(0.85, max(0.3, _MIN_MARKER_PX * board.squares_x * board.square_mm / board.marker_mm / cam.width))
     for _ in range(200):
-        fill = float(rng.uniform(0.3, 0.85))  # board width over frame width
+        fill = float(rng.uniform(fill_min, 0.85))  # board width over frame width
         z = bw / (fill * 2 * tan_x)
         tilt = float(rng.uniform(0.0, 0.8))  # up to ~46 degrees off fronto-parallel, any direction
         phi = float(rng.uniform(0.0, 2 * math.pi))
