@@ -123,9 +123,10 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
 
         def before_scene(i: int) -> dict[str, Any]:
             s = scene_seed(cfg.seed, i)
-            arranged = _sim_scene(make_scene, cfg.preset, s, cfg)
+            # objects arranged in the delivered (e.g. 4:3-cropped) view, as a user arranges them
+            arranged = _sim_scene(make_scene, cfg.preset, s, cfg, place_for=seen.camera)
             camera.set_scene(base.with_objects(arranged.objects))
-            return {"sim": {"preset": cfg.preset, "scene_seed": s}}
+            return {"sim": {"preset": cfg.preset, "scene_seed": s, "placed_for": "frame"}}
 
         def before_calib(i: int) -> dict[str, Any]:
             s = scene_seed(cfg.seed + 7, i)
@@ -133,7 +134,7 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
             # the native 16:9 one, where half its corners would fall outside the frame
             board_scene = _sim_scene(make_scene, calib_preset, s, cfg, place_for=seen.camera)
             camera.set_scene(dataclasses.replace(board_scene, camera=base.camera, mount=base.mount))
-            return {"sim": {"preset": calib_preset, "scene_seed": s}}
+            return {"sim": {"preset": calib_preset, "scene_seed": s, "placed_for": "frame"}}
 
         info = {
             "kind": "sim",
@@ -256,10 +257,13 @@ def rebuild_sim_scene(session_info: dict[str, Any], scene_meta: dict[str, Any]) 
     if not sim:
         raise CaptureError("the capture's meta.json has no 'sim' entry (preset, scene_seed)")
     base = scene_from_dict(rig["scene0"])
-    arranged = make_scene(sim["preset"], seed=int(sim["scene_seed"]))
+    true_camera = CameraModel(**rig["true_camera"])
+    # "placed_for": "frame": arranged for the delivered frame (sessions before it: the native lens)
+    placement = {"camera": true_camera} if sim.get("placed_for") == "frame" else {}
+    arranged = make_scene(sim["preset"], seed=int(sim["scene_seed"]), **placement)
     if sim["preset"] == rig.get("preset"):
         scene = base.with_objects(arranged.objects)
     else:
         scene = dataclasses.replace(arranged, mount=base.mount, realism=base.realism)
-    return dataclasses.replace(scene, camera=CameraModel(**rig["true_camera"]))
+    return dataclasses.replace(scene, camera=true_camera)
 
