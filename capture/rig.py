@@ -134,7 +134,10 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
             # the native 16:9 one, where half its corners would fall outside the frame
             board_scene = _sim_scene(make_scene, calib_preset, s, cfg, place_for=seen.camera)
             camera.set_scene(dataclasses.replace(board_scene, camera=base.camera, mount=base.mount))
-            return {"sim": {"preset": calib_preset, "scene_seed": s, "placed_for": "frame"}}
+            sim_meta: dict[str, Any] = {"preset": calib_preset, "scene_seed": s, "placed_for": "frame"}
+            if calib_preset == "charuco" and cfg.board is not None:
+                sim_meta["board"] = cfg.board.to_dict()  # rebuild_sim_scene draws the same board
+            return {"sim": sim_meta}
 
         info = {
             "kind": "sim",
@@ -259,8 +262,10 @@ def rebuild_sim_scene(session_info: dict[str, Any], scene_meta: dict[str, Any]) 
     base = scene_from_dict(rig["scene0"])
     true_camera = CameraModel(**rig["true_camera"])
     # "placed_for": "frame": arranged for the delivered frame (sessions before it: the native lens)
-    placement = {"camera": true_camera} if sim.get("placed_for") == "frame" else {}
-    arranged = make_scene(sim["preset"], seed=int(sim["scene_seed"]), **placement)
+    overrides: dict[str, Any] = {"camera": true_camera} if sim.get("placed_for") == "frame" else {}
+    if sim["preset"] == "charuco" and sim.get("board"):
+        overrides["board"] = sim["board"]  # a session's own board (--board); else the preset's default
+    arranged = make_scene(sim["preset"], seed=int(sim["scene_seed"]), **overrides)
     if sim["preset"] == rig.get("preset"):
         scene = base.with_objects(arranged.objects)
     else:

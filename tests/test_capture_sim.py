@@ -148,3 +148,24 @@ def test_a_frame_exposed_during_a_move_blurs_over_simulated_time():
             assert 5.5 < travel_mm < 15.0, travel_mm  # 31 mm if the exposure ran in real seconds
         finally:
             rig.stage.stop()
+
+
+@pytest.mark.timeout(60)
+def test_a_calibration_capture_with_its_own_board_is_rebuilt_with_that_board():
+    from mbrig.calibrate.board import BoardSpec
+    from mbrig.capture.sim.presets import BOARD_OBJECT_NAME
+
+    board = BoardSpec(squares_x=7, squares_y=5, square_mm=30.0, marker_mm=22.0, dictionary="DICT_4X4_50")
+    cfg = SimRigConfig(width=640, height=480, time_scale=20.0, seed=3, board=board, realism=Realism.clean(supersampling=1))
+    with open_sim_rig(cfg, CameraSettings(width=640, height=480, fourcc="YUYV")) as rig:
+        meta = rig.before_calib(0)
+        seen = rig.camera.scene
+        rebuilt = rebuild_sim_scene({"rig": rig.info}, meta)
+    assert meta["sim"]["placed_for"] == "frame" and meta["sim"]["board"]["squares_x"] == 7
+
+    def board_obj(scene):
+        return next(o for o in scene.objects if o.name == BOARD_OBJECT_NAME)
+
+    assert board_obj(rebuilt).texture.board == board  # the session's board, not the preset's default
+    assert board_obj(rebuilt).center_m == board_obj(seen).center_m  # placed where the capture saw it
+    assert rebuilt.camera == CameraModel(**rig.info["true_camera"])
