@@ -30,7 +30,8 @@ from mbrig.fileio import atomic_write_bytes, atomic_write_json
 from mbrig.train.errors import TrainError
 from mbrig.train.predict import LoadedModel
 
-__all__ = ["ExportError", "ExportCheck", "example_input", "export_torchscript", "export_onnx", "onnx_available", "run_onnx"]
+__all__ = ["ExportError", "ExportCheck", "example_input", "export_torchscript", "export_onnx", "onnx_available", "run_onnx",
+           "trace_torchscript", "write_onnx"]
 
 log = logging.getLogger(__name__)
 
@@ -92,15 +93,43 @@ def _eager(loaded: LoadedModel, x: torch.Tensor) -> torch.Tensor:
         return loaded.module(x).clone()
 
 
+def _checked(loaded: LoadedModel, path: Path, kind: str, traced_shape: tuple[int, ...], got: torch.Tensor,
+             x: torch.Tensor, hint: str) -> ExportCheck:
+    """Compare an export's output ``got`` on ``x`` with eager torch, write the sidecar, raise if off."""
+    diff = float((got - _eager(loaded, x)).abs().max())
+    _sidecar(loaded, path, kind, traced_shape, diff)
+    check = ExportCheck(path, kind, tuple(x.shape), diff, TOLERANCE)
+    if not check.ok:
+        what = "TorchScript" if kind == "torchscript" else "ONNX Runtime"
+        raise ExportError(f"{path}: {what} output differs from torch by {diff:.2e} (> {TOLERANCE:g}){hint}")
+    return check
+
+
+def trace_torchscript(module: nn.Module, x: torch.Tensor) -> torch.jit.ScriptModule:
+    """The inference graph traced on ``x`` and frozen, as ``mbrig export --torchscript`` saves it."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.jit.freeze(torch.jit.trace(module, x, check_trace=False).eval())
+
+
+def write_onnx(module: nn.Module, x: torch.Tensor, path: str | Path) -> None:
+    """Write the graph as ``mbrig export --onnx`` does (opset 17, dynamic batch/height/width),
+    unchecked: :func:`export_onnx` adds the checks and the atomic write."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module, (x,), str(path), dynamo=False, opset_version=ONNX_OPSET,
+            input_names=["image"], output_names=["disp"],
+            dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, "disp": {0: "batch", 2: "height", 3: "width"}},
+            do_constant_folding=True,
+        )
+
+
 def export_torchscript(loaded: LoadedModel, path: str | Path, size: tuple[int, int] | None = None) -> ExportCheck:
     """Trace the inference graph to TorchScript, save atomically, reload and compare with eager."""
     path = Path(path)
-    module = loaded.module.eval()
     x = example_input(loaded, size)
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(module, x, check_trace=False)
-        traced = torch.jit.freeze(traced.eval())
+    traced = trace_torchscript(loaded.module.eval(), x)
     buf = io.BytesIO()  # saved in memory, then written like every other file (fsynced, ordinary permissions)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -112,12 +141,7 @@ def export_torchscript(loaded: LoadedModel, path: str | Path, size: tuple[int, i
     x2 = example_input(loaded, size, batch=2, seed=1)  # another batch size than traced
     with torch.inference_mode():
         got = reloaded(x2)
-    diff = float((got - _eager(loaded, x2)).abs().max())
-    _sidecar(loaded, path, "torchscript", tuple(x.shape), diff)
-    check = ExportCheck(path, "torchscript", tuple(x2.shape), diff, TOLERANCE)
-    if not check.ok:
-        raise ExportError(f"{path}: TorchScript output differs from torch by {diff:.2e} (> {TOLERANCE:g})")
-    return check
+    return _checked(loaded, path, "torchscript", tuple(x.shape), got, x2, "")
 
 
 def onnx_available() -> bool:
@@ -156,27 +180,14 @@ def export_onnx(loaded: LoadedModel, path: str | Path, size: tuple[int, int] | N
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".onnx", dir=path.parent)
     os.close(fd)
     try:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                module, (x,), tmp, dynamo=False, opset_version=ONNX_OPSET,
-                input_names=["image"], output_names=["disp"],
-                dynamic_axes={"image": {0: "batch", 2: "height", 3: "width"}, "disp": {0: "batch", 2: "height", 3: "width"}},
-                do_constant_folding=True,
-            )
+        write_onnx(module, x, tmp)
         model = onnx.load(tmp)
         onnx.checker.check_model(model)
         data = Path(tmp).read_bytes()
     finally:
         Path(tmp).unlink(missing_ok=True)
     atomic_write_bytes(path, data)
-    got = run_onnx(path, x)
-    diff = float((got - _eager(loaded, x)).abs().max())
-    _sidecar(loaded, path, "onnx", tuple(x.shape), diff)
-    check = ExportCheck(path, "onnx", tuple(x.shape), diff, TOLERANCE)
-    if not check.ok:
-        raise ExportError(f"{path}: ONNX Runtime output differs from torch by {diff:.2e} (> {TOLERANCE:g}); try another opset")
-    return check
+    return _checked(loaded, path, "onnx", tuple(x.shape), run_onnx(path, x), x, "; try another opset")
 
 
 def inference_graph(loaded: LoadedModel) -> nn.Module:

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrig.train.errors import TrainError
-from mbrig.train.networks import DISP_LEVELS, DisparityDecoder, ResNet18Encoder, VGGEncoder
+from mbrig.train.networks import DISP_LEVELS, DisparityDecoder, ResNet18Encoder, VGGEncoder, check_image_input
 
 __all__ = [
     "subpixel_upconv_weight",
@@ -95,9 +95,13 @@ def _traceable() -> bool:
                 or getattr(_PLAIN_OPS, "on", False))
 
 
+# Whether this torch build has oneDNN's pre-packed convolution (checked once, not per conv call).
+_HAVE_ONEDNN = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise")
+
+
 def _onednn_ok(x: Tensor) -> bool:
-    return (not _traceable() and x.device.type == "cpu" and x.dtype == torch.float32 and not x.requires_grad
-            and torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+    return (_HAVE_ONEDNN and not _traceable() and x.device.type == "cpu" and x.dtype == torch.float32
+            and not x.requires_grad)
 
 
 class PackedConv2d(nn.Module):
@@ -425,12 +429,7 @@ class FastInferenceNet(nn.Module):
         self.input_multiple = multiple
 
     def forward(self, left: Tensor) -> Tensor:
-        if not torch.jit.is_tracing() and not torch.compiler.is_compiling():
-            if left.dim() != 4 or left.shape[1] != 3:
-                raise ValueError(f"expects images (B,3,H,W) in [0,1], got shape {tuple(left.shape)}")
-            m = self.input_multiple
-            if left.shape[2] % m or left.shape[3] % m:
-                raise ValueError(f"needs H and W divisible by {m}, got {left.shape[2]}x{left.shape[3]}")
+        check_image_input(left, self.input_multiple, "the fast inference graph")
         x = left.contiguous(memory_format=torch.channels_last)
         return self.decoder(self.encoder(x)).contiguous()
 
@@ -473,9 +472,9 @@ def compile_inference(module: nn.Module, example: Tensor) -> Callable[[Tensor], 
     except Exception as exc:  # the compiler stack raises many kinds; one line for the user
         first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         raise CompileError(f"torch.compile failed ({first}); it needs a C++ compiler (gcc or clang) on PATH: "
-                           "install one or run without --compile") from exc
+                           "install one, or leave out the inductor backend") from exc
     diff = (out - ref).abs().max().item()
     if not diff <= 1e-4 * max(1.0, ref.abs().max().item()):
-        raise CompileError(f"torch.compile output differs from eager by {diff:.2e}; run without --compile")
+        raise CompileError(f"torch.compile output differs from eager by {diff:.2e}; leave out the inductor backend")
     log.info("compiled the inference graph for %s (max difference to eager %.1e)", tuple(example.shape), diff)
     return compiled

@@ -31,6 +31,7 @@ __all__ = [
     "ResNet18Encoder",
     "DisparityDecoder",
     "build_encoder",
+    "check_image_input",
     "DECODER_CHANNELS",
     "DISP_LEVELS",
 ]
@@ -41,7 +42,8 @@ DECODER_CHANNELS: dict[int, int] = {6: 512, 5: 512, 4: 256, 3: 128, 2: 64, 1: 32
 DISP_LEVELS: tuple[int, ...] = (0, 1, 2, 3)
 
 
-def _check_input(x: Tensor, multiple: int, what: str) -> None:
+def check_image_input(x: Tensor, multiple: int, what: str) -> None:
+    """Raise ValueError naming ``what`` unless ``x`` is (B, 3, H, W) with H, W divisible by ``multiple``."""
     if torch.jit.is_tracing():  # a trace records ops only; the check would just warn
         return
     if x.dim() != 4 or x.shape[1] != 3:
@@ -93,7 +95,7 @@ class VGGEncoder(nn.Module):
         _init_xavier(self)
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        _check_input(x, self.input_multiple, "VGG encoder")
+        check_image_input(x, self.input_multiple, "VGG encoder")
         feats = []
         for block in self.blocks:
             x = block(x)
@@ -153,7 +155,7 @@ class ResNet18Encoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, x: Tensor) -> list[Tensor]:
-        _check_input(x, self.input_multiple, "ResNet-18 encoder")
+        check_image_input(x, self.input_multiple, "ResNet-18 encoder")
         x = F.relu(self.bn1(self.conv1(x)), inplace=True)
         feats = [x]
         x = self.maxpool(x)

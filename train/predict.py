@@ -129,12 +129,16 @@ def build_inference_net(model_cfg: Any, state_dict: Mapping[str, torch.Tensor]) 
     return net.eval()
 
 
+def _check_graph(graph: str) -> None:
+    if graph not in GRAPHS:
+        raise TrainError(f"graph {graph!r} is unknown; use one of {', '.join(GRAPHS)}")
+
+
 def as_graph(loaded: LoadedModel, graph: str) -> LoadedModel:
     """``loaded`` with its module as ``graph``: ``"plain"`` (the InferenceNet as trained) or
     ``"fast"`` (:func:`mbrig.train.fast_inference.fast_inference_net`: the same function, to
     float rounding, computed with less work; its weights are a frozen copy)."""
-    if graph not in GRAPHS:
-        raise TrainError(f"graph {graph!r} is unknown; use one of {', '.join(GRAPHS)}")
+    _check_graph(graph)
     if graph == loaded.graph:
         return loaded
     if graph == "plain":
@@ -153,8 +157,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", label: str 
     ``load_checkpoint`` and its ``inference_module()`` used. ``graph``: ``"fast"`` (default) or
     ``"plain"``, see :func:`as_graph`.
     """
-    if graph not in GRAPHS:
-        raise TrainError(f"graph {graph!r} is unknown; use one of {', '.join(GRAPHS)}")
+    _check_graph(graph)  # before reading the checkpoint
     from mbrig.train.checkpoint import load_checkpoint, read_checkpoint, resolve_checkpoint
     from mbrig.train.train_config import TrainConfig
 

@@ -31,7 +31,6 @@ import logging
 import statistics
 import tempfile
 import time
-import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -153,9 +152,9 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
     if "fast" in wanted:
         out["fast"] = lambda: fast(x)
     if "torchscript" in wanted:
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            ts = torch.jit.freeze(torch.jit.trace(fast, x, check_trace=False).eval())
+        from mbrig.train.export import trace_torchscript
+
+        ts = trace_torchscript(fast, x)
         out["torchscript"] = lambda: ts(x)
     if "onnx" in wanted:
         try:
@@ -163,11 +162,11 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
         except ImportError:
             print("  onnx: skipped (pip install 'mbrig[onnx]')")
         else:
+            from mbrig.train.export import write_onnx
+
             path = tmp / f"m{x.shape[2]}x{x.shape[3]}.onnx"
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                torch.onnx.export(fast, (x,), str(path), dynamo=False, opset_version=17,
-                                  input_names=["image"], output_names=["disp"])
+            write_onnx(fast.cpu(), x.cpu(), path)
+            fast.to(device)
             opts = ort.SessionOptions()
             opts.intra_op_num_threads = threads
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # fair turns with torch
