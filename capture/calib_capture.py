@@ -266,13 +266,14 @@ def open_calib_session(folder: SessionFolder, *, kind: str, rig: dict[str, Any],
                        stage: dict[str, Any] | None, board: BoardSpec, resume: bool, command: str = "",
                        positions_mm: tuple[float, ...] | None = None) -> None:
     """Create or continue a session folder for a calibration capture and record it in session.json."""
-    done = folder.completed(kind) if folder.exists() else []
+    existing = folder.session_info if folder.exists() else None  # read once: recover() leaves it as it is
+    done = folder.completed(kind) if existing is not None else []
     if done and not resume:
         raise CaptureError(f"{folder.path} already holds {len(done)} {kind} captures: add --resume to add more, or choose a new --out")
-    if folder.exists():
-        check_same_camera(folder, folder.session_info, camera)
-    moved = folder.recover() if folder.exists() else []
-    info = folder.session_info if folder.exists() else {"format": "mbrig-session/1", "started": utc_now()}
+    if existing is not None:
+        check_same_camera(folder, existing, camera)
+    moved = folder.recover() if existing is not None else []
+    info = existing if existing is not None else {"format": "mbrig-session/1", "started": utc_now()}
     info.setdefault("rig", rig)
     info.setdefault("camera", camera)
     if stage is not None:

@@ -23,9 +23,20 @@ from typing import Any
 from mbrig.errors import UsageError
 from mbrig.fileio import parse_toml_or_json
 
-__all__ = ["RigConfig", "load_rig_config"]
+__all__ = ["RigConfig", "load_rig_config", "parse_soft_limits"]
 
 _STAGE_KEYS = ("microstep_mm", "soft_limits_mm")
+
+
+def parse_soft_limits(text: str | None) -> tuple[float, float] | None:
+    """The ``--soft-limits LO,HI`` flag of ``mbrig stage`` and ``mbrig capture`` (None: not given)."""
+    if not text:
+        return None
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"--soft-limits {text!r}: give two numbers in mm, low,high, e.g. 0,20") from None
+    return lo, hi
 
 
 @dataclass(frozen=True)

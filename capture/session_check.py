@@ -22,13 +22,15 @@ journaled file is missing or corrupt.
 
 from __future__ import annotations
 
+import io
 import json
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mbrig.fileio import sha256_file
+from mbrig.fileio import sha256_bytes, sha256_file
 
 if TYPE_CHECKING:
     from mbrig.capture.session_folder import SessionFolder
@@ -209,8 +211,11 @@ def _labels(entries: list[AsideEntry], limit: int = 8) -> str:
     return text + (f" and {len(entries) - limit} more" if len(entries) > limit else "")
 
 
-def check_session(folder: "SessionFolder", decode: bool = True) -> CheckReport:
-    """Verify ``folder`` against its journal; see the module docstring."""
+def check_session(folder: "SessionFolder", decode: bool = True,
+                  progress: Callable[[int, int], None] | None = None) -> CheckReport:
+    """Verify ``folder`` against its journal; see the module docstring.
+
+    ``progress(checked, total)`` is called after each journaled file is checked (a progress bar)."""
     import cv2
     import numpy as np
 
@@ -234,8 +239,9 @@ def check_session(folder: "SessionFolder", decode: bool = True) -> CheckReport:
     for (kind, i), n in seen.items():
         if n > 1:
             report.problems.append(Problem(kind, i, "journal.jsonl", "duplicate", f"{n} lines; the last counts"))
-    for kind in KINDS:
-        done = folder.completed_entries(kind)
+    done_by_kind = {kind: folder.completed_entries(kind) for kind in KINDS}
+    total = sum(len(e.get("files", [])) for done in done_by_kind.values() for e in done.values())
+    for kind, done in done_by_kind.items():
         report.completed[kind] = list(done)
         for i, e in done.items():
             for f in e.get("files", []):
@@ -243,6 +249,8 @@ def check_session(folder: "SessionFolder", decode: bool = True) -> CheckReport:
                 problem = _check_file(folder.path / f["path"], f, decode, cv2, np)
                 if problem:
                     report.problems.append(Problem(kind, i, f["path"], problem[0], problem[1]))
+                if progress is not None:
+                    progress(report.files_checked, total)
     left: set[tuple[str, int]] = set()  # captures an interruption left to take (one line each)
     for kind, parent in (("scene", folder.path / "scenes"), ("stage", folder.path / "calib" / "stage"),
                          ("intrinsics", folder.path / "calib" / "intrinsics")):
@@ -301,27 +309,32 @@ def _aside_entries(names: list[str], completed: dict[str, list[int]],
 def _check_file(path: Path, f: dict[str, Any], decode: bool, cv2: Any, np: Any) -> tuple[str, str] | None:
     if not path.is_file():
         return "missing", "re-capture"
-    digest = sha256_file(path)
+    if not decode:  # hashes only: stream the file
+        data = None
+        digest = sha256_file(path)
+    else:  # read once: hashed and decoded from memory
+        data = path.read_bytes()
+        digest = sha256_bytes(data)
     if "sha256" in f and digest != f["sha256"]:
         return "hash", f"SHA-256 {digest[:12]}... != recorded {f['sha256'][:12]}..."
-    if not decode:
+    if data is None:
         return None
     if path.suffix == ".png":
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
         if img is None:
             return "corrupt", "cannot be decoded"
         if "width" in f and (img.shape[1], img.shape[0]) != (f["width"], f["height"]):
             return "size", f"{img.shape[1]}x{img.shape[0]}, recorded {f['width']}x{f['height']}"
     elif path.suffix == ".npy":
         try:
-            arr = np.load(path, allow_pickle=False)
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
         except Exception as exc:  # any decode failure is corruption
             return "corrupt", f"cannot be loaded: {exc}"
         if "shape" in f and list(arr.shape) != list(f["shape"]):
             return "size", f"shape {list(arr.shape)}, recorded {f['shape']}"
     elif path.suffix == ".json":
         try:
-            json.loads(path.read_text())
+            json.loads(data)
         except ValueError:
             return "corrupt", "not JSON"
     return None

@@ -28,7 +28,7 @@ import fcntl
 import json
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +66,10 @@ class SessionFolder:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
+        # (the journal's bytes, entries, bad line numbers, last line, completed entries by kind)
+        # of the last parse: the readers (scene_views per scene, ...) then cost a read and a
+        # compare, not a parse of the whole journal
+        self._journal_cache: tuple[bytes, list[dict[str, Any]], list[int], int, dict[str, dict[int, dict[str, Any]]]] | None = None
 
     # -- paths -----------------------------------------------------------------------------
     @property
@@ -131,19 +135,32 @@ class SessionFolder:
 
     # -- journal ---------------------------------------------------------------------------
     def journal(self) -> list[dict[str, Any]]:
-        """The journal's valid lines in order (a torn or garbled line is skipped)."""
+        """The journal's valid lines in order (a torn or garbled line is skipped). The entries
+        are shared with later calls (the parse is cached): read them, do not modify them."""
         return self.journal_lines()[0]
 
     def journal_lines(self) -> tuple[list[dict[str, Any]], list[int], int]:
         """(the valid entries in order, the numbers of the lines that are not, the number of the
         last non-empty line; 0 when the journal is empty or missing)."""
-        entries: list[dict[str, Any]] = []
-        bad: list[int] = []
-        last = 0
+        cache = self._parsed_journal()
+        return (list(cache[1]), list(cache[2]), cache[3]) if cache else ([], [], 0)
+
+    def _parsed_journal(self) -> tuple[bytes, list[dict[str, Any]], list[int], int, dict[str, dict[int, dict[str, Any]]]] | None:
+        """The journal parsed (None when missing), re-parsed only when its bytes changed."""
         try:
             data = self.journal_path.read_bytes()
         except FileNotFoundError:
-            return entries, bad, last
+            return None
+        cache = self._journal_cache
+        if cache is None or cache[0] != data:
+            cache = self._journal_cache = (data, *self._parse_journal(data), {})
+        return cache
+
+    @staticmethod
+    def _parse_journal(data: bytes) -> tuple[list[dict[str, Any]], list[int], int]:
+        entries: list[dict[str, Any]] = []
+        bad: list[int] = []
+        last = 0
         for n, raw in enumerate(data.split(b"\n"), start=1):
             if not raw.strip():
                 continue
@@ -177,13 +194,18 @@ class SessionFolder:
 
     def completed_entries(self, kind: str) -> dict[int, dict[str, Any]]:
         """id -> the journal entry of each completed capture of ``kind`` (discards applied)."""
-        out: dict[int, dict[str, Any]] = {}
-        for e in self.journal():
-            if e.get("kind") == kind:
-                out[int(e["id"])] = e
-            elif e.get("kind") == "discard" and e.get("of") == kind:
-                out.pop(int(e["id"]), None)
-        return dict(sorted(out.items()))
+        cache = self._parsed_journal()
+        if cache is None:
+            return {}
+        if kind not in cache[4]:
+            out: dict[int, dict[str, Any]] = {}
+            for e in cache[1]:
+                if e.get("kind") == kind:
+                    out[int(e["id"])] = e
+                elif e.get("kind") == "discard" and e.get("of") == kind:
+                    out.pop(int(e["id"]), None)
+            cache[4][kind] = dict(sorted(out.items()))
+        return dict(cache[4][kind])
 
     def completed(self, kind: str) -> list[int]:
         return list(self.completed_entries(kind))
@@ -323,8 +345,9 @@ class SessionFolder:
         return [self.move_aside(p, "redo") for p in targets if p.exists()]
 
     # -- check -----------------------------------------------------------------------------
-    def check(self, decode: bool = True) -> CheckReport:
+    def check(self, decode: bool = True, progress: Callable[[int, int], None] | None = None) -> CheckReport:
         """Verify the folder against its journal (:func:`mbrig.capture.session_check.check_session`):
         every file present, decodable, of the recorded size and hash; unfinished captures; what
-        was moved aside and why (a redo, or an interruption)."""
-        return check_session(self, decode)
+        was moved aside and why (a redo, or an interruption). ``progress(checked, total)``: after
+        each file."""
+        return check_session(self, decode, progress)

@@ -60,11 +60,12 @@ def open_scene_session(
     positions must match session.json, unfinished captures are moved aside and capture goes on
     after the last journaled scene. A folder holding only calibration captures gets the plan.
     """
-    done = folder.completed_scenes() if folder.exists() else []
+    existing = folder.session_info if folder.exists() else None  # read once: recover() leaves it as it is
+    done = folder.completed_scenes() if existing is not None else []
     if resume:
-        if not folder.exists():
+        if existing is None:
             raise CaptureError(f"{folder.path}: nothing to resume (no session.json); drop --resume to start a session there")
-        info = folder.session_info
+        info = existing
         if "positions_mm" in info and tuple(float(v) for v in info["positions_mm"]) != tuple(plan.positions_mm):
             raise CaptureError(
                 f"--positions {','.join(f'{p:g}' for p in plan.positions_mm)} differ from the session's "
@@ -81,13 +82,13 @@ def open_scene_session(
         raise CaptureError(
             f"{folder.path} already holds {len(done)} scenes: add --resume to continue it, or choose a new --out"
         )
-    if folder.exists():
-        check_same_camera(folder, folder.session_info, camera)
-    moved = folder.recover() if folder.exists() else []
+    if existing is not None:
+        check_same_camera(folder, existing, camera)
+    moved = folder.recover() if existing is not None else []
     if moved:
         log.warning("%d unfinished capture(s) moved aside into %s", len(moved), folder.aside_dir)
     first = folder.next_id("scene")
-    info = folder.session_info if folder.exists() else {"format": "mbrig-session/1", "started": utc_now()}
+    info = existing if existing is not None else {"format": "mbrig-session/1", "started": utc_now()}
     runs = list(info.get("runs", []))
     runs.append({"started": utc_now(), "kind": "scene", "first_scene": first, "command": command,
                  "moved_aside": [folder.rel(p) for p in moved]})

@@ -234,3 +234,20 @@ def test_check_reads_older_aside_names_and_a_short_plan(folder):
     folder.update_session_info(plan={"count": 5})
     report = folder.check()
     assert report.unfinished == ["the plan asks for 5 scenes, the journal lists 3"] and report.exit_code == 3
+
+
+def test_readers_follow_every_change_to_the_journal(tmp_path):
+    """The parsed journal is reused only while its bytes are unchanged: an append, a discard,
+    a rewrite by another process (same length included) and a removal are all seen at once."""
+    folder = SessionFolder(tmp_path / "S")
+    _fake_capture(folder, 0)
+    _fake_capture(folder, 1)
+    assert folder.completed_scenes() == [0, 1]
+    assert [p.name for p in folder.scene_views(1)] == ["pos0.png", "pos1.png", "pos2.png"]
+    folder.discard("scene", 1)
+    assert folder.completed_scenes() == [0]
+    text = folder.journal_path.read_text()
+    folder.journal_path.write_text(text.replace('"id":0', '"id":7', 1))  # same length, another writer
+    assert folder.completed_scenes() == [7]
+    folder.journal_path.unlink()
+    assert folder.completed_scenes() == [] and folder.journal() == []

@@ -184,6 +184,7 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
     from mbrig.capture.rig import SimRigConfig, open_real_rig, open_sim_rig
 
     settings = _settings(args)
+    rig_cfg = _rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
     if args.rig == "sim":
         if args.time_scale <= 0:
             raise UsageError(f"--time-scale must be > 0, got {args.time_scale}")
@@ -200,18 +201,18 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
             realism = Realism.clean(supersampling=1)
         cfg = SimRigConfig(preset=args.preset, seed=args.seed, width=settings.width, height=settings.height,
                            time_scale=args.time_scale, faults=args.faults, board=board, realism=realism,
-                           soft_limits_mm=_soft_limits(args))
+                           soft_limits_mm=_soft_limits(args, rig_cfg))
         with open_sim_rig(cfg, settings, strict=args.strict) as rig:
             _report_camera(rig.camera_record)
             yield rig
     else:
         if not args.port and args.capture_mode != "intrinsics":  # the board moves by hand: no stage needed
             raise UsageError("--port is needed on the real rig (e.g. /dev/ttyUSB0), or use --rig sim")
-        microstep_mm = args.microstep_mm if args.microstep_mm is not None else _rig_config(args).microstep_mm
+        microstep_mm = args.microstep_mm if args.microstep_mm is not None else rig_cfg.microstep_mm
         if microstep_mm is not None and not microstep_mm > 0:
             raise UsageError(f"--microstep-mm must be > 0, got {microstep_mm}")
         with open_real_rig(args.port, args.camera, settings, backend=args.backend, strict=args.strict, home=args.home,
-                           exposure_steps=() if args.any_exposure else None, soft_limits_mm=_soft_limits(args),
+                           exposure_steps=() if args.any_exposure else None, soft_limits_mm=_soft_limits(args, rig_cfg),
                            microstep_mm=microstep_mm, require_homed=args.capture_mode != "intrinsics") as rig:
             _report_camera(rig.camera_record)
             yield rig
@@ -232,16 +233,11 @@ def _rig_config(args: argparse.Namespace) -> "RigConfig":
     return load_rig_config(path) if path else RigConfig()
 
 
-def _soft_limits(args: argparse.Namespace) -> tuple[float, float] | None:
+def _soft_limits(args: argparse.Namespace, cfg: "RigConfig") -> tuple[float, float] | None:
     """--soft-limits, else the rig config's, else none."""
-    text = getattr(args, "soft_limits", None)
-    if not text:
-        return _rig_config(args).soft_limits_mm
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise UsageError(f"--soft-limits {text!r}: give two numbers in mm, low,high, e.g. 0,20") from None
-    return lo, hi
+    from mbrig.capture.rig_config import parse_soft_limits
+
+    return parse_soft_limits(getattr(args, "soft_limits", None)) or cfg.soft_limits_mm
 
 
 def run(args: argparse.Namespace) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from mbrig.capture.session_folder import SessionFolder
 
@@ -53,7 +54,14 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("name an action: mbrig session check SESSION | mbrig session info SESSION")
     folder = SessionFolder(args.session)
     if action == "check":
-        report = folder.check(decode=not args.fast)
+        from tqdm import tqdm
+
+        with tqdm(unit="file", desc="check", file=sys.stderr, dynamic_ncols=True, disable=None, leave=False) as bar:
+            def tick(checked: int, total: int) -> None:
+                bar.total = total
+                bar.update(1)
+
+            report = folder.check(decode=not args.fast, progress=tick)
         if args.json:
             print(json.dumps(report.to_json(), indent=2))
         else:

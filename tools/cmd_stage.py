@@ -99,19 +99,9 @@ def run(args: argparse.Namespace) -> int:
     return int(fn(args) or 0)
 
 
-def _parse_soft_limits(text: str | None) -> tuple[float, float] | None:
-    if not text:
-        return None
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError as exc:
-        raise UsageError(f"--soft-limits {text!r}: give two numbers in mm, e.g. 0,20") from exc
-    return lo, hi
-
-
 def _drive(args: argparse.Namespace) -> int:
     from mbrig.capture import zaber_protocol as zp
-    from mbrig.capture.rig_config import RigConfig, load_rig_config
+    from mbrig.capture.rig_config import RigConfig, load_rig_config, parse_soft_limits
     from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 
     cfg = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
@@ -119,7 +109,7 @@ def _drive(args: argparse.Namespace) -> int:
     if microstep_mm is not None and not microstep_mm > 0:
         raise UsageError(f"--microstep-mm must be > 0, got {microstep_mm}")
     profile = A_LSQ600D if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
-    soft_limits = _parse_soft_limits(args.soft_limits) or cfg.soft_limits_mm
+    soft_limits = parse_soft_limits(args.soft_limits) or cfg.soft_limits_mm
     for flag, value in (("--reply-timeout", args.reply_timeout), ("--time-scale", args.time_scale)):
         if not value > 0:
             raise UsageError(f"{flag} must be > 0, got {value:g}")

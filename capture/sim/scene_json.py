@@ -14,7 +14,6 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from mbrig.calibrate.board import BoardSpec
 from mbrig.capture.sim.scene import (
     OBJECT_KINDS,
     CameraModel,
@@ -34,17 +33,11 @@ __all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict", "text
 def texture_from_dict(d: dict[str, Any]) -> TextureSpec:
     if not isinstance(d, dict):
         raise SceneError(f"texture must be an object, got {d!r}")
-    d = dict(d)
     known = {f.name for f in fields(TextureSpec)}
     unknown = sorted(set(d) - known)
     if unknown:
         raise SceneError(f"texture: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    if isinstance(d.get("board"), dict):
-        try:
-            d["board"] = BoardSpec(**d["board"])
-        except TypeError as exc:
-            raise SceneError(f"texture.board: {exc}") from exc
-    return TextureSpec(**d)
+    return TextureSpec(**d)  # a board given as a dict becomes a BoardSpec there
 
 
 def _build(cls: type, d: Any, where: str) -> Any:

@@ -92,6 +92,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenes < 1:
         raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
+    if not args.time_scale > 0:
+        raise UsageError(f"--time-scale must be > 0, got {args.time_scale:g}")
     plan = CapturePlan(settle_s=args.settle_ms / 1000.0, average_frames=args.average, flush_frames=args.flush,
                        serpentine=args.serpentine)
     cfg = SimRigConfig(width=args.width, height=args.height, time_scale=args.time_scale, seed=1)
@@ -113,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
             # -- baseline: the bare loop ---------------------------------------------------
             bare: list[tuple[float, float]] = []
             for i in range(args.scenes):
-                rig.before_scene(10_000 + i) if rig.before_scene else None
+                if rig.before_scene is not None:
+                    rig.before_scene(10_000 + i)
                 start = stage.position_mm()
                 order = [ev.position_mm for ev in plan.views(i, start)]
                 cam0 = camera.seconds

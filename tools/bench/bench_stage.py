@@ -45,7 +45,11 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.capture.sim.zaber_motion import move_time_s
     from mbrig.capture.sim.zaber_sim import ZaberSimulator
     from mbrig.capture.zaber import ZaberStage
+    from mbrig.errors import UsageError
 
+    if args.queries < 1 or args.moves < 1 or not args.time_scale > 0:
+        raise UsageError(f"--queries and --moves must be >= 1 and --time-scale > 0, got "
+                         f"{args.queries}, {args.moves}, {args.time_scale:g}")
     with ZaberSimulator(time_scale=args.time_scale, homed=True) as sim:
         url = sim.start_pty()
         raw = serial.serial_for_url(url, baudrate=115200, timeout=1.0)
