@@ -20,7 +20,6 @@ from mbrig.calibrate.detect import MIN_CORNERS, Detection, DetectionFailure, det
 from mbrig.calibrate.errors import CalibrationError
 
 __all__ = [
-    "failures_summary",
     "estimated_dist_mask",
     "MODELS",
     "MIN_VIEWS",
@@ -205,14 +204,10 @@ def calibrate_detections(
         full = list(detections)
         masks = [np.ones(d.n_corners, dtype=bool) for d in full]
         for _ in range(3):
-            current = [d.subset(m) for d, m in zip(full, masks)]
-            res = reprojection_residuals(current, K, dist, rvecs, tvecs)
-            sigma = robust_sigma(np.concatenate(res))
+            res = reprojection_residuals(full, K, dist, rvecs, tvecs)  # every corner, kept or not
+            sigma = robust_sigma(np.concatenate([r[m] for r, m in zip(res, masks)]))
             limit = max(corner_sigma * sigma, min_outlier_px)
-            new_masks = []
-            for d, r, t in zip(full, rvecs, tvecs):
-                rr = reprojection_residuals([d], K, dist, r[None], t[None])[0]
-                new_masks.append(np.linalg.norm(rr, axis=1) <= limit)
+            new_masks = [np.linalg.norm(r, axis=1) <= limit for r in res]
             if all(np.array_equal(a, b) for a, b in zip(masks, new_masks)):
                 break
             masks = new_masks
@@ -292,8 +287,3 @@ def _size_hint(board: BoardSpec, bad: Sequence[DetectionFailure]) -> str | None:
     if not sizes:
         return None
     return board_size_hint(board, min(sizes, key=lambda s: s[0]))
-
-
-def failures_summary(results: Sequence[Detection | DetectionFailure]) -> list[str]:
-    """One line per failed image."""
-    return [f"{r.source}: {r.reason}" for r in results if isinstance(r, DetectionFailure)]

@@ -46,10 +46,9 @@ def find_board(board: str | os.PathLike[str] | None, session: str | os.PathLike[
 
 def rig_from_intrinsics(result: IntrinsicsResult, figures: dict | None = None) -> Rig:
     """A rig.json holding the intrinsics (and their quality figures)."""
-    quality = {"intrinsics": {k: v for k, v in (figures or {}).items() if k not in ("per_view_rms_px",)}} if figures else {}
-    quality.setdefault("intrinsics", {})["rms_px"] = result.rms_px
-    quality["intrinsics"]["n_views"] = result.n_views
-    return Rig(size=tuple(result.image_size), K=result.K.tolist(), dist=result.dist.tolist(), model=result.model, quality=quality)
+    intrinsics = {k: v for k, v in (figures or {}).items() if k != "per_view_rms_px"}
+    intrinsics.update(rms_px=result.rms_px, n_views=result.n_views)
+    return Rig(size=tuple(result.image_size), K=result.K.tolist(), dist=result.dist.tolist(), model=result.model, quality={"intrinsics": intrinsics})
 
 
 def run_intrinsics(
@@ -201,7 +200,6 @@ def run_check(
     scenes = sorted(p for p in rect_root.iterdir() if p.is_dir() and (p / "L.png").is_file()) if rect_root.is_dir() else []
     if scenes:
         per = {}
-        dys = []
         first = None
         for d in scenes[:max_scenes]:
             ims = [cv2.imread(os.fspath(d / f"{n}.png"), cv2.IMREAD_COLOR) for n in ("L", "R1", "R2")]
@@ -209,7 +207,6 @@ def run_check(
                 continue
             first = first or ims
             per[d.name] = check_scene_features(ims)
-            dys.append(per[d.name])
         report["scene_views"] = {"scenes": per}
         if first is not None and picture is not False:
             pic_path = Path(picture) if picture else rect_root / "epipolar_check.png"

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mbrig.calibrate.coverage import COVERAGE_RANGES, coverage_progress, view_coverage
+from mbrig.calibrate.coverage import coverage_progress, view_coverage
 from mbrig.calibrate.detect import Detection
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_detections, estimated_dist_mask
 
@@ -184,10 +184,6 @@ def corner_coverage(detections: Sequence[Detection], size: tuple[int, int], nx: 
             if not inz.any():
                 gaps.append(f"no corners near the {_ZONE_NAMES[zy][zx]}")
     return {"cells": grid.tolist(), "fraction": float((grid > 0).mean()), "gaps": gaps}
-
-
-#: The ROS ranges (kept under this name; the definition lives in :mod:`mbrig.calibrate.coverage`).
-ROS_RANGES = COVERAGE_RANGES
 
 
 def ros_coverage(detections: Sequence[Detection]) -> dict:

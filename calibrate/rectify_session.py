@@ -167,9 +167,12 @@ def rectify_session(
     redo_all = force or previous is None or previous.get("rig_sha256") != stamp["rig_sha256"]
     if previous is not None and redo_all and not force:
         log.warning("%s: the rig changed since the last rectification; redoing every scene", session)
+    if redo_all:  # before the new stamp: a scene without L.png (written last) is redone, even after an interrupted run
+        for j in jobs:
+            (out_root / j.name / "L.png").unlink(missing_ok=True)
     atomic_write_json(stamp_path, stamp)
     rectifier = Rectifier(rect)
-    todo = [j for j in jobs if redo_all or not all(p.is_file() for p in _outputs(j, out_root / j.name, rectifier.names))]
+    todo = [j for j in jobs if not all(p.is_file() for p in _outputs(j, out_root / j.name, rectifier.names))]
     workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
     bar = None
     if progress:
@@ -219,6 +222,11 @@ def check_board_views(rect: Rectification, views: Sequence[tuple[int, Detection]
 
     Corners are rectified with each view's rotation; dy = y_view - y_ref per common id.
     """
+    return dy_stats(_board_dys(rect, views, ref))
+
+
+def _board_dys(rect: Rectification, views: Sequence[tuple[int, Detection]], ref: int = 0) -> np.ndarray:
+    """The raw dy (px) behind :func:`check_board_views`, one per corner id shared with the reference."""
     by_view = {i: d for i, d in views}
     if ref not in by_view:
         raise CalibrationError("the reference view has no detection")
@@ -232,7 +240,7 @@ def check_board_views(rect: Rectification, views: Sequence[tuple[int, Detection]
         for n, k in enumerate(d.ids):
             if int(k) in ref_ids:
                 dys.append(r[n, 1] - r_ref[ref_ids[int(k)], 1])
-    return dy_stats(np.array(dys))
+    return np.array(dys)
 
 
 def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, rig, board: BoardSpec, workers: int | None = None) -> dict:
@@ -258,13 +266,9 @@ def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, r
         else:
             rots = [np.eye(3)] * len(pos)
         sub = replace(rect, view_rotations=tuple(rots))
-        stats = check_board_views(sub, [(0, results[ref_k])] + [(n + 1, results[k]) for n, k in enumerate(others)])
-        per[f"{cap:04d}"] = stats
-        r_ref = rectify_points(sub, 0, results[ref_k].corners_px)
-        ref_ids = {int(k): n for n, k in enumerate(results[ref_k].ids)}
-        for n, k in enumerate(others):
-            r = rectify_points(sub, n + 1, results[k].corners_px)
-            dys_all += [r[m, 1] - r_ref[ref_ids[int(i)], 1] for m, i in enumerate(results[k].ids) if int(i) in ref_ids]
+        dys = _board_dys(sub, [(0, results[ref_k])] + [(n + 1, results[k]) for n, k in enumerate(others)])
+        per[f"{cap:04d}"] = dy_stats(dys)
+        dys_all += dys.tolist()
     if not per:
         raise CalibrationError(f"{session}: no stage capture with the board found in two views; nothing to check")
     return {"kind": "board corners", **dy_stats(np.array(dys_all)), "captures": per}

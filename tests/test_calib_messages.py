@@ -93,3 +93,18 @@ def test_messages_stay_one_line_for_an_unknown_session():
     with pytest.raises(CalibrationError) as e:
         rectification_from_rig(rig)
     assert "mbrig calibrate stage" in _message(e)
+
+
+def test_check_reports_a_broken_session_board_spec(tmp_path, capsys):
+    S = tmp_path / "S3"
+    _intrinsics_only(S)
+    (S / "board.toml").write_text("squares_x = 2\n")
+    assert main(["rectify", str(S), "--check"]) == 2  # not silently checked without the board
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(S / "board.toml") in err and "Traceback" not in err
+
+
+def test_bench_rectify_rejects_bad_sizes_in_one_line(capsys):
+    assert main(["bench", "rectify", "--repeats", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--repeats" in err and "Traceback" not in err

@@ -99,6 +99,19 @@ def test_rectify_resumes_and_redoes_on_rig_change(session, tmp_path):
     assert run_rectify(S, workers=2)["done"] == 2
 
 
+def test_an_interrupted_redo_does_not_keep_scenes_of_the_old_rig(session, tmp_path):
+    S = tmp_path / "S"
+    shutil.copytree(session["path"], S)
+    rig = load_rig(S / "rig.json")
+    save_rig(rig.with_(alpha=1.0), S / "rig.json")  # a different rig file: every scene must be redone
+    good = (S / "scenes" / "0001" / "pos1.png").read_bytes()
+    (S / "scenes" / "0001" / "pos1.png").write_bytes(b"garbage")
+    with pytest.raises(CalibrationError):  # stops at scene 0001 (0000 is done with the new rig)
+        run_rectify(S, workers=1)
+    (S / "scenes" / "0001" / "pos1.png").write_bytes(good)
+    assert run_rectify(S, workers=1) == {"done": 1, "skipped": 1, "total": 2, "out": str(S / "rectified")}
+
+
 def test_bad_inputs_name_the_file(session, tmp_path):
     S = tmp_path / "S"
     shutil.copytree(session["path"], S)

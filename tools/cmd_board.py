@@ -106,15 +106,13 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if cmd == "detect":
         from mbrig.calibrate.board import load_board_spec
-        from mbrig.calibrate.detect import Detection, detect_images
-
-        from mbrig.calibrate.detect import expand_images
+        from mbrig.calibrate.detect import Detection, detect_images, expand_images
 
         spec = load_board_spec(args.spec)
         images = []  # a folder (or a session folder) stands for its images
         for name in args.images:
             images.extend(expand_images(name) if Path(name).is_dir() else [name])
-        results = detect_images(images, spec)
+        results = detect_images(images, spec, progress=True)
         n_ok = 0
         for r in results:
             if isinstance(r, Detection):

@@ -44,7 +44,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--positions", help="the scenes' capture plan in mm, e.g. 0,2,10 (default: session.json; needed before any scene is captured)")
     p.add_argument("--alpha", type=float, default=0.0, help="rectification crop: 0 = only valid pixels (default), 1 = keep all")
     p.add_argument("--rotations", choices=("after", "joint", "none"), default="after", help="stage rotations: fitted after the translation (default), jointly (board captures at several distances), or not at all")
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None, help="detection threads (default: all cores)")
 
 
 def _positions(text: str | None) -> list[float] | None:

@@ -38,18 +38,18 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.errors import CalibrationError
+    from mbrig.calibrate.errors import BoardSpecError, CalibrationError
     from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
 
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers must be >= 1, got {args.workers}")
     if args.check:
-        board = None
         try:
             board = find_board(args.board, args.session)
-        except CalibrationError:
-            if args.board:
-                raise
+        except BoardSpecError:  # a spec that is there but unreadable or wrong (--board or SESSION/board.toml)
+            raise
+        except CalibrationError:  # no spec at all: only the rectified scenes are checked
+            board = None
         report = run_check(args.session, rig_path=args.calib, board=board, picture=args.picture)
         cv = report.get("calibration_views")
         if cv:

@@ -65,7 +65,10 @@ def _bare_loop(jobs, maps, out_root: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mbrig.calibrate.rectify_session import Rectifier, rectify_session, scene_jobs
+    from mbrig.errors import UsageError
 
+    if min(args.scenes, args.workers, args.repeats) < 1 or min(args.width, args.height) < 16:
+        raise UsageError("--scenes, --workers and --repeats must be >= 1 and --width/--height >= 16")
     size = (args.width, args.height)
     root = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="mbrig-bench-rectify-"))
     try:
