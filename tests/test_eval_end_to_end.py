@@ -219,3 +219,13 @@ def test_focal_length_is_taken_at_the_evaluation_resolution(layered, tmp_path):
     want = compute_depth_errors(gt[m], np.full(m.sum(), 0.18))
     one = evaluate_models(model, [s0], ranges[:1], figure_scenes=0).rows[0]
     assert one.metrics["abs_rel"] == pytest.approx(want["abs_rel"], rel=1e-6)
+
+
+def test_runs_of_one_name_are_labelled_by_path(tmp_path):
+    from mbrig.train.eval_report import evaluate_runs
+
+    session = write_layered_set(tmp_path / "s", 2, size=(W, H), seed=1)
+    runs = [_write_run(tmp_path / d / "run", ModelConfig(kind="multi", encoder="resnet18")) for d in ("a", "b")]
+    report = evaluate_runs(runs, [session], tmp_path / "eval", split="all", figure_scenes=0)
+    assert report.result.models == [str(r) for r in runs]
+    assert {row.label for row in report.result.rows} == {str(r) for r in runs}

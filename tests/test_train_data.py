@@ -186,6 +186,16 @@ def test_corrupt_image_and_fingerprint(tmp_path, layered):
         D.TripletDataset([], 32, 64)
 
 
+def test_views_of_different_sizes_are_refused_before_resizing(tmp_path, layered):
+    sess = tmp_path / "s"
+    shutil.copytree(layered, sess)
+    scenes = D.discover_scenes(sess)
+    r2 = cv2.imread(str(scenes[0].R2))
+    cv2.imwrite(str(scenes[0].R2), cv2.resize(r2, (r2.shape[1] // 2, r2.shape[0] // 2)))
+    with pytest.raises(DatasetError, match=r"differ in size \(192x96, 192x96, 96x48 px\)"):
+        D.TripletDataset(scenes, 32, 64)[0]
+
+
 def test_depth_png_millimetres():
     d = np.array([[0.5, 0.0, np.inf], [np.nan, 1.2344, 70.0]])
     mm = depth_to_png_mm(d)

@@ -56,6 +56,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from mbrig.tools.demo_pipeline import DemoConfig, run_demo
     from mbrig.tools.depth_experiment import replace_budget
+    from mbrig.train.config import input_multiple
 
     for name in ("scenes", "epochs", "threads"):
         v = getattr(args, name)
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                             height=size[0] if size else None, width=size[1] if size else None)
     if args.encoder == "vgg" and size is None:  # VGG needs sides divisible by 128
         budget = replace_budget(budget, height=128, width=256)
-    multiple = 128 if budget.encoder == "vgg" else 32
+    multiple = input_multiple(budget.encoder)
     if budget.height % multiple or budget.width % multiple:
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides divisible "
                          f"by {multiple}")

@@ -64,14 +64,11 @@ def parse_baselines(text: str | None) -> tuple[float, float] | None:
 
 
 def pick_device(name: str) -> str:
-    """``auto`` -> cuda when present, else cpu."""
-    import torch
+    """``auto`` -> cuda when present, else cpu; an unknown name or CUDA where there is none is an
+    error (:func:`mbrig.train.distributed.pick_device`, the trainer's rule)."""
+    from mbrig.train.distributed import pick_device as _pick
 
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {name}: no CUDA device here; use --device cpu")
-    return name
+    return str(_pick(name))
 
 
 def add_model_options(p: argparse.ArgumentParser) -> None:

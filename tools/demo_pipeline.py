@@ -180,14 +180,10 @@ class _Demo:
         from mbrig.capture.calib_capture import IntrinsicsCapture, capture_stage_calibration, open_calib_session
         from mbrig.capture.camera import CameraSettings
         from mbrig.capture.engine import CaptureEngine
-
-        try:
-            from mbrig.capture.session_run import open_scene_session, run_scenes
-        except ImportError:  # before the capture package split them out of engine.py
-            from mbrig.capture.engine import open_scene_session, run_scenes  # type: ignore[attr-defined,no-redef]
         from mbrig.capture.plan import CapturePlan, parse_positions
         from mbrig.capture.rig import SimRigConfig, open_sim_rig
         from mbrig.capture.session_folder import SessionFolder
+        from mbrig.capture.session_run import open_scene_session, run_scenes
 
         cfg, say = self.cfg, self.say
         folder = SessionFolder(self.session)

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mbrig.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from mbrig.fileio import atomic_write_bytes, atomic_write_json
 
 __all__ = [
     "ModelSpec",
@@ -175,35 +175,33 @@ def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequ
 
 def evaluate_runs(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], split_file: Path, out_dir: Path, *,
                   ranges: str = "small-objects", pp: bool = True, figure_scenes: int = 2, device: str = "auto",
-                  title: str = "Evaluation") -> EvalOutcome:
-    """Evaluate the runs on the test scenes of ``split_file``: eval.md, eval.csv, qualitative.png,
-    metrics_table.png in ``out_dir``."""
-    import torch
-
-    from mbrig.train.eval_figure import write_figure
-    from mbrig.train.evaluate import evaluate_models, format_markdown, select_scenes, write_csv
+                  title: str = "Evaluation", progress: bool = False) -> EvalOutcome:
+    """Evaluate the runs on the test scenes of ``split_file`` (:func:`mbrig.train.eval_report.evaluate_runs`:
+    eval.md, eval.csv, qualitative.png), plus metrics_table.png, in ``out_dir``; ``progress``: a bar over
+    the scenes."""
+    from mbrig.tools.cmd_eval import pick_device
+    from mbrig.train import eval_report
     from mbrig.train.metrics import parse_ranges
     from mbrig.train.predict import load_model
 
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = pick_device(device)
     out_dir = Path(out_dir)
     models = [load_model(r.run_dir, device=device, label=r.spec.name) for r in runs]
-    scenes = select_scenes([str(s) for s in sessions], "test", split_file)
-    with torch.no_grad():
-        result = evaluate_models(models, scenes, parse_ranges(ranges), pp_modes=(False, True) if pp else (False,),
-                                 figure_scenes=figure_scenes)
-    table = format_markdown(result)
-    notes = list(result.notes)
-    files: dict[str, Path] = {}
-    files["eval.md"] = atomic_write_text(out_dir / "eval.md", f"# {title} (test split, {len(scenes)} scenes)\n\n{table}\n"
-                                         + "".join(f"- {n}\n" for n in notes))
-    files["eval.csv"] = write_csv(result, out_dir / "eval.csv")
-    files["metrics_table.png"] = metrics_table_png(result, out_dir / "metrics_table.png", title=title)
-    if result.figure_samples:
-        files["qualitative.png"] = write_figure(result.figure_samples, [f"{m.label} ({m.description})" for m in models],
-                                                out_dir / "qualitative.png")
-    return EvalOutcome(result, table, files, notes)
+    report = eval_report.evaluate_runs(models, [str(s) for s in sessions], out_dir, split="test", split_file=split_file,
+                                       ranges=parse_ranges(ranges), pp=pp, figure_scenes=figure_scenes, title=title,
+                                       progress=_scene_bar if progress else None)
+    files: dict[str, Path] = {"eval.md": report.md_path, "eval.csv": report.csv_path,
+                              "metrics_table.png": metrics_table_png(report.result, out_dir / "metrics_table.png",
+                                                                     title=title)}
+    if report.figure_path is not None:
+        files["qualitative.png"] = report.figure_path
+    return EvalOutcome(report.result, report.markdown, files, list(report.result.notes))
+
+
+def _scene_bar(it):
+    from tqdm import tqdm
+
+    return tqdm(it, desc="eval", unit="scene", leave=False)
 
 
 def full_range_comparison(result: Any, pp: bool = False) -> dict[str, Any] | None:

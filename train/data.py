@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from mbrig.fileio import atomic_write_json
+from mbrig.fileio import atomic_write_json, sha256_file
 from mbrig.train.errors import DatasetError
 from mbrig.train.geometry import RigInfo, parse_rig
 
@@ -132,7 +132,7 @@ def read_rig_info(session: str | Path) -> RigInfo:
     rig = _read_json(rig_path) or {}
     stamp = _read_json(session / "rectified" / "rectify.json") or {}
     if (rig and stamp.get("rig_sha256") and str(session) not in _STALE_WARNED
-            and stamp["rig_sha256"] != hashlib.sha256(rig_path.read_bytes()).hexdigest()):
+            and stamp["rig_sha256"] != sha256_file(rig_path)):
         _STALE_WARNED.add(str(session))
         log.warning("%s: rig.json changed since `mbrig rectify` ran: the rectified views are from the old calibration; "
                     "run `mbrig rectify %s` again", session, session)
@@ -345,12 +345,11 @@ class TripletDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         s = self.scenes[index]
-        views = []
-        for p in (s.L, s.R1, s.R2):
-            img = read_rgb(p)
-            views.append(_resize(img, self.width, self.height).astype(np.float32) * np.float32(1 / 255))
-        if views[0].shape != views[1].shape or views[0].shape != views[2].shape:
-            raise DatasetError(f"{s.L.parent}: views of different sizes")
+        raw = [read_rgb(p) for p in (s.L, s.R1, s.R2)]
+        if not raw[0].shape == raw[1].shape == raw[2].shape:  # checked before resizing, which would hide it
+            sizes = ", ".join(f"{r.shape[1]}x{r.shape[0]}" for r in raw)
+            raise DatasetError(f"{s.L.parent}: L, R1 and R2 differ in size ({sizes} px); re-run `mbrig rectify {s.session}`")
+        views = [_resize(img, self.width, self.height).astype(np.float32) * np.float32(1 / 255) for img in raw]
         if self.augment:
             views, _ = color_augment(views, sample_rng(self.seed, self.epoch, index), **self.aug)
         item: dict[str, Any] = {v: torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))

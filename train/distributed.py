@@ -54,7 +54,10 @@ def pick_device(preference: str, local_rank: int = 0) -> torch.device:
         if preference == "cuda":
             n = torch.cuda.device_count()
             return torch.device("cuda", local_rank % n)
-        return torch.device(preference)
+        try:
+            return torch.device(preference)
+        except RuntimeError:
+            raise TrainError(f"device {preference!r} is unknown; use auto, cpu, cuda or cuda:N") from None
     if preference != "cpu":
         raise TrainError(f"device {preference!r} is unknown; use auto, cpu, cuda or cuda:N")
     return torch.device("cpu")

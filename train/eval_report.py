@@ -7,6 +7,7 @@ benchmark): load each run's inference graph, pick the scenes of a split, evaluat
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
@@ -74,11 +75,13 @@ def evaluate_runs(
     fx_px: float | None = None,
     baselines_mm: Sequence[float] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+    title: str = "Evaluation",
 ) -> EvalReport:
     """Evaluate run folders / checkpoint files (or loaded models) and write the report files.
 
     Split: ``split_file``, else the first run's ``split.json`` (the trainer writes it), else the
     trainer's seeded split with the first run's settings; ``split="all"`` takes every scene.
+    ``title`` heads eval.md.
     """
     from mbrig.train.eval_figure import write_figure
 
@@ -87,7 +90,7 @@ def evaluate_runs(
     models = [r if isinstance(r, LoadedModel) else load_model(r, device=device) for r in runs]
     labels = [m.label for m in models]
     if len(set(labels)) < len(labels):  # two runs of one name: label them by path
-        models = [m if isinstance(r, LoadedModel) else load_model(r, device=device, label=str(r))
+        models = [m if isinstance(r, LoadedModel) else dataclasses.replace(m, label=str(r))
                   for m, r in zip(models, runs)]
     auto_split = None
     if split_file is None and split != "all" and not isinstance(runs[0], LoadedModel):
@@ -110,7 +113,7 @@ def evaluate_runs(
     out = Path(out_dir)
     notes = "".join(f"- {n}\n" for n in result.notes)
     split_note = f"split file {used}" if used is not None else ("all scenes" if split == "all" else "the run's seeded split")
-    md_path = atomic_write_text(out / "eval.md", f"# Evaluation ({split} split: {split_note}, {len(scenes)} scenes)\n\n"
+    md_path = atomic_write_text(out / "eval.md", f"# {title} ({split} split: {split_note}, {len(scenes)} scenes)\n\n"
                                                  f"{table}\n{notes}")
     csv_path = write_csv(result, out / "eval.csv")
     fig = None

@@ -122,25 +122,11 @@ def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = 
         results = [render(scene, float(p)) for p in positions_mm]
         return [r.image for r in results], results[0].depth
 
-    K = _scene_K(scene_at(start))
+    K = scene_at(start).camera.K
     _write_session_files(out, positions_mm, K, (width, height), f"virtual rig, preset {preset}",
                          {"preset": preset, "seed": seed})
     _make_scenes(out, n_scenes, start, make, progress)
     return out
-
-
-def _scene_K(scene) -> np.ndarray:
-    """The 3x3 intrinsics of a virtual-rig scene, whatever the attribute is called."""
-    cam = getattr(scene, "camera", scene)
-    for name in ("K", "camera_matrix", "matrix"):
-        k = getattr(cam, name, None)
-        if callable(k):
-            k = k()
-        if k is not None and np.asarray(k).shape == (3, 3):
-            return np.asarray(k, dtype=float)
-    intr = getattr(cam, "intrinsics", cam)
-    fx, fy, cx, cy = (float(getattr(intr, n)) for n in ("fx", "fy", "cx", "cy"))
-    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=float)
 
 
 # ----------------------------------------------------------------------------------- layered planes

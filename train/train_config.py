@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.errors import TrainError
 
-__all__ = ["DataConfig", "OptimConfig", "TrainConfig", "lr_factor"]
+__all__ = ["DataConfig", "OptimConfig", "TrainConfig", "lr_factor", "step_lr_factor"]
 
 
 def _pair(value: Any, name: str) -> tuple[float, float]:
@@ -107,12 +108,16 @@ class OptimConfig:
 
 def lr_factor(step: int, total_steps: int, optim: OptimConfig) -> float:
     """The learning-rate factor at ``step`` (0-based) of ``total_steps``: 1, then the two factors."""
-    m0, m1 = optim.lr_milestones
-    if step < m0 * total_steps:
+    return step_lr_factor(step, total_steps, optim.lr_milestones, optim.lr_factors)
+
+
+def step_lr_factor(step: int, total_steps: int, milestones: Sequence[float], factors: Sequence[float]) -> float:
+    """:func:`lr_factor` from the milestones and factors themselves (the trainer's per-step schedule)."""
+    if step < milestones[0] * total_steps:
         return 1.0
-    if step < m1 * total_steps:
-        return optim.lr_factors[0]
-    return optim.lr_factors[1]
+    if step < milestones[1] * total_steps:
+        return factors[0]
+    return factors[1]
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, broadcas
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
 from mbrig.train.rig_config import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
 from mbrig.train.runlog import CsvLog, TensorBoardLog, disparity_picture, truncate_csv_after_step
-from mbrig.train.train_config import TrainConfig, lr_factor
+from mbrig.train.train_config import TrainConfig, step_lr_factor
 
 __all__ = ["RunSummary", "train", "resume", "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint",
            "StepSchedule"]
@@ -85,10 +85,7 @@ class StepSchedule:
         self.factors = [float(f) for f in factors]
 
     def __call__(self, step: int) -> float:
-        from mbrig.train.train_config import OptimConfig
-
-        return lr_factor(step, self.total_steps, OptimConfig(lr_milestones=tuple(self.milestones),
-                                                             lr_factors=tuple(self.factors)))
+        return step_lr_factor(step, self.total_steps, self.milestones, self.factors)
 
 
 @contextlib.contextmanager
@@ -140,11 +137,6 @@ def _batches(sampler: DistributedSampler, batch_size: int, skip: int) -> list[li
 
 def _all_finite(model: torch.nn.Module) -> bool:
     return bool(torch.stack([p.detach().isfinite().all() for p in model.parameters()]).all())
-
-
-def _outputs_finite(outputs: dict[str, list[torch.Tensor]]) -> bool:
-    flags = [t.detach().isfinite().all() for scales in outputs.values() for t in scales]
-    return bool(torch.stack(flags).all()) if flags else True
 
 
 def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
@@ -219,7 +211,7 @@ def train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out_dir: str | Path
 def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: DistInfo,
            ckpt: dict[str, Any] | None, split_file: str | Path | None, max_steps: int | None,
            progress: bool, allow_data_change: bool) -> RunSummary:
-    from mbrig.train.losses import compute_loss
+    from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS, compute_loss
     from mbrig.train.models import build_model
 
     t_start = time.perf_counter()
@@ -290,8 +282,6 @@ def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: D
         net = torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS
-
     loss_keys = list(MULTI_LOG_KEYS if cfg.model.kind == "multi" else SINGLE_LOG_KEYS)
     csv_log = CsvLog(out / "log.csv", ["epoch", "step", "learning_rate", *loss_keys, "images_per_s", "data_share"]) if info.is_main else None
     val_log = CsvLog(out / "val.csv", ["epoch", "step", "val_loss"]) if info.is_main else None
@@ -350,10 +340,8 @@ def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: D
                 batch = _to_device(batch, device, cfg.channels_last)
                 with torch.autocast(device.type, enabled=amp):
                     outputs = net(batch["L"])
-                if _outputs_finite(outputs):
-                    loss, logs = compute_loss(cfg.model, cfg.loss, outputs, batch)
-                else:  # NaN disparities cannot even be warped: report them as a NaN loss
-                    loss, logs = torch.full((), float("nan"), device=device), {}
+                # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
+                loss, logs = compute_loss(cfg.model, cfg.loss, outputs, batch)
                 reduced = all_reduce_mean(torch.stack([loss.detach().float(),
                                                        torch.tensor(float(stop_flag[0]), device=device)]), info)
                 mean_loss = float(reduced[0])

@@ -94,6 +94,7 @@ def _settings(args: argparse.Namespace) -> tuple[str, int, int, Any, list[Any]]:
     import torch
 
     from mbrig.tools.depth_experiment import MODELS_ALL, TrainBudget, replace_budget
+    from mbrig.train.config import input_multiple
 
     if args.tiny:
         name = "tiny"
@@ -114,7 +115,7 @@ def _settings(args: argparse.Namespace) -> tuple[str, int, int, Any, list[Any]]:
     budget = dataclasses.replace(budget, near_m=near_m or None)
     if budget.epochs < 1 or budget.batch < 1:
         raise UsageError("--epochs and --batch must be >= 1")
-    multiple = 128 if budget.encoder == "vgg" else 32
+    multiple = input_multiple(budget.encoder)
     if budget.height % multiple or budget.width % multiple:
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides "
                          f"divisible by {multiple}")
@@ -185,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     outcome = evaluate_runs(runs, [data], split, out / "eval", ranges=args.preset, pp=True, figure_scenes=2,
-                            device=budget.device, title=f"bench depth ({args.preset}, budget {name})")
+                            device=budget.device, title=f"bench depth ({args.preset}, budget {name})",
+                            progress=progress)
     t_eval = time.perf_counter() - t2
     print("")
     print(outcome.table_md)

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -68,8 +70,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _load() -> str:
-    import os
-
     try:
         return "load average %.1f on %d cores" % (os.getloadavg()[0], os.cpu_count() or 0)
     except OSError:
@@ -78,9 +78,6 @@ def _load() -> str:
 
 def _replicate(session: Path, distinct: int, needed: int) -> None:
     """Hard-link (copy where links fail) the distinct scene folders until ``needed`` exist."""
-    import os
-    import shutil
-
     rect = session / "rectified"
     for j in range(distinct, needed):
         dst = rect / f"{j:04d}"
@@ -157,8 +154,6 @@ def run(args: argparse.Namespace) -> int:
                                   amp=args.amp, channels_last=args.channels_last, log_every_steps=1000)
                 out = root / f"run_{kind}_{h}x{w}"
                 if out.exists():
-                    import shutil
-
                     shutil.rmtree(out)
                 s = train(cfg, [session], out, max_steps=args.steps + 1, progress=False)
                 step_s = batch / s.images_per_s if s.images_per_s > 0 else float("nan")
@@ -169,8 +164,6 @@ def run(args: argparse.Namespace) -> int:
                       f"decode+resize alone {1000 * decode_s:.0f} ms/image = {100 * serial_share:.1f} % of a step "
                       "without workers")
                 if not args.keep:
-                    import shutil
-
                     shutil.rmtree(out, ignore_errors=True)
     if len(models) == 2:
         for h, w in sizes:
