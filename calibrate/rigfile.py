@@ -27,7 +27,7 @@ import numpy as np
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.fileio import atomic_write_json, atomic_write_text
 
-__all__ = ["RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
+__all__ = ["RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
 
 RIG_FORMAT = "mbrig-rig"
 RIG_VERSION = 1
@@ -129,13 +129,17 @@ def load_rig(path: str | os.PathLike[str]) -> Rig:
         raise CalibrationError(_no_rig_message(path)) from exc
     except (OSError, ValueError) as exc:
         raise CalibrationError(f"{path}: not a readable rig.json ({exc}); recalibrate to rewrite it") from exc
+    return rig_from_dict(data, path)
+
+
+def rig_from_dict(data: Any, path: str | os.PathLike[str] = "rig.json") -> Rig:
+    """Check the parsed contents of a rig.json and build its :class:`Rig`; errors name ``path``."""
     if not isinstance(data, dict) or data.get("format") != RIG_FORMAT:
         raise CalibrationError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\")")
     version = data.get("version")
     if not isinstance(version, int) or version > RIG_VERSION:
         raise CalibrationError(f"{path}: rig file version {version!r}; this mbrig reads up to version {RIG_VERSION}: upgrade mbrig")
-    data.pop("format")
-    known = set(Rig.__dataclass_fields__)
+    known = set(Rig.__dataclass_fields__)  # "format" and unknown keys dropped
     data = {k: v for k, v in data.items() if k in known}
     try:
         rig = Rig(**data)

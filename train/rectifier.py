@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -61,21 +60,14 @@ class Rectifier:
         """The calibration package's own maps of view 0 (mirroring included) for an mbrig rig.json."""
         if rig.get("format") != "mbrig-rig":
             return None
-        try:
-            from dataclasses import fields
+        from mbrig.calibrate.errors import CalibrationError
+        from mbrig.calibrate.rectify import rectification_from_rig, view_maps
+        from mbrig.calibrate.rigfile import rig_from_dict
 
-            from mbrig.calibrate.rectify import rectification_from_rig, view_maps
-            from mbrig.calibrate.rigfile import Rig
-        except ImportError:  # pragma: no cover - the calibration package is part of mbrig
-            return None
-        known = {f.name for f in fields(Rig)}
-        data = {k: v for k, v in rig.items() if k in known}
         try:
-            r = Rig(**data)
-            r = replace(r, size=tuple(int(v) for v in r.size),
-                        rect_size=tuple(int(v) for v in r.rect_size) if r.rect_size is not None else None)
-        except (TypeError, ValueError) as exc:
-            raise DatasetError(f"{self.source}: malformed rig file ({exc}); recalibrate to rewrite it") from None
+            r = rig_from_dict(dict(rig), self.source)
+        except CalibrationError as exc:
+            raise DatasetError(str(exc)) from None
         src = Path(self.source)
         session = src.parent if src.name == "rig.json" and src.parent.joinpath("session.json").is_file() else None
         m1, m2 = view_maps(rectification_from_rig(r, rig_path=src if src.is_file() else None, session=session),
