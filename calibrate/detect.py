@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.errors import CalibrationError
 
 __all__ = [

@@ -4,12 +4,8 @@ from __future__ import annotations
 
 from mbrig.errors import MbrigError
 
-__all__ = ["CalibrationError", "BoardSpecError"]
+__all__ = ["CalibrationError"]
 
 
 class CalibrationError(MbrigError):
     """Calibration or rectification cannot go on; the message names the file and what to do."""
-
-
-class BoardSpecError(CalibrationError):
-    """A board spec file is missing, malformed or inconsistent."""

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import MIN_CORNERS, Detection, DetectionFailure, detect_images, split_results
 from mbrig.calibrate.errors import CalibrationError
 

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec, load_board_spec
+from mbrig.formats.board import BoardSpec, load_board_spec
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from mbrig.calibrate.rectify import compute_rectification, rectification_from_rig
-from mbrig.calibrate.rigfile import Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
+from mbrig.formats.rigfile import Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
 from mbrig.calibrate.stage_axis import StageResult, calibrate_stage
 from mbrig.fileio import atomic_write_image, atomic_write_json
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.calibrate.rigfile import Rig
+from mbrig.formats.rigfile import Rig
 
 __all__ = ["float_maps", "Rectification", "compute_rectification", "rectification_from_rig", "rectify_points", "view_maps", "depth_factor_map", "VIEW_NAMES"]
 

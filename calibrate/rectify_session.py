@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import Detection, detect_images
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.rectify import VIEW_NAMES, Rectification, depth_factor_map, float_maps, rectify_points, view_maps
@@ -49,7 +49,7 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
     session = Path(session)
     jobs: list[SceneJob] = []
     if (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-        from mbrig.capture.session_folder import SessionFolder
+        from mbrig.formats.session import SessionFolder
 
         folder = SessionFolder(session)
         for i in folder.completed_scenes():

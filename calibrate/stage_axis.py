@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import Detection, DetectionFailure, detect_images
 from mbrig.calibrate.errors import CalibrationError
 
@@ -141,7 +141,7 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
         raise CalibrationError(f"{session}: no calib/stage/ captures; run `mbrig capture stage --out {session}` first (board fixed, camera moved)")
     ids: list[int]
     if (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-        from mbrig.capture.session_folder import SessionFolder
+        from mbrig.formats.session import SessionFolder
 
         ids = SessionFolder(session).stage_captures()
     else:

@@ -1,6 +1,6 @@
 """Devices and the capture loop: the ``Stage`` and ``Camera`` interfaces, the Zaber ASCII
-driver, the OpenCV webcam driver, capture sessions, and (in ``mbrig.capture.sim``) the
-virtual rig that implements the same interfaces."""
+driver, the OpenCV webcam driver and capture sessions. The virtual rig that implements the same
+interfaces is ``mbrig.sim``, a layer above."""
 
 from __future__ import annotations
 

@@ -25,14 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.coverage import COVERAGE_DEFINITION, COVERAGE_RANGES, coverage_progress, sample_distance, view_coverage
 from mbrig.capture.camera import Camera, grab_average
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.session_run import check_same_camera, software_versions
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan, ViewEvent
-from mbrig.capture.session_folder import SessionFolder, utc_now
+from mbrig.formats.session import SessionFolder, utc_now
 from mbrig.fileio import atomic_write_image, atomic_write_json, sha256_file
 
 __all__ = [

@@ -1,7 +1,7 @@
 """The ``Camera`` interface that the capture session uses.
 
 Implemented by the OpenCV webcam driver (``mbrig.capture.opencv_camera``) and by the virtual
-camera of the virtual rig (``mbrig.capture.sim``). Frames are HxWx3 ``uint8`` in OpenCV's BGR
+camera of the virtual rig (``mbrig.sim``). Frames are HxWx3 ``uint8`` in OpenCV's BGR
 order.
 """
 

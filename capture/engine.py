@@ -25,7 +25,7 @@ import numpy as np
 from mbrig.capture.camera import Camera, grab_average
 from mbrig.capture.errors import CameraError, CaptureError, StageError
 from mbrig.capture.plan import CapturePlan, ViewEvent, format_positions
-from mbrig.capture.session_folder import SessionFolder, utc_now
+from mbrig.formats.session import SessionFolder, utc_now
 from mbrig.capture.stage import Stage
 from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, fsync_dir, sha256_file
 

@@ -12,7 +12,7 @@ import numpy as np
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan
-from mbrig.capture.session_folder import SessionFolder, utc_now
+from mbrig.formats.session import SessionFolder, utc_now
 
 __all__ = ["open_scene_session", "run_scenes", "software_versions", "check_same_camera"]
 

@@ -14,10 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.coverage import COVERAGE_DEFINITION, board_rectangle, coverage_progress, view_coverage
 from mbrig.calibrate.quality import assess, ros_coverage
-from mbrig.calibrate.synthetic import TrueCamera, project_board, random_board_poses
+from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses
 from mbrig.capture.calib_capture import Coverage, board_sample
 
 BOARD = BoardSpec()
@@ -141,9 +141,9 @@ def test_report_verdict_uses_the_shared_figures():
 def test_resume_recomputes_samples_of_an_older_definition(tmp_path):
     """Frames kept by an older mbrig (outline-based samples, no definition tag) are re-measured."""
     from mbrig.calibrate.detect import Detection, detect_board
-    from mbrig.calibrate.synthetic import render_board
+    from mbrig.calibrate.board_views import render_board
     from mbrig.capture.calib_capture import IntrinsicsCapture
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
     from mbrig.fileio import atomic_write_image, atomic_write_json
 
     folder = SessionFolder(tmp_path / "S")

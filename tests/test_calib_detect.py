@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec, load_board_spec, save_board_spec
+from mbrig.formats.board import BoardSpec, load_board_spec, save_board_spec
 from mbrig.calibrate.detect import Detection, DetectionFailure, ImageReadError, detect_board, detect_images, expand_images, is_non_collinear, read_gray
-from mbrig.calibrate.errors import BoardSpecError, CalibrationError
-from mbrig.calibrate.synthetic import TrueCamera, noise_texture, project_board, random_board_poses, render_board
+from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.errors import BoardSpecError
+from mbrig.calibrate.board_views import TrueCamera, noise_texture, project_board, random_board_poses, render_board
 
 REAL = "charuco-photos-pycamset-cam3"
 REAL_BOARD = BoardSpec(20, 20, 4.0, 3.2, "DICT_4X4_1000", legacy=False)

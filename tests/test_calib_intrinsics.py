@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import Detection
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections, calibrate_intrinsics
 from mbrig.calibrate.quality import assess, corner_coverage, cross_validate, intrinsics_covariance, ros_coverage
-from mbrig.calibrate.synthetic import TrueCamera, project_board, random_board_poses, render_board
+from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, render_board
 from mbrig.fileio import atomic_write_image
 
 BOARD = BoardSpec()

@@ -8,9 +8,10 @@ import pytest
 
 from mbrig.calibrate.detect import expand_images
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.errors import RigFileError
 from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
 from mbrig.calibrate.rectify import rectification_from_rig
-from mbrig.calibrate.rigfile import Rig, load_rig, save_rig
+from mbrig.formats.rigfile import Rig, load_rig, save_rig
 from mbrig.calibrate.stage_axis import read_stage_captures
 from mbrig.tools.cli import main
 
@@ -33,16 +34,16 @@ def test_rig_without_stage_names_the_session_and_the_rig(tmp_path):
     S = tmp_path / "lab-2026-12-13"
     rig = _intrinsics_only(S)
     (S / "calib" / "stage").mkdir(parents=True)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         rectification_from_rig(rig, rig_path=S / "rig.json", session=S)
     assert f"`mbrig calibrate stage {S}`" in _message(e)
     other = tmp_path / "other" / "cam.json"
     other.parent.mkdir()
     save_rig(rig, other)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         rectification_from_rig(rig, rig_path=other, session=S)
     assert f"`mbrig calibrate stage {S} --rig {other}`" in _message(e)
-    with pytest.raises(CalibrationError) as e:  # only the rig file known: the session is its folder
+    with pytest.raises((CalibrationError, RigFileError)) as e:  # only the rig file known: the session is its folder
         rectification_from_rig(rig, rig_path=S / "rig.json")
     assert f"mbrig calibrate stage {S}" in _message(e)
 
@@ -50,12 +51,12 @@ def test_rig_without_stage_names_the_session_and_the_rig(tmp_path):
 def test_rectify_and_check_name_the_session(tmp_path, capsys):
     S = tmp_path / "S1"
     _intrinsics_only(S)
-    with pytest.raises(CalibrationError) as e:  # no stage views yet: capture them first
+    with pytest.raises((CalibrationError, RigFileError)) as e:  # no stage views yet: capture them first
         run_rectify(S)
     text = _message(e)
     assert f"`mbrig capture stage --out {S}`" in text and f"`mbrig calibrate stage {S}`" in text
     (S / "calib" / "stage").mkdir(parents=True)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         run_check(S)
     assert f"`mbrig calibrate stage {S}` first" in _message(e)
     assert main(["rectify", str(S)]) != 0
@@ -66,31 +67,31 @@ def test_rectify_and_check_name_the_session(tmp_path, capsys):
 def test_missing_captures_and_files_name_the_folder(tmp_path):
     S = tmp_path / "S2"
     S.mkdir()
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         read_stage_captures(S)
     assert f"`mbrig capture stage --out {S}`" in _message(e)
     (S / "calib" / "stage").mkdir(parents=True)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         read_stage_captures(S)
     assert f"`mbrig capture stage --out {S}`" in _message(e)
     (S / "calib" / "intrinsics").mkdir(parents=True)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         expand_images(S)
     assert f"`mbrig capture intrinsics --out {S}`" in _message(e)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         load_rig(S / "rig.json")
     assert f"`mbrig calibrate intrinsics {S}`" in _message(e)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         load_rig(S / "cam.json")
     assert "no rig file" in _message(e)
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         find_board(None, S)
     assert str(S) in _message(e)
 
 
 def test_messages_stay_one_line_for_an_unknown_session():
     rig = Rig(size=(640, 480), K=K, dist=list(np.zeros(5)))
-    with pytest.raises(CalibrationError) as e:
+    with pytest.raises((CalibrationError, RigFileError)) as e:
         rectification_from_rig(rig)
     assert "mbrig calibrate stage" in _message(e)
 

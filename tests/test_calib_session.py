@@ -8,11 +8,12 @@ import shutil
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec, save_board_spec
+from mbrig.formats.board import BoardSpec, save_board_spec
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.errors import RigFileError
 from mbrig.calibrate.pipeline import run_check, run_intrinsics, run_rectify, run_stage
-from mbrig.calibrate.rigfile import load_rig, read_opencv_yaml, save_rig
-from mbrig.calibrate.synthetic import TrueCamera, write_synthetic_session
+from mbrig.formats.rigfile import load_rig, read_opencv_yaml, save_rig
+from mbrig.calibrate.board_views import TrueCamera, write_synthetic_session
 from mbrig.tools.cli import main
 
 BOARD = BoardSpec()
@@ -27,7 +28,7 @@ def session(tmp_path_factory):
     rng = np.random.default_rng(17)
     write_synthetic_session(folder, CAM, BOARD, rng, n_intrinsics=20, n_stage_captures=3, n_scenes=2, axis_cam=AXIS, scale=SCALE, noise_dn=1.0, supersample=1)
     save_board_spec(BOARD, folder / "board.toml")
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
 
     images = SessionFolder(folder).intrinsics_images()
     intr, _, verdicts = run_intrinsics(images, BOARD, folder, workers=2)
@@ -129,9 +130,9 @@ def test_bad_inputs_name_the_file(session, tmp_path):
     with pytest.raises(CalibrationError, match=r"is calibrated for the positions .* were captured at"):
         run_rectify(S, rig_path=tmp_path / "other_plan.json", force=True, workers=1)
     (tmp_path / "bad.json").write_text('{"format": "mbrig-rig", "version": 9}')
-    with pytest.raises(CalibrationError, match="version 9"):
+    with pytest.raises(RigFileError, match="version 9"):
         load_rig(tmp_path / "bad.json")
-    with pytest.raises(CalibrationError, match="no rig file"):
+    with pytest.raises(RigFileError, match="no rig file"):
         load_rig(tmp_path / "none.json")
 
 

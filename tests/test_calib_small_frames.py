@@ -12,16 +12,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import DEFAULT_BOARD, BoardSpec
+from mbrig.formats.board import DEFAULT_BOARD, BoardSpec
 from mbrig.calibrate.detect import Detection, DetectionFailure, board_size_hint, detect_board, min_marker_px
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_intrinsics
 from mbrig.capture.calib_capture import IntrinsicsCapture
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CaptureError
-from mbrig.capture.session_folder import SessionFolder
-from mbrig.capture.sim import presets, render
-from mbrig.capture.sim.virtual_camera import VirtualCamera
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.scene import presets, render
+from mbrig.sim.virtual_camera import VirtualCamera
 from mbrig.fileio import atomic_write_image
 
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views, rotations_at
-from mbrig.calibrate.synthetic import TrueCamera, project_board, random_board_poses, stage_pose
+from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, stage_pose
 
 BOARD = BoardSpec()
 CAM = TrueCamera.default((1280, 720))

@@ -12,12 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import DEFAULT_BOARD
+from mbrig.formats.board import DEFAULT_BOARD
 from mbrig.calibrate.detect import Detection, detect_board
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views
 
-presets = pytest.importorskip("mbrig.capture.sim.presets")
-render = pytest.importorskip("mbrig.capture.sim.render")
+presets = pytest.importorskip("mbrig.sim.scene.presets")
+render = pytest.importorskip("mbrig.sim.scene.render")
 
 
 @pytest.mark.timeout(120)

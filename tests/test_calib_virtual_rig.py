@@ -1,4 +1,4 @@
-"""The calibration against the virtual rig's own renderer (mbrig.capture.sim): conventions agree.
+"""The calibration against the virtual rig's own renderer (mbrig.sim): conventions agree.
 
 The board scenes of the ``charuco`` preset are rendered at several stage positions with the
 rig's true camera, mount misalignment and noise; the stage fit must find the scene's stage
@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-sim_presets = pytest.importorskip("mbrig.capture.sim.presets")
-sim_render = pytest.importorskip("mbrig.capture.sim.render")
+sim_presets = pytest.importorskip("mbrig.sim.scene.presets")
+sim_render = pytest.importorskip("mbrig.sim.scene.render")
 
-from mbrig.calibrate.board import BoardSpec  # noqa: E402
+from mbrig.formats.board import BoardSpec  # noqa: E402
 from mbrig.calibrate.detect import Detection, detect_board  # noqa: E402
 from mbrig.calibrate.rectify import compute_rectification  # noqa: E402
 from mbrig.calibrate.rectify_session import check_board_views  # noqa: E402

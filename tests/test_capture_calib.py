@@ -9,14 +9,14 @@ import re
 
 import pytest
 
-from mbrig.calibrate.board import DEFAULT_BOARD
+from mbrig.formats.board import DEFAULT_BOARD
 from mbrig.capture.calib_capture import IntrinsicsCapture
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CaptureError
-from mbrig.capture.session_folder import SessionFolder
-from mbrig.capture.sim.presets import make_scene
-from mbrig.capture.sim.scene import Realism
-from mbrig.capture.sim.virtual_camera import VirtualCamera
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.scene.presets import make_scene
+from mbrig.sim.scene.model import Realism
+from mbrig.sim.virtual_camera import VirtualCamera
 
 SETTINGS = CameraSettings(width=640, height=480, fourcc="YUYV")
 

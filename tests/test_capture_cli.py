@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from mbrig.capture.session_folder import SessionFolder
+from mbrig.formats.session import SessionFolder
 from mbrig.fileio import sha256_file
 from mbrig.tools.cli import main
 
@@ -203,7 +203,7 @@ def test_real_rig_path_with_a_stage_on_a_pty_and_a_video_file(tmp_path, capsys):
     import cv2
     import numpy as np
 
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+    from mbrig.sim.zaber.simulator import ZaberSimulator
 
     video = tmp_path / "cam.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
@@ -241,7 +241,7 @@ def test_real_rig_soft_limits_and_microstep_override(tmp_path, capsys):
     import cv2
     import numpy as np
 
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+    from mbrig.sim.zaber.simulator import ZaberSimulator
     from mbrig.capture.zaber_profile import A_LSQ600D
 
     video = tmp_path / "cam.avi"
@@ -333,7 +333,7 @@ def test_an_unhomed_real_stage_is_refused_before_the_first_scene(tmp_path, capsy
     a new session folder is not left behind, an existing session is not touched."""
     import io
 
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+    from mbrig.sim.zaber.simulator import ZaberSimulator
 
     video = _video(tmp_path / "cam.avi", 40)
     out = tmp_path / "S"

@@ -19,8 +19,8 @@ from mbrig.capture.errors import CaptureError
 from mbrig.capture.opencv_camera import OpenCVCamera
 from mbrig.capture.plan import CapturePlan
 from mbrig.capture.rig import stage_record
-from mbrig.capture.session_folder import SessionFolder
-from mbrig.capture.sim.zaber_sim import ALL_FAULTS, ZaberSimulator
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.zaber.simulator import ALL_FAULTS, ZaberSimulator
 from mbrig.capture.zaber import ZaberStage
 
 TIME_SCALE = 50.0

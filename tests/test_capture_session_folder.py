@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from mbrig.capture.errors import CaptureError
+from mbrig.formats.errors import SessionFormatError
 from mbrig.capture.plan import CapturePlan, parse_positions
-from mbrig.capture.session_folder import SessionFolder
+from mbrig.formats.session import SessionFolder
 from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
 
 
@@ -78,7 +79,7 @@ def test_readers_follow_the_journal(folder):
     assert cv2.imread(str(views[2]))[0, 0, 0] == 12
     assert [p.name for p in folder.scene_depths(1)] == ["depth0.npy", "depth1.npy", "depth2.npy"]
     assert folder.scene_meta(2) == {"id": 2}
-    with pytest.raises(CaptureError, match="not in the journal"):
+    with pytest.raises(SessionFormatError, match="not in the journal"):
         folder.scene_views(3)
 
 
@@ -163,10 +164,10 @@ def test_discard_retracts_a_scene_for_redo(folder):
 
 
 def test_not_a_session_and_lock(tmp_path, folder):
-    with pytest.raises(CaptureError, match="not a session folder"):
+    with pytest.raises(SessionFormatError, match="not a session folder"):
         SessionFolder(tmp_path / "nothing").session_info
     with folder.lock():
-        with pytest.raises(CaptureError, match="another capture is running"):
+        with pytest.raises(SessionFormatError, match="another capture is running"):
             with SessionFolder(folder.path).lock():
                 pass
     with folder.lock():  # released again

@@ -14,10 +14,10 @@ from mbrig.capture.camera import CameraSettings
 from mbrig.capture.engine import CaptureEngine
 from mbrig.capture.session_run import open_scene_session, run_scenes
 from mbrig.capture.plan import CapturePlan, ViewEvent
-from mbrig.capture.rig import SimRigConfig, open_sim_rig, rebuild_sim_scene
-from mbrig.capture.session_folder import SessionFolder
-from mbrig.capture.sim.render import render
-from mbrig.capture.sim.scene import CameraModel, Realism, scene_from_dict
+from mbrig.sim.rig import SimRigConfig, open_sim_rig, rebuild_sim_scene
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.scene.render import render
+from mbrig.sim.scene.model import CameraModel, Realism, scene_from_dict
 from mbrig.fileio import sha256_file
 
 W, H = 320, 240
@@ -152,8 +152,8 @@ def test_a_frame_exposed_during_a_move_blurs_over_simulated_time():
 
 @pytest.mark.timeout(60)
 def test_a_calibration_capture_with_its_own_board_is_rebuilt_with_that_board():
-    from mbrig.calibrate.board import BoardSpec
-    from mbrig.capture.sim.presets import BOARD_OBJECT_NAME
+    from mbrig.formats.board import BoardSpec
+    from mbrig.sim.scene.presets import BOARD_OBJECT_NAME
 
     board = BoardSpec(squares_x=7, squares_y=5, square_mm=30.0, marker_mm=22.0, dictionary="DICT_4X4_50")
     cfg = SimRigConfig(width=640, height=480, time_scale=20.0, seed=3, board=board, realism=Realism.clean(supersampling=1))

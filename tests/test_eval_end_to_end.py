@@ -20,7 +20,7 @@ from mbrig.train.evaluate import evaluate_models, format_markdown, select_scenes
 from mbrig.train.metrics import DepthRange, compute_depth_errors
 from mbrig.train.models import build_model
 from mbrig.train.predict import LoadedModel
-from mbrig.train.synthetic import write_layered_set
+from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
 
 torch.set_num_threads(1)
@@ -115,8 +115,8 @@ def test_median_scaling_by_hand(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_mbrig_eval_on_a_virtual_rig_set(tmp_path, capsys):
-    pytest.importorskip("mbrig.capture.sim.presets")
-    from mbrig.train.synthetic import write_virtual_set
+    pytest.importorskip("mbrig.sim.scene.presets")
+    from mbrig.train.virtual_sets import write_virtual_set
 
     from mbrig.train.trainer import train
 

@@ -46,7 +46,7 @@ def test_one_rig_json_gives_the_same_geometry_everywhere(session, tmp_path):
     from mbrig.train.models import build_model
     from mbrig.train.predict import Rectifier, load_model
 
-    from mbrig.calibrate.rigfile import load_rig
+    from mbrig.formats.rigfile import load_rig
 
     raw = json.loads((session / "rig.json").read_text())
     assert raw["format"] == "mbrig-rig" and len(raw["baselines_mm"]) == 2 and not raw["mirrored"]

@@ -143,7 +143,7 @@ def test_predict_from_a_camera_stream(run_dir, images, tmp_path, capsys):
 
 def test_predict_rectifies_with_rig_json(run_dir, images, tmp_path, capsys):
     from mbrig.calibrate.rectify import compute_rectification
-    from mbrig.calibrate.rigfile import Rig, save_rig
+    from mbrig.formats.rigfile import Rig, save_rig
 
     K = np.array([[F_PX, 0, 127.5], [0, F_PX, 63.5], [0, 0, 1.0]])
     dist = np.array([-0.05, 0.01, 0, 0, 0])

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections
 from mbrig.calibrate.rectify import compute_rectification, depth_factor_map, float_maps, rectify_points, view_maps
 from mbrig.calibrate.rectify_session import Rectifier, check_board_views
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views
-from mbrig.calibrate.synthetic import TrueCamera, project_board, random_board_poses, stage_pose
+from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, stage_pose
 
 BOARD = BoardSpec()
 CAM = TrueCamera.default((640, 480))
@@ -112,7 +112,7 @@ def test_held_out_views_after_noisy_calibration():
 
 def test_depth_factor_and_remap_keep_the_plane():
     """Rectified z-depth of a plane: back-projected, every valid pixel lies on the plane."""
-    from mbrig.calibrate.synthetic import noise_texture, render_texture
+    from mbrig.calibrate.board_views import noise_texture, render_texture
 
     axis = np.array([0.99, 0.05, 0.1])
     rect = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
@@ -150,7 +150,7 @@ def test_rectified_images_shift_left_by_the_disparity(direction):
     """Images of a fronto-parallel plane at Z: R_k = L shifted left by fx_rect * b_k / Z."""
     import cv2
 
-    from mbrig.calibrate.synthetic import noise_texture, render_texture
+    from mbrig.calibrate.board_views import noise_texture, render_texture
 
     axis = direction * np.array([0.998, 0.04, 0.05])
     axis /= np.linalg.norm(axis)

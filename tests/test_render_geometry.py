@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from skimage.registration import phase_cross_correlation
 
-from mbrig.calibrate.board import DEFAULT_BOARD
-from mbrig.capture.sim.presets import board_pose_in_camera, make_scene
-from mbrig.capture.sim.render import camera_rays, project_points, render, subsample_rays
-from mbrig.capture.sim.scene import CameraModel, Mount, Realism, Scene, SceneObject, TextureSpec
+from mbrig.formats.board import DEFAULT_BOARD
+from mbrig.sim.scene.presets import board_pose_in_camera, make_scene
+from mbrig.sim.scene.render import camera_rays, project_points, render, subsample_rays
+from mbrig.sim.scene.model import CameraModel, Mount, Realism, Scene, SceneObject, TextureSpec
 
 
 # --- an image-shift meter: phase correlation, refined ----------------------------------------

@@ -8,10 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mbrig.calibrate.board import BoardSpec, save_board_spec
-from mbrig.capture.sim.presets import RIG_CAMERA, RIG_MOUNT, board_pose_in_camera, make_scene
-from mbrig.capture.sim.render import project_points, render
-from mbrig.capture.sim.scene import (
+from mbrig.formats.board import BoardSpec, save_board_spec
+from mbrig.sim.scene.presets import RIG_CAMERA, RIG_MOUNT, board_pose_in_camera, make_scene
+from mbrig.sim.scene.render import project_points, render
+from mbrig.sim.scene.model import (
     CameraModel,
     Realism,
     Scene,
@@ -22,7 +22,7 @@ from mbrig.capture.sim.scene import (
     save_scene,
     scene_from_dict,
 )
-from mbrig.capture.sim.textures import SKIMAGE_TEXTURES, get_texture
+from mbrig.sim.scene.textures import SKIMAGE_TEXTURES, get_texture
 from mbrig.tools.cli import main
 
 
@@ -133,7 +133,7 @@ def test_charuco_preset_keeps_the_board_in_view_with_spread():
 def test_charuco_preset_draws_decodable_markers_in_a_cropped_frame():
     # the virtual rig places the stage board for the delivered 640x480 frame (a 4:3 crop of the
     # 16:9 lens): all of the default 11x8 board inside it, its markers >= 22 px across
-    from mbrig.capture.sim.presets import DEFAULT_BOARD
+    from mbrig.sim.scene.presets import DEFAULT_BOARD
 
     k = 480 / RIG_CAMERA.height
     crop = (RIG_CAMERA.width * k - 640) / 2

@@ -14,7 +14,7 @@ import torch
 
 from mbrig.train import data as D
 from mbrig.train.errors import DatasetError
-from mbrig.train.synthetic import depth_to_png_mm, write_layered_set
+from mbrig.train.virtual_sets import depth_to_png_mm, write_layered_set
 
 torch.set_num_threads(1)
 
@@ -203,9 +203,9 @@ def test_depth_png_millimetres():
 
 
 def test_virtual_rig_set_when_the_renderer_exists(tmp_path):
-    pytest.importorskip("mbrig.capture.sim.render")
-    pytest.importorskip("mbrig.capture.sim.presets")
-    from mbrig.train.synthetic import write_virtual_set
+    pytest.importorskip("mbrig.sim.scene.render")
+    pytest.importorskip("mbrig.sim.scene.presets")
+    from mbrig.train.virtual_sets import write_virtual_set
 
     sess = write_virtual_set(tmp_path / "v", 2, size=(128, 64), seed=4)
     scenes = D.discover_scenes(sess)

@@ -15,7 +15,7 @@ import torch
 from mbrig.train.config import ModelConfig
 from mbrig.train.models import build_model
 from mbrig.train.runlog import read_csv
-from mbrig.train.synthetic import write_layered_set
+from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import TrainConfig
 from mbrig.train.trainer import train
 

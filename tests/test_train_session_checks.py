@@ -12,7 +12,7 @@ from mbrig.train.errors import DatasetError
 from mbrig.fileio import sha256_file
 from mbrig.train.data import read_rig_info
 from mbrig.train.evaluate import select_scenes
-from mbrig.train.synthetic import write_layered_set
+from mbrig.train.virtual_sets import write_layered_set
 
 
 def test_no_ground_truth_message_fits_the_split(tmp_path):

@@ -24,7 +24,7 @@ from mbrig.train.checkpoint import (capture_rng_state, load_checkpoint, read_che
 from mbrig.train.config import ModelConfig
 from mbrig.train.errors import CheckpointError, TrainError
 from mbrig.train.runlog import read_csv
-from mbrig.train.synthetic import write_layered_set
+from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig, lr_factor
 from mbrig.train.trainer import resume, train
 

@@ -11,10 +11,10 @@ import pytest
 
 from mbrig.capture.camera import Camera, CameraSettings, grab_average
 from mbrig.capture.errors import CameraError
-from mbrig.capture.sim.presets import make_scene
-from mbrig.capture.sim.render import render
-from mbrig.capture.sim.scene import Realism
-from mbrig.capture.sim.virtual_camera import VirtualCamera
+from mbrig.sim.scene.presets import make_scene
+from mbrig.sim.scene.render import render
+from mbrig.sim.scene.model import Realism
+from mbrig.sim.virtual_camera import VirtualCamera
 from mbrig.capture.stage import TruePositionSource
 
 W, H = 160, 120
@@ -170,7 +170,7 @@ def test_mjpg_compresses_and_set_scene_swaps_scenes():
 
 @pytest.mark.timeout(60)
 def test_rides_the_zaber_simulator_through_the_real_driver():
-    zaber_sim = pytest.importorskip("mbrig.capture.sim.zaber_sim")
+    zaber_sim = pytest.importorskip("mbrig.sim.zaber.simulator")
     from mbrig.capture.zaber import ZaberStage
 
     with zaber_sim.ZaberSimulator(time_scale=20.0) as sim:

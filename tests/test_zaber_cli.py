@@ -13,7 +13,7 @@ import threading
 
 import pytest
 
-from mbrig.capture.sim.zaber_sim import FaultConfig, ZaberSimulator
+from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 from mbrig.tools.cli import main
 
 MBRIG = [sys.executable, "-m", "mbrig"]

@@ -20,7 +20,7 @@ from mbrig.capture.errors import (
     StageRejected,
     StageTimeout,
 )
-from mbrig.capture.sim.zaber_sim import FaultConfig, ZaberSimulator
+from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 from mbrig.capture.stage import Stage, TruePositionSource
 from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 

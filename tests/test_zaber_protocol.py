@@ -7,7 +7,7 @@ import math
 import pytest
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.sim.zaber_motion import Motion, move_time_s, plan_phases
+from mbrig.sim.zaber.motion import Motion, move_time_s, plan_phases
 from mbrig.capture.zaber import A_LSQ600D, StageProfile
 
 

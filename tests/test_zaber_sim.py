@@ -10,7 +10,7 @@ import pytest
 import serial
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.sim.zaber_sim import ZaberSimulator
+from mbrig.sim.zaber.simulator import ZaberSimulator
 from mbrig.capture.zaber import A_LSQ600D
 
 

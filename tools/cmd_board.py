@@ -51,7 +51,7 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from mbrig.calibrate.board import load_board_spec
+    from mbrig.formats.board import load_board_spec
     from mbrig.fileio import atomic_write_bytes
 
     spec = load_board_spec(spec_path)
@@ -95,7 +95,7 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
 def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "board_cmd", None)
     if cmd == "spec":
-        from mbrig.calibrate.board import BoardSpec, save_board_spec
+        from mbrig.formats.board import BoardSpec, save_board_spec
 
         spec = BoardSpec(args.squares_x, args.squares_y, args.square_mm, args.marker_mm, args.dictionary, args.legacy)
         print(f"wrote {save_board_spec(spec, args.out)}")
@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {path}: print at 100 %, measure a square, put the measured size into {args.spec}")
         return 0
     if cmd == "detect":
-        from mbrig.calibrate.board import load_board_spec
+        from mbrig.formats.board import load_board_spec
         from mbrig.calibrate.detect import Detection, detect_images, expand_images
 
         spec = load_board_spec(args.spec)

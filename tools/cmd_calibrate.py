@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         board = find_board(args.board, session)
         images = expand_images(args.source)
         if session is not None and (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-            from mbrig.capture.session_folder import SessionFolder
+            from mbrig.formats.session import SessionFolder
 
             journaled = SessionFolder(session).intrinsics_images()
             if journaled:

@@ -15,13 +15,13 @@ from typing import TYPE_CHECKING, Any
 from mbrig.errors import UsageError
 
 if TYPE_CHECKING:
-    from mbrig.calibrate.board import BoardSpec
+    from mbrig.formats.board import BoardSpec
     from mbrig.capture.camera import CameraSettings
     from mbrig.capture.engine import CaptureEngine, SceneResult
     from mbrig.capture.plan import CapturePlan
-    from mbrig.capture.rig import Rig
+    from mbrig.capture.rig import OpenedRig
     from mbrig.capture.rig_config import RigConfig
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -170,7 +170,7 @@ def _settings(args: argparse.Namespace) -> "CameraSettings":
 
 
 def _board(args: argparse.Namespace) -> "BoardSpec":
-    from mbrig.calibrate.board import DEFAULT_BOARD, load_board_spec
+    from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
 
     if getattr(args, "board", None):
         return load_board_spec(args.board)
@@ -180,8 +180,9 @@ def _board(args: argparse.Namespace) -> "BoardSpec":
 
 
 @contextlib.contextmanager
-def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
-    from mbrig.capture.rig import SimRigConfig, open_real_rig, open_sim_rig
+def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRig"]:
+    from mbrig.capture.rig import open_real_rig
+    from mbrig.sim.rig import SimRigConfig, open_sim_rig
 
     settings = _settings(args)
     rig_cfg = _rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
@@ -196,7 +197,7 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["Rig"]:
         # a rig config's microstep describes the real stage: the virtual one keeps the exact profile
         realism = None
         if args.clean:
-            from mbrig.capture.sim.scene import Realism
+            from mbrig.sim.scene.model import Realism
 
             realism = Realism.clean(supersampling=1)
         cfg = SimRigConfig(preset=args.preset, seed=args.seed, width=settings.width, height=settings.height,
@@ -244,7 +245,7 @@ def run(args: argparse.Namespace) -> int:
     mode = getattr(args, "capture_mode", None)
     if mode is None:
         raise UsageError("name a mode: mbrig capture scenes | intrinsics | stage (see mbrig capture --help)")
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
 
     folder = SessionFolder(args.out)
     with _sigterm_as_interrupt(), folder.lock():
@@ -298,7 +299,7 @@ def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     return 0
 
 
-def _lab_mode(engine: "CaptureEngine", first: int, rig: "Rig") -> "list[SceneResult]":
+def _lab_mode(engine: "CaptureEngine", first: int, rig: "OpenedRig") -> "list[SceneResult]":
     """Enter captures the next scene, r redoes the last one, q (or end of input) quits."""
     from mbrig.capture.engine import CaptureInterrupted
 
@@ -311,7 +312,7 @@ def _lab_mode(engine: "CaptureEngine", first: int, rig: "Rig") -> "list[SceneRes
         ) from None
 
 
-def _lab_loop(engine: "CaptureEngine", first: int, rig: "Rig", results: "list[SceneResult]") -> "list[SceneResult]":
+def _lab_loop(engine: "CaptureEngine", first: int, rig: "OpenedRig", results: "list[SceneResult]") -> "list[SceneResult]":
     scene = first
     while True:
         prompt = f"scene {scene:04d}: arrange the objects, then Enter to capture (r: redo last, q: quit)> "

@@ -38,7 +38,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.errors import BoardSpecError, CalibrationError
+    from mbrig.calibrate.errors import CalibrationError
+    from mbrig.formats.errors import BoardSpecError
     from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
 
     if args.workers is not None and args.workers < 1:

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from mbrig.capture.session_folder import SessionFolder
+from mbrig.formats.session import SessionFolder
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 

@@ -33,7 +33,7 @@ examples:
 
 
 def _add_scene(sub: argparse._SubParsersAction) -> None:
-    from mbrig.capture.sim.presets import PRESETS
+    from mbrig.sim.scene.presets import PRESETS
 
     p = sub.add_parser(
         "scene",
@@ -91,8 +91,8 @@ def _check_size(args: argparse.Namespace) -> tuple[int, int] | None:
 
 
 def _run_scene(args: argparse.Namespace) -> int:
-    from mbrig.capture.sim.presets import make_scene
-    from mbrig.capture.sim.scene import Realism, save_scene
+    from mbrig.sim.scene.presets import make_scene
+    from mbrig.sim.scene.model import Realism, save_scene
 
     overrides: dict[str, object] = {}
     size = _check_size(args)
@@ -105,7 +105,7 @@ def _run_scene(args: argparse.Namespace) -> int:
     if args.board:
         if args.preset != "charuco":
             raise UsageError("--board applies to --preset charuco only")
-        from mbrig.calibrate.board import load_board_spec
+        from mbrig.formats.board import load_board_spec
 
         overrides["board"] = load_board_spec(args.board)
     scene = make_scene(args.preset, seed=args.seed, **overrides)
@@ -126,8 +126,8 @@ def _depth_picture(depth: np.ndarray) -> np.ndarray:
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from mbrig.capture.sim.render import render
-    from mbrig.capture.sim.scene import load_scene
+    from mbrig.sim.scene.render import render
+    from mbrig.sim.scene.model import load_scene
     from mbrig.fileio import atomic_write_image, atomic_write_npy
 
     scene = load_scene(args.scene)

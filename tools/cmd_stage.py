@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from mbrig.errors import UsageError
 
 if TYPE_CHECKING:
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+    from mbrig.sim.zaber.simulator import ZaberSimulator
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -160,7 +160,7 @@ def _drive(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from mbrig.capture.sim.zaber_sim import FaultConfig, ZaberSimulator
+    from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 
     try:
         faults = FaultConfig.parse(args.faults, persistent=args.persistent, delay_s=args.delay_s)

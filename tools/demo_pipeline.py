@@ -159,7 +159,7 @@ class _Demo:
 
     # ------------------------------------------------------------------ 1. board
     def step_board(self, rec: StepRecord) -> None:
-        from mbrig.calibrate.board import DEFAULT_BOARD, save_board_spec
+        from mbrig.formats.board import DEFAULT_BOARD, save_board_spec
         from mbrig.fileio import atomic_write_image
 
         self.board = DEFAULT_BOARD
@@ -181,8 +181,8 @@ class _Demo:
         from mbrig.capture.camera import CameraSettings
         from mbrig.capture.engine import CaptureEngine
         from mbrig.capture.plan import CapturePlan, parse_positions
-        from mbrig.capture.rig import SimRigConfig, open_sim_rig
-        from mbrig.capture.session_folder import SessionFolder
+        from mbrig.sim.rig import SimRigConfig, open_sim_rig
+        from mbrig.formats.session import SessionFolder
         from mbrig.capture.session_run import open_scene_session, run_scenes
 
         cfg, say = self.cfg, self.say
@@ -251,7 +251,7 @@ class _Demo:
     # ------------------------------------------------------------------ 3. intrinsics
     def step_intrinsics(self, rec: StepRecord) -> None:
         from mbrig.calibrate.pipeline import run_intrinsics
-        from mbrig.capture.session_folder import SessionFolder
+        from mbrig.formats.session import SessionFolder
 
         images = SessionFolder(self.session).intrinsics_images()
         result, rig, verdicts = run_intrinsics(images, self.board, self.session, progress=False)

@@ -1,6 +1,6 @@
 """Training data: rectified session folders, by-scene splits, colour augmentation, a torch Dataset.
 
-The data contract (written by ``mbrig rectify``, or by :mod:`mbrig.train.synthetic`)::
+The data contract (written by ``mbrig rectify``, or by :mod:`mbrig.train.virtual_sets`)::
 
     SESSION/rectified/NNNN/L.png R1.png R2.png   8-bit RGB, rectified; R1 small baseline, R2 wide,
                                                  both to the right of L (x_R = x_L - disp_px)

@@ -3,7 +3,7 @@ turns a disparity into metric depth.
 
 :func:`parse_rig` is the only code on the training side that knows the rig.json format. It reads
 
-* a ``rig.json`` written by ``mbrig calibrate`` (:mod:`mbrig.calibrate.rigfile`, format
+* a ``rig.json`` written by ``mbrig calibrate`` (:mod:`mbrig.formats.rigfile`, format
   ``mbrig-rig``): ``baselines_mm`` (one entry per view after L: R1, R2, ...), ``K_rect`` (3x3, of
   the rectified images) and ``rect_size`` ``[w, h]``;
 * the ``rig`` entry a checkpoint stores (:meth:`RigInfo.to_dict`: ``baselines_mm`` [small, wide],

@@ -62,7 +62,7 @@ class Rectifier:
             return None
         from mbrig.calibrate.errors import CalibrationError
         from mbrig.calibrate.rectify import rectification_from_rig, view_maps
-        from mbrig.calibrate.rigfile import rig_from_dict
+        from mbrig.formats.rigfile import rig_from_dict
 
         try:
             r = rig_from_dict(dict(rig), self.source)

@@ -85,9 +85,9 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.capture.engine import CaptureEngine
     from mbrig.capture.session_run import open_scene_session
     from mbrig.capture.plan import CapturePlan
-    from mbrig.capture.rig import SimRigConfig, open_sim_rig
-    from mbrig.capture.session_folder import SessionFolder
-    from mbrig.capture.sim.zaber_motion import move_time_s
+    from mbrig.sim.rig import SimRigConfig, open_sim_rig
+    from mbrig.formats.session import SessionFolder
+    from mbrig.sim.zaber.motion import move_time_s
     from mbrig.errors import UsageError
 
     if args.scenes < 1:

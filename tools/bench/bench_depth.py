@@ -159,7 +159,7 @@ def _range_value(result: Any, model_prefix: str, which: str, pp: bool = False) -
 def run(args: argparse.Namespace) -> int:
     from mbrig.fileio import atomic_write_json, atomic_write_text
     from mbrig.tools.depth_experiment import evaluate_runs, full_range_comparison, train_models, write_split_file
-    from mbrig.train.synthetic import write_virtual_set
+    from mbrig.train.virtual_sets import write_virtual_set
 
     name, n_scenes, n_test, budget, models = _settings(args)
     out = Path(args.out)

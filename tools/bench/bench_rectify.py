@@ -35,7 +35,7 @@ def _make_session(root: Path, n: int, size: tuple[int, int]):
     import numpy as np
 
     from mbrig.calibrate.rectify import compute_rectification
-    from mbrig.calibrate.synthetic import TrueCamera, noise_texture
+    from mbrig.calibrate.board_views import TrueCamera, noise_texture
 
     cam = TrueCamera.default(size)
     rng = np.random.default_rng(0)

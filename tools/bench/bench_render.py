@@ -33,8 +33,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _brute_force(scene, position_mm: float) -> np.ndarray:
     """Every object against every ray, ss x ss rays in every pixel; same primitives and shading."""
-    from mbrig.capture.sim import render as R
-    from mbrig.capture.sim.textures import TEXTURE_GAMMA
+    from mbrig.sim.scene import render as R
+    from mbrig.sim.scene.textures import TEXTURE_GAMMA
 
     cam = scene.camera
     R_cw, t_cw = scene.world_to_camera(position_mm)
@@ -58,9 +58,9 @@ def _time(fn, items) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.capture.sim.presets import make_scene
-    from mbrig.capture.sim.render import render, render_threads
-    from mbrig.capture.sim.scene import Realism
+    from mbrig.sim.scene.presets import make_scene
+    from mbrig.sim.scene.render import render, render_threads
+    from mbrig.sim.scene.model import Realism
     from mbrig.errors import UsageError
 
     if args.scenes < 1 or args.width < 16 or args.height < 16:

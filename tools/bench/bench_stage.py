@@ -42,8 +42,8 @@ def _raw_move(port, target: int) -> None:
 def run(args: argparse.Namespace) -> int:
     import serial
 
-    from mbrig.capture.sim.zaber_motion import move_time_s
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator
+    from mbrig.sim.zaber.motion import move_time_s
+    from mbrig.sim.zaber.simulator import ZaberSimulator
     from mbrig.capture.zaber import ZaberStage
     from mbrig.errors import UsageError
 

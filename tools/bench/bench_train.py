@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.train.config import ModelConfig
     from mbrig.train.data import discover_scenes
     from mbrig.train.distributed import pick_device
-    from mbrig.train.synthetic import write_layered_set, write_virtual_set
+    from mbrig.train.virtual_sets import write_layered_set, write_virtual_set
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
     from mbrig.train.trainer import train
 

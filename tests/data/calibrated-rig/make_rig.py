@@ -2,10 +2,10 @@
 import json, shutil, sys, time
 from pathlib import Path
 import numpy as np
-from mbrig.calibrate.board import BoardSpec, save_board_spec
+from mbrig.formats.board import BoardSpec, save_board_spec
 from mbrig.calibrate.pipeline import run_intrinsics, run_rectify, run_stage
-from mbrig.calibrate.synthetic import TrueCamera, write_synthetic_session
-from mbrig.capture.session_folder import SessionFolder
+from mbrig.calibrate.board_views import TrueCamera, write_synthetic_session
+from mbrig.formats.session import SessionFolder
 
 t0 = time.time()
 BOARD = BoardSpec()

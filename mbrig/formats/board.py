@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mbrig.calibrate.errors import BoardSpecError
+from mbrig.formats.errors import BoardSpecError
 from mbrig.fileio import parse_toml_or_json
 
 __all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD"]

@@ -29,10 +29,10 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
-from mbrig.capture.sim.primitives import PRIMITIVES, Primitive, make_primitive
-from mbrig.capture.sim.rays import camera_rays, subsample_rays
-from mbrig.capture.sim.scene import CameraModel, Realism, Scene, SceneError
-from mbrig.capture.sim.textures import TEXTURE_GAMMA
+from mbrig.sim.scene.primitives import PRIMITIVES, Primitive, make_primitive
+from mbrig.sim.scene.rays import camera_rays, subsample_rays
+from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError
+from mbrig.sim.scene.textures import TEXTURE_GAMMA
 
 __all__ = ["RenderResult", "render", "render_linear", "finish_image", "camera_rays", "subsample_rays", "project_points", "render_threads"]
 
@@ -347,7 +347,7 @@ def _scene_digest(scene: Scene) -> int:
     import hashlib
     import json
 
-    from mbrig.capture.sim.scene import scene_to_dict
+    from mbrig.sim.scene.model import scene_to_dict
 
     d = scene_to_dict(scene)
     d.pop("meta", None)  # not part of the scene's identity (nor of its equality)

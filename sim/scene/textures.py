@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mbrig.capture.sim.scene import SceneError, TextureSpec
+from mbrig.sim.scene.model import SceneError, TextureSpec
 
 __all__ = [
     "Texture",

@@ -1,6 +1,6 @@
 """A simulated Zaber stage that speaks the real ASCII protocol on a pty or a TCP port.
 
-    from mbrig.capture.sim.zaber_sim import ZaberSimulator, FaultConfig
+    from mbrig.sim.zaber.simulator import ZaberSimulator, FaultConfig
     with ZaberSimulator(time_scale=20.0, homed=False) as sim:
         url = sim.start_pty()                 # or: sim.start_tcp("127.0.0.1", 0); url = sim.url
         with ZaberStage(url) as stage: ...
@@ -21,8 +21,8 @@ import logging
 from dataclasses import dataclass
 from types import TracebackType
 
-from mbrig.capture.sim.zaber_device import ALL_FAULTS, MOTION_FAULTS, REPLY_FAULTS, SimDevice, SimIdentity
-from mbrig.capture.sim.zaber_server import LineServer
+from mbrig.sim.zaber.device import ALL_FAULTS, MOTION_FAULTS, REPLY_FAULTS, SimDevice, SimIdentity
+from mbrig.sim.zaber.server import LineServer
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 
 __all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS"]

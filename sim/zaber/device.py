@@ -1,6 +1,6 @@
 """The simulated Zaber device: settings, flags, motion and the command interpreter.
 
-No I/O: a transport (:mod:`mbrig.capture.sim.zaber_server`) feeds it command lines and sends
+No I/O: a transport (:mod:`mbrig.sim.zaber.server`) feeds it command lines and sends
 what it returns. All state is behind one lock, so other simulated devices (the virtual
 camera) may read :meth:`SimDevice.true_position_mm` from any thread.
 
@@ -24,7 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.sim.zaber_motion import Motion, plan_phases, stop_phases
+from mbrig.sim.zaber.motion import Motion, plan_phases, stop_phases
 from mbrig.capture.zaber_profile import StageProfile
 
 __all__ = ["SimDevice", "SimIdentity", "MOTION_FAULTS", "REPLY_FAULTS", "ALL_FAULTS"]

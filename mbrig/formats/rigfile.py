@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.errors import RigFileError
 from mbrig.fileio import atomic_write_json, atomic_write_text
 
 __all__ = ["RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
@@ -88,7 +88,7 @@ class Rig:
     def check_size(self, size: tuple[int, int], source: str, rig_path: str = "rig.json") -> None:
         """Raise when an image of ``size`` (w, h) does not match the calibrated resolution."""
         if tuple(size) != tuple(self.size):
-            raise CalibrationError(
+            raise RigFileError(
                 f"{source} is {size[0]}x{size[1]} but {rig_path} was calibrated at {self.size[0]}x{self.size[1]}; "
                 "calibrate at this resolution or capture at the calibrated one"
             )
@@ -126,19 +126,19 @@ def load_rig(path: str | os.PathLike[str]) -> Rig:
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
-        raise CalibrationError(_no_rig_message(path)) from exc
+        raise RigFileError(_no_rig_message(path)) from exc
     except (OSError, ValueError) as exc:
-        raise CalibrationError(f"{path}: not a readable rig.json ({exc}); recalibrate to rewrite it") from exc
+        raise RigFileError(f"{path}: not a readable rig.json ({exc}); recalibrate to rewrite it") from exc
     return rig_from_dict(data, path)
 
 
 def rig_from_dict(data: Any, path: str | os.PathLike[str] = "rig.json") -> Rig:
     """Check the parsed contents of a rig.json and build its :class:`Rig`; errors name ``path``."""
     if not isinstance(data, dict) or data.get("format") != RIG_FORMAT:
-        raise CalibrationError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\")")
+        raise RigFileError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\")")
     version = data.get("version")
     if not isinstance(version, int) or version > RIG_VERSION:
-        raise CalibrationError(f"{path}: rig file version {version!r}; this mbrig reads up to version {RIG_VERSION}: upgrade mbrig")
+        raise RigFileError(f"{path}: rig file version {version!r}; this mbrig reads up to version {RIG_VERSION}: upgrade mbrig")
     known = set(Rig.__dataclass_fields__)  # "format" and unknown keys dropped
     data = {k: v for k, v in data.items() if k in known}
     try:
@@ -146,9 +146,9 @@ def rig_from_dict(data: Any, path: str | os.PathLike[str] = "rig.json") -> Rig:
         K = rig.K_array
         rig.dist_array
     except (TypeError, ValueError) as exc:
-        raise CalibrationError(f"{path}: malformed rig file ({exc}); recalibrate to rewrite it") from exc
+        raise RigFileError(f"{path}: malformed rig file ({exc}); recalibrate to rewrite it") from exc
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CalibrationError(f"{path}: K has non-positive focal lengths; recalibrate")
+        raise RigFileError(f"{path}: K has non-positive focal lengths; recalibrate")
     size = tuple(int(v) for v in rig.size)
     rect_size = tuple(int(v) for v in rig.rect_size) if rig.rect_size is not None else None
     return replace(rig, size=size, rect_size=rect_size)
@@ -184,7 +184,7 @@ def read_opencv_yaml(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarr
     fs = cv2.FileStorage(os.fspath(path), cv2.FILE_STORAGE_READ)
     try:
         if not fs.isOpened():
-            raise CalibrationError(f"{path}: OpenCV cannot open it as FileStorage")
+            raise RigFileError(f"{path}: OpenCV cannot open it as FileStorage")
         K = fs.getNode("camera_matrix").mat()
         dist = fs.getNode("distortion_coefficients").mat()
         w = int(fs.getNode("image_width").real())
@@ -192,7 +192,7 @@ def read_opencv_yaml(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarr
     finally:
         fs.release()
     if K is None or dist is None:
-        raise CalibrationError(f"{path}: no camera_matrix / distortion_coefficients")
+        raise RigFileError(f"{path}: no camera_matrix / distortion_coefficients")
     return K, dist.reshape(-1), (w, h)
 
 

@@ -25,7 +25,7 @@ import time
 import tty
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.sim.zaber_device import SimDevice
+from mbrig.sim.zaber.device import SimDevice
 
 __all__ = ["LineServer"]
 

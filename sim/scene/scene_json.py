@@ -1,4 +1,4 @@
-"""Scene JSON: plain data <-> the frozen dataclasses of :mod:`mbrig.capture.sim.scene`.
+"""Scene JSON: plain data <-> the frozen dataclasses of :mod:`mbrig.sim.scene.model`.
 
 Use the names re-exported there (``load_scene``, ``save_scene``, ``scene_from_dict``,
 ``scene_to_dict``). Unknown fields, wrong types and bad values raise :class:`SceneError`
@@ -14,7 +14,7 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
-from mbrig.capture.sim.scene import (
+from mbrig.sim.scene.model import (
     OBJECT_KINDS,
     CameraModel,
     DirectionalLight,

@@ -25,8 +25,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from mbrig.calibrate.board import DEFAULT_BOARD, BoardSpec
-from mbrig.capture.sim.scene import (
+from mbrig.formats.board import DEFAULT_BOARD, BoardSpec
+from mbrig.sim.scene.model import (
     CameraModel,
     DirectionalLight,
     Lighting,
@@ -38,7 +38,7 @@ from mbrig.capture.sim.scene import (
     TextureSpec,
     rodrigues,
 )
-from mbrig.capture.sim.textures import charuco_texture_px_per_square
+from mbrig.sim.scene.textures import charuco_texture_px_per_square
 
 __all__ = [
     "PRESETS",

@@ -4,7 +4,7 @@ Two levels: :func:`project_board` gives exact corner projections (plus Gaussian 
 board at a pose, for the numeric pipeline; :func:`render_board` renders the board's picture
 through a distorting pinhole camera (inverse mapping with ``cv2.undistortPoints`` and
 ``cv2.remap``, 2x supersampled) for the detection pipeline. The virtual rig of
-``mbrig.capture.sim`` is the full simulator; these are the calibration package's own
+``mbrig.sim`` is the full simulator; these are the calibration package's own
 fixtures and are independent of it.
 """
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import Detection
 
 __all__ = ["write_synthetic_session", "noise_texture", "render_texture", "TrueCamera", "random_board_poses", "project_board", "render_board", "stage_pose"]
@@ -245,11 +245,11 @@ def write_synthetic_session(
     """
     import cv2
 
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
     from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
 
     sf = SessionFolder(folder)
-    sf.write_session_info({"positions_mm": [float(p) for p in plan_mm], "rig": "synthetic (mbrig.calibrate.synthetic)"})
+    sf.write_session_info({"positions_mm": [float(p) for p in plan_mm], "rig": "synthetic (mbrig.calibrate.board_views)"})
     axis = np.asarray(axis_cam, np.float64) / np.linalg.norm(axis_cam)
 
     def noisy(img: np.ndarray) -> np.ndarray:

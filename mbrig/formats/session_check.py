@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 from mbrig.fileio import sha256_bytes, sha256_file
 
 if TYPE_CHECKING:
-    from mbrig.capture.session_folder import SessionFolder
+    from mbrig.formats.session import SessionFolder
 
 __all__ = [
     "ASIDE_REASONS",
@@ -219,7 +219,7 @@ def check_session(folder: "SessionFolder", decode: bool = True,
     import cv2
     import numpy as np
 
-    from mbrig.capture.session_folder import KINDS
+    from mbrig.formats.session import KINDS
 
     info = folder.session_info  # raises a clear error for a non-session folder
     report = CheckReport(session=folder.path)

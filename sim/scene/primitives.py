@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from mbrig.capture.sim.scene import SceneObject
-from mbrig.capture.sim.textures import Texture, get_texture
+from mbrig.sim.scene.model import SceneObject
+from mbrig.sim.scene.textures import Texture, get_texture
 
 __all__ = ["Primitive", "PRIMITIVES", "NEAR_M", "make_primitive"]
 

@@ -32,8 +32,8 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from mbrig.capture.errors import CaptureError
-from mbrig.capture.session_check import CheckReport, Problem, aside_name, check_session
+from mbrig.formats.errors import SessionFormatError
+from mbrig.formats.session_check import CheckReport, Problem, aside_name, check_session
 from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir
 
 __all__ = [
@@ -106,20 +106,20 @@ class SessionFolder:
 
     @property
     def session_info(self) -> dict[str, Any]:
-        """session.json as a dict; :class:`CaptureError` if it is missing or unreadable."""
+        """session.json as a dict; :class:`SessionFormatError` if it is missing or unreadable."""
         try:
             return json.loads(self.session_json.read_text())
         except FileNotFoundError:
-            raise CaptureError(f"{self.path}: not a session folder (no session.json); capture into it first") from None
+            raise SessionFormatError(f"{self.path}: not a session folder (no session.json); capture into it first") from None
         except (OSError, ValueError) as exc:
-            raise CaptureError(f"{self.session_json}: unreadable ({exc}); restore it from a backup") from None
+            raise SessionFormatError(f"{self.session_json}: unreadable ({exc}); restore it from a backup") from None
 
     @property
     def positions_mm(self) -> tuple[float, ...]:
         """The scene plan's stage positions, mm (view k was taken at positions_mm[k])."""
         info = self.session_info
         if "positions_mm" not in info:
-            raise CaptureError(f"{self.session_json}: has no positions_mm (no scenes were planned in this session)")
+            raise SessionFormatError(f"{self.session_json}: has no positions_mm (no scenes were planned in this session)")
         return tuple(float(v) for v in info["positions_mm"])
 
     def write_session_info(self, info: dict[str, Any]) -> None:
@@ -223,7 +223,7 @@ class SessionFolder:
     def _entry(self, kind: str, i: int) -> dict[str, Any]:
         entries = self.completed_entries(kind)
         if i not in entries:
-            raise CaptureError(f"{self.path}: {kind} {self.id_name(i)} is not in the journal (run `mbrig session check {self.path}`)")
+            raise SessionFormatError(f"{self.path}: {kind} {self.id_name(i)} is not in the journal (run `mbrig session check {self.path}`)")
         return entries[i]
 
     def _files(self, kind: str, i: int, prefix: str, suffix: str) -> list[Path]:
@@ -273,7 +273,7 @@ class SessionFolder:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                raise CaptureError(f"{self.path}: another capture is running on this session; wait for it or stop it") from None
+                raise SessionFormatError(f"{self.path}: another capture is running on this session; wait for it or stop it") from None
             try:
                 yield
             finally:
@@ -295,7 +295,7 @@ class SessionFolder:
     def move_aside(self, path: Path, reason: str = "unfinished") -> Path:
         """Move a capture's folder or file into ``incomplete/`` (never deleted), naming why
         (``redo``, ``interrupted``, ``aborted``, ``unfinished``: see
-        :mod:`mbrig.capture.session_check`), e.g. ``incomplete/scenes_0003.redo.2026...``."""
+        :mod:`mbrig.formats.session_check`), e.g. ``incomplete/scenes_0003.redo.2026...``."""
         stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%f")
         dest = self.aside_dir / aside_name(self.rel(path), reason, stamp)
         self.aside_dir.mkdir(parents=True, exist_ok=True)
@@ -346,7 +346,7 @@ class SessionFolder:
 
     # -- check -----------------------------------------------------------------------------
     def check(self, decode: bool = True, progress: Callable[[int, int], None] | None = None) -> CheckReport:
-        """Verify the folder against its journal (:func:`mbrig.capture.session_check.check_session`):
+        """Verify the folder against its journal (:func:`mbrig.formats.session_check.check_session`):
         every file present, decodable, of the recorded size and hash; unfinished captures; what
         was moved aside and why (a redo, or an interruption). ``progress(checked, total)``: after
         each file."""

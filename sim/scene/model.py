@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from mbrig.calibrate.board import BoardSpec
+from mbrig.formats.board import BoardSpec
 from mbrig.errors import UsageError
 
 __all__ = [
@@ -306,7 +306,7 @@ class SceneObject:
         if self.kind == "cylinder" and not self.height_m > 0:
             raise SceneError(f"{label}: height_m must be positive, got {self.height_m}")
         if isinstance(self.texture, dict):
-            from mbrig.capture.sim.scene_json import texture_from_dict
+            from mbrig.sim.scene.scene_json import texture_from_dict
 
             object.__setattr__(self, "texture", texture_from_dict(self.texture))
 
@@ -423,32 +423,32 @@ class Scene:
         return self.mount.R_wc.T @ self.mount.axis_unit
 
 
-# --- JSON (in mbrig.capture.sim.scene_json; the names live here too) ----------------------------
+# --- JSON (in mbrig.sim.scene.scene_json; the names live here too) ----------------------------
 
 
 def scene_from_dict(d: dict[str, Any]) -> Scene:
     """Build a scene from plain data (as in a hand-written JSON file)."""
-    from mbrig.capture.sim import scene_json
+    from mbrig.sim.scene import scene_json
 
     return scene_json.scene_from_dict(d)
 
 
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
     """Plain data for JSON (tuples become lists)."""
-    from mbrig.capture.sim import scene_json
+    from mbrig.sim.scene import scene_json
 
     return scene_json.scene_to_dict(scene)
 
 
 def save_scene(scene: Scene, path: str | os.PathLike[str]) -> Path:
     """Write a scene as JSON, atomically."""
-    from mbrig.capture.sim import scene_json
+    from mbrig.sim.scene import scene_json
 
     return scene_json.save_scene(scene, path)
 
 
 def load_scene(path: str | os.PathLike[str]) -> Scene:
     """Read a scene JSON file; errors name the file and the field."""
-    from mbrig.capture.sim import scene_json
+    from mbrig.sim.scene import scene_json
 
     return scene_json.load_scene(path)

@@ -28,8 +28,8 @@ import numpy as np
 
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CameraError
-from mbrig.capture.sim.render import RenderResult, render
-from mbrig.capture.sim.scene import CameraModel, Scene
+from mbrig.sim.scene.render import RenderResult, render
+from mbrig.sim.scene.model import CameraModel, Scene
 from mbrig.capture.stage import TruePositionSource
 
 __all__ = ["VirtualCamera", "SUPPORTED_MODES", "EXPOSURE_REFERENCE"]

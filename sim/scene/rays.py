@@ -12,7 +12,7 @@ import functools
 import cv2
 import numpy as np
 
-from mbrig.capture.sim.scene import CameraModel
+from mbrig.sim.scene.model import CameraModel
 
 __all__ = ["camera_rays", "subsample_rays", "distort_normalized", "undistort_normalized"]
 

@@ -2,7 +2,7 @@
 
 Two makers write the same session layout as ``mbrig rectify`` (see :mod:`mbrig.train.data`):
 
-* :func:`write_virtual_set` renders scenes of the virtual rig (``mbrig.capture.sim``) with an ideal
+* :func:`write_virtual_set` renders scenes of the virtual rig (``mbrig.sim``) with an ideal
   mount (no mount rotation, no distortion) at the stage positions 0, 2 and 10 mm: the views are
   rectified by construction, the depth is the renderer's.
 * :func:`write_layered_set` needs no renderer: fronto-parallel textured planes (a wall and a few
@@ -65,7 +65,7 @@ def _write_session_files(out: Path, positions_mm: Sequence[float], K: np.ndarray
     atomic_write_json(out / "rig.json", {
         "version": 1,
         "synthetic": True,
-        "note": f"written by mbrig.train.synthetic ({kind}); views rectified by construction",
+        "note": f"written by mbrig.train.virtual_sets ({kind}); views rectified by construction",
         "baselines_mm": b,
         "K_rect": np.asarray(K, dtype=float).tolist(),
         "rect_size": list(size),
@@ -104,11 +104,11 @@ def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = 
     kept (resume). Returns the session folder.
     """
     try:
-        from mbrig.capture.sim.presets import make_scene
-        from mbrig.capture.sim.render import render
+        from mbrig.sim.scene.presets import make_scene
+        from mbrig.sim.scene.render import render
     except ImportError as exc:
         raise TrainError(f"the virtual-rig renderer is not available ({exc}); "
-                         "use write_layered_set or install mbrig with capture/sim") from None
+                         "use write_layered_set or install mbrig with its virtual rig (mbrig.sim)") from None
     if len(positions_mm) != 3:
         raise TrainError(f"positions_mm must be three stage positions (L, R1, R2), got {positions_mm}")
     out = Path(out)
