@@ -249,7 +249,7 @@ def write_synthetic_session(
     from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
 
     sf = SessionFolder(folder)
-    sf.write_session_info({"positions_mm": [float(p) for p in plan_mm], "rig": "synthetic (mbrig.calibrate.board_views)"})
+    sf.write_session_info({**sf.positions_entry(plan_mm), "rig": "synthetic (mbrig.calibrate.board_views)"})
     axis = np.asarray(axis_cam, np.float64) / np.linalg.norm(axis_cam)
 
     def noisy(img: np.ndarray) -> np.ndarray:
@@ -273,8 +273,8 @@ def write_synthetic_session(
             atomic_write_image(p, noisy(render_board(board, camera, rr, tt, supersample=supersample)))
             files.append(p)
             views.append({"view": k, "file": p.name, "commanded_mm": float(pos), "readback_mm": float(pos)})
-        atomic_write_json(d / "meta.json", {"kind": "stage", "id": c, "positions_mm": [float(p) for p in stage_positions_mm], "views": views})
-        entry("stage", c, files + [d / "meta.json"])
+        atomic_write_json(sf.meta_path(d), {"kind": "stage", "id": c, "positions_mm": [float(p) for p in stage_positions_mm], "views": views})
+        entry("stage", c, files + [sf.meta_path(d)])
     tex = noise_texture(rng)
     for s in range(n_scenes):
         R = cv2.Rodrigues(np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.4, 0.4), 0.0]))[0]
@@ -292,6 +292,6 @@ def write_synthetic_session(
             dp = d / f"depth{k}.npy"
             atomic_write_npy(dp, np.where(np.isfinite(depth), depth, 100.0).astype(np.float32))
             files += [p, dp]
-        atomic_write_json(d / "meta.json", {"positions_mm": [float(p) for p in plan_mm]})
-        entry("scene", s, files + [d / "meta.json"])
+        atomic_write_json(sf.meta_path(d), {"positions_mm": [float(p) for p in plan_mm]})
+        entry("scene", s, files + [sf.meta_path(d)])
     return {"K": camera.K, "dist": camera.dist, "size": camera.size, "axis_cam": axis, "scale": scale, "plan_mm": list(plan_mm)}

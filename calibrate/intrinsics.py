@@ -180,54 +180,84 @@ def calibrate_detections(
     dropped = list(dropped)
     if len(detections) < min_views:
         raise CalibrationError(f"too few usable views: {len(detections)} (need >= {min_views}); capture more views of the board at varied poses")
-    rms, K, dist, rvecs, tvecs, std_in, per_view = _run_opencv(detections, size, flags)
+    fit = _run_opencv(detections, size, flags)
     n_rejected = 0
     if reject:
-        # 1. views far worse than the median view go first (their poses would soak up errors).
-        # A view's error is robust: 1.2 x the median residual length (= the RMS for Gaussian
-        # noise), so that a few bad corners do not condemn a good view; step 2 removes those.
-        res0 = reprojection_residuals(detections, K, dist, rvecs, tvecs)
-        view_err = np.array([1.2 * float(np.median(np.linalg.norm(r, axis=1))) for r in res0])
-        median = float(np.median(view_err))
-        keep_views = []
-        for d, v in zip(detections, view_err):
-            if v > view_factor * median:
-                dropped.append(Dropped(d.source, f"view error {v:.2f} px > {view_factor:g}x the median view ({median:.2f} px)", d.n_corners))
-            else:
-                keep_views.append(d)
-        if len(keep_views) < min_views:
-            raise CalibrationError(f"too few views left after rejecting outliers: {len(keep_views)} (need >= {min_views}); capture more, sharper views")
+        # 1. views far worse than the median view go first (their poses would soak up errors)
+        keep_views = _reject_views(detections, fit, view_factor, min_views, dropped)
         if len(keep_views) != len(detections):
             detections = keep_views
-            rms, K, dist, rvecs, tvecs, std_in, per_view = _run_opencv(detections, size, flags)
+            fit = _run_opencv(detections, size, flags)
         # 2. outlier corners, re-evaluated against each new calibration until the set is stable
-        full = list(detections)
-        masks = [np.ones(d.n_corners, dtype=bool) for d in full]
-        for _ in range(3):
-            res = reprojection_residuals(full, K, dist, rvecs, tvecs)  # every corner, kept or not
-            sigma = robust_sigma(np.concatenate([r[m] for r, m in zip(res, masks)]))
-            limit = max(corner_sigma * sigma, min_outlier_px)
-            new_masks = [np.linalg.norm(r, axis=1) <= limit for r in res]
-            if all(np.array_equal(a, b) for a, b in zip(masks, new_masks)):
-                break
-            masks = new_masks
-            usable = [(d, m) for d, m in zip(full, masks) if m.sum() >= MIN_CORNERS]
-            if len(usable) < min_views:
-                raise CalibrationError(f"too few views left after rejecting outliers: {len(usable)} (need >= {min_views}); capture more, sharper views")
-            full = [d for d, _ in usable]
-            masks = [m for _, m in usable]
-            for d0 in detections:
-                if all(d0 is not d for d in full):
-                    if not any(x.source == d0.source for x in dropped):
-                        dropped.append(Dropped(d0.source, "fewer than 6 corners left after rejecting outliers", d0.n_corners))
-            detections = full
-            rms, K, dist, rvecs, tvecs, std_in, per_view = _run_opencv([d.subset(m) for d, m in zip(full, masks)], size, flags)
-        for d, m in zip(full, masks):
-            if not m.all():
-                n_rejected += int((~m).sum())
-                dropped.append(Dropped(d.source, f"{int((~m).sum())} corner(s) with residual > {limit:.2f} px ({corner_sigma:g} sigma)", int((~m).sum())))
-        detections = [d.subset(m) for d, m in zip(full, masks)]
-    # Recompute the RMS ourselves (OpenCV's is the same here, but be explicit about what it is).
+        detections, fit, n_rejected = _reject_corners(detections, fit, size, flags, corner_sigma=corner_sigma,
+                                                      min_outlier_px=min_outlier_px, min_views=min_views, dropped=dropped)
+    return _result(detections, fit, size, model, dropped, n_rejected)
+
+
+def _reject_views(detections: list[Detection], fit: tuple, view_factor: float, min_views: int,
+                  dropped: list[Dropped]) -> list[Detection]:
+    """The views whose error is within ``view_factor`` times the median view's (the others go to
+    ``dropped``). A view's error is robust: 1.2 x the median residual length (= the RMS for
+    Gaussian noise), so that a few bad corners do not condemn a good view (corner rejection
+    removes those)."""
+    _, K, dist, rvecs, tvecs = fit[:5]
+    res0 = reprojection_residuals(detections, K, dist, rvecs, tvecs)
+    view_err = np.array([1.2 * float(np.median(np.linalg.norm(r, axis=1))) for r in res0])
+    median = float(np.median(view_err))
+    keep_views = []
+    for d, v in zip(detections, view_err):
+        if v > view_factor * median:
+            dropped.append(Dropped(d.source, f"view error {v:.2f} px > {view_factor:g}x the median view ({median:.2f} px)", d.n_corners))
+        else:
+            keep_views.append(d)
+    if len(keep_views) < min_views:
+        raise CalibrationError(f"too few views left after rejecting outliers: {len(keep_views)} (need >= {min_views}); capture more, sharper views")
+    return keep_views
+
+
+def _reject_corners(detections: list[Detection], fit: tuple, size: tuple[int, int], flags: int, *,
+                    corner_sigma: float, min_outlier_px: float, min_views: int,
+                    dropped: list[Dropped]) -> tuple[list[Detection], tuple, int]:
+    """Drop corners whose residual exceeds ``corner_sigma`` robust sigmas (and ``min_outlier_px``),
+    recalibrating until the set is stable (at most 3 rounds); a view left with too few corners
+    goes. Returns the detections that remain (their kept corners), the last fit and the number of
+    corners rejected; what went is appended to ``dropped``."""
+    _, K, dist, rvecs, tvecs = fit[:5]
+    full = list(detections)
+    masks = [np.ones(d.n_corners, dtype=bool) for d in full]
+    for _ in range(3):
+        res = reprojection_residuals(full, K, dist, rvecs, tvecs)  # every corner, kept or not
+        sigma = robust_sigma(np.concatenate([r[m] for r, m in zip(res, masks)]))
+        limit = max(corner_sigma * sigma, min_outlier_px)
+        new_masks = [np.linalg.norm(r, axis=1) <= limit for r in res]
+        if all(np.array_equal(a, b) for a, b in zip(masks, new_masks)):
+            break
+        masks = new_masks
+        usable = [(d, m) for d, m in zip(full, masks) if m.sum() >= MIN_CORNERS]
+        if len(usable) < min_views:
+            raise CalibrationError(f"too few views left after rejecting outliers: {len(usable)} (need >= {min_views}); capture more, sharper views")
+        full = [d for d, _ in usable]
+        masks = [m for _, m in usable]
+        for d0 in detections:
+            if all(d0 is not d for d in full):
+                if not any(x.source == d0.source for x in dropped):
+                    dropped.append(Dropped(d0.source, "fewer than 6 corners left after rejecting outliers", d0.n_corners))
+        detections = full
+        fit = _run_opencv([d.subset(m) for d, m in zip(full, masks)], size, flags)
+        _, K, dist, rvecs, tvecs = fit[:5]
+    n_rejected = 0
+    for d, m in zip(full, masks):
+        if not m.all():
+            n_rejected += int((~m).sum())
+            dropped.append(Dropped(d.source, f"{int((~m).sum())} corner(s) with residual > {limit:.2f} px ({corner_sigma:g} sigma)", int((~m).sum())))
+    return [d.subset(m) for d, m in zip(full, masks)], fit, n_rejected
+
+
+def _result(detections: list[Detection], fit: tuple, size: tuple[int, int], model: str, dropped: list[Dropped],
+            n_rejected: int) -> IntrinsicsResult:
+    """The result of the final fit, with the RMS recomputed from its residuals (OpenCV's is the
+    same here, but be explicit about what it is)."""
+    _, K, dist, rvecs, tvecs, std_in = fit[:6]
     res = reprojection_residuals(detections, K, dist, rvecs, tvecs)
     all_r = np.concatenate(res)
     rms = float(np.sqrt(np.mean(np.sum(all_r**2, axis=1))))

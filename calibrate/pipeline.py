@@ -22,8 +22,10 @@ from mbrig.formats.board import BoardSpec, load_board_spec
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from mbrig.calibrate.rectify import compute_rectification, rectification_from_rig
-from mbrig.formats.rigfile import Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
+from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet
+from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
 from mbrig.calibrate.stage_axis import StageResult, calibrate_stage
+from mbrig.formats.session import POSITIONS_KEY, SessionFolder
 from mbrig.fileio import atomic_write_image, atomic_write_json
 
 __all__ = ["find_board", "rig_from_intrinsics", "rig_with_stage", "run_intrinsics", "run_stage", "run_rectify", "run_check", "plan_positions"]
@@ -70,28 +72,22 @@ def run_intrinsics(
     out_dir = Path(out_dir)
     figures, verdicts = write_report(result, out_dir, png=report_png)
     rig = rig_from_intrinsics(result, figures)
-    save_rig(rig, out_dir / "rig.json")
+    save_rig(rig, out_dir / RIG_FILE)
     write_opencv_yaml(rig, out_dir / "camera.yaml")
     write_ros_camera_info(rig, out_dir / "camera_info.yaml")
     return result, rig, verdicts
 
 
 def plan_positions(session: str | os.PathLike[str], default: Sequence[float] | None = None) -> list[float]:
-    """The scene plan's positions_mm from session.json (L first)."""
-    import json
-
-    p = Path(session) / "session.json"
-    if p.is_file():
-        try:
-            info = json.loads(p.read_text())
-        except ValueError as exc:
-            raise CalibrationError(f"{p}: not readable JSON ({exc})") from exc
-        pos = info.get("positions_mm") or (info.get("plan") or {}).get("positions_mm")
+    """The scene plan's positions_mm from session.json (L first), else ``default``."""
+    folder = SessionFolder(session)
+    if folder.exists():
+        pos = folder.plan_positions(folder.session_info)
         if pos:
-            return [float(v) for v in pos]
+            return list(pos)
     if default is not None:
         return [float(v) for v in default]
-    raise CalibrationError(f"{session}: session.json has no positions_mm; pass --positions 0,2,10")
+    raise CalibrationError(f"{session}: {folder.session_json.name} has no {POSITIONS_KEY}; pass --positions 0,2,10")
 
 
 def rig_with_stage(rig: Rig, stage: StageResult, plan_mm: Sequence[float], alpha: float = 0.0) -> Rig:
@@ -147,7 +143,7 @@ def run_stage(
 ) -> tuple[StageResult, Rig]:
     """Fit the stage from SESSION/calib/stage and update the rig file (default SESSION/rig.json)."""
     session = Path(session)
-    rig_path = Path(rig_path) if rig_path else session / "rig.json"
+    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
     rig = load_rig(rig_path)
     plan = list(plan_mm) if plan_mm else plan_positions(session)
     stage = calibrate_stage(session, rig.K_array, rig.dist_array, board, size=tuple(rig.size), workers=workers, progress=progress, rotations=rotations)
@@ -162,7 +158,7 @@ def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str
     """Rectify every completed scene of SESSION with the rig (default SESSION/rig.json)."""
     from mbrig.calibrate.rectify_session import rectify_session
 
-    rig_path = Path(rig_path) if rig_path else Path(session) / "rig.json"
+    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
     rig = load_rig(rig_path)
     rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     if rig.positions_mm:  # a rig calibrated for another plan would rectify with the wrong baselines and rotations
@@ -190,19 +186,20 @@ def run_check(
     from mbrig.calibrate.rectify_session import check_scene_features, check_stage_captures, epipolar_picture
 
     session = Path(session)
-    rig_path = Path(rig_path) if rig_path else session / "rig.json"
+    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
     rig = load_rig(rig_path)
     rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     report: dict = {"rig": str(rig_path)}
     if board is not None and (session / "calib" / "stage").is_dir():
         report["calibration_views"] = check_stage_captures(session, rect, rig, board)
-    rect_root = session / "rectified"
-    scenes = sorted(p for p in rect_root.iterdir() if p.is_dir() and (p / "L.png").is_file()) if rect_root.is_dir() else []
+    rectified = RectifiedSet(session)
+    rect_root = rectified.path
+    scenes = sorted(p for p in rect_root.iterdir() if p.is_dir() and rectified.view_path(p.name, VIEW_NAMES[0]).is_file()) if rect_root.is_dir() else []
     if scenes:
         per = {}
         first = None
         for d in scenes[:max_scenes]:
-            ims = [cv2.imread(os.fspath(d / f"{n}.png"), cv2.IMREAD_COLOR) for n in ("L", "R1", "R2")]
+            ims = [cv2.imread(os.fspath(rectified.view_path(d.name, n)), cv2.IMREAD_COLOR) for n in VIEW_NAMES]
             if any(im is None for im in ims):
                 continue
             first = first or ims

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.formats.rigfile import Rig
+from mbrig.formats.rigfile import RIG_FILE, Rig
 
 __all__ = ["float_maps", "Rectification", "compute_rectification", "rectification_from_rig", "rectify_points", "view_maps", "depth_factor_map", "VIEW_NAMES"]
 
@@ -124,14 +124,14 @@ def rectification_from_rig(rig: Rig, rig_path: str | os.PathLike[str] | None = N
 def _no_stage_message(rig_path: str | os.PathLike[str] | None, session: str | os.PathLike[str] | None) -> str:
     """What to run when a rig file lacks the stage calibration, with the real paths."""
     name = os.fspath(rig_path) if rig_path is not None else "the rig file"
-    if session is None and rig_path is not None and Path(rig_path).name == "rig.json":
+    if session is None and rig_path is not None and Path(rig_path).name == RIG_FILE:
         session = Path(rig_path).parent  # calibrate stage writes SESSION/rig.json by default
     if session is None:
         with_rig = f" with --rig {name}" if rig_path is not None else ""
         return (f"{name} has no stage calibration / rectification; run `mbrig calibrate stage` on the session that "
                 f"holds this camera's calib/stage/ views{with_rig}")
     rig_opt = ""
-    if rig_path is not None and Path(rig_path) != Path(session) / "rig.json":
+    if rig_path is not None and Path(rig_path) != Path(session) / RIG_FILE:
         rig_opt = f" --rig {os.fspath(rig_path)}"
     s = os.fspath(session)
     if not (Path(session) / "calib" / "stage").is_dir():

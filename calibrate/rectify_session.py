@@ -1,7 +1,7 @@
 """Rectifying a session's scenes, and checking the rectification.
 
-``rectify_session`` writes ``SESSION/rectified/NNNN/{L,R1,R2}.png`` (and ``depth.png``, uint16
-mm of L, 0 = invalid, from the virtual rig's ground truth, remapped by nearest neighbour and
+``rectify_session`` writes the rectified set (:mod:`mbrig.formats.rectified`:
+``SESSION/rectified/NNNN/{L,R1,R2}.png``, and ``depth.png``, uint16 mm of L, 0 = invalid, from the virtual rig's ground truth, remapped by nearest neighbour and
 converted to the rectified camera's z-depth). It runs scenes in parallel threads with a
 progress bar and is resumable: a scene whose outputs all exist is skipped, unless the rig file
 changed since (``rectified/rectify.json`` records its SHA-256), which redoes every scene.
@@ -13,7 +13,6 @@ dyavg / dymax), and ``epipolar_picture`` draws a rectified triplet with horizont
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
@@ -25,10 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.rectified import VIEW_NAMES as RECTIFIED_VIEWS, RectifiedSet, encode_depth_mm
+from mbrig.formats.rigfile import RIG_FILE
+from mbrig.formats.session import SessionFolder
 from mbrig.calibrate.detect import Detection, detect_images
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.rectify import VIEW_NAMES, Rectification, depth_factor_map, float_maps, rectify_points, view_maps
-from mbrig.fileio import atomic_write_image, atomic_write_json, sha256_file
+from mbrig.fileio import sha256_file
 
 __all__ = ["SceneJob", "scene_jobs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
 
@@ -48,10 +50,8 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
     """The completed scenes of a session (journal-aware), each with its first ``n_views`` views."""
     session = Path(session)
     jobs: list[SceneJob] = []
-    if (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-        from mbrig.formats.session import SessionFolder
-
-        folder = SessionFolder(session)
+    folder = SessionFolder(session)
+    if folder.is_journaled():
         for i in folder.completed_scenes():
             views = folder.scene_views(i)
             depths = folder.scene_depths(i)
@@ -65,7 +65,7 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
             depth = d / "depth0.npy"
             jobs.append(SceneJob(d.name, views, depth if depth.is_file() else None))
     if not jobs:
-        resume = " --resume" if (session / "session.json").is_file() else ""
+        resume = " --resume" if folder.exists() else ""
         raise CalibrationError(f"{session}: no completed scenes to rectify; capture some (`mbrig capture scenes --out {session}{resume}`)")
     for j in jobs:
         if len(j.views) < n_views:
@@ -103,11 +103,10 @@ class Rectifier:
         (m1, m2), factor = self.depth_tables()
         d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0).astype(np.float32)
         r = cv2.remap(d, m1, m2, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        mm = np.rint(r * factor * 1000.0)
-        mm[(r <= 0) | (mm > 65535)] = 0
-        return mm.astype(np.uint16)
+        return encode_depth_mm(np.where(r > 0, r * factor, 0))
 
-    def run_scene(self, job: SceneJob, out_dir: Path, check_size: bool = True) -> None:
+    def run_scene(self, job: SceneJob, out: RectifiedSet, check_size: bool = True) -> None:
+        """Rectify one scene into ``out`` (its views, and depth.png where there is ground truth)."""
         import cv2
 
         w, h = self.rect.size
@@ -118,7 +117,7 @@ class Rectifier:
                 raise CalibrationError(f"{path}: not a readable image (corrupt?); re-capture scene {job.name}")
             if check_size and (img.shape[1], img.shape[0]) != (w, h):
                 raise CalibrationError(
-                    f"{path} is {img.shape[1]}x{img.shape[0]} but rig.json is for {w}x{h}; use a rig calibrated at this resolution"
+                    f"{path} is {img.shape[1]}x{img.shape[0]} but {RIG_FILE} is for {w}x{h}; use a rig calibrated at this resolution"
                 )
             images.append(img)
         depth = None
@@ -129,19 +128,13 @@ class Rectifier:
                 raise CalibrationError(f"{job.depth}: unreadable depth ({exc}); re-capture scene {job.name}") from exc
             if depth.shape[:2] != (h, w):
                 raise CalibrationError(f"{job.depth}: depth is {depth.shape[1]}x{depth.shape[0]} but the views are {w}x{h}; re-capture scene {job.name}")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        if depth is not None:
-            atomic_write_image(out_dir / "depth.png", self.remap_depth_mm(depth))
-        # R views first, L last: a reader that sees L.png sees a scene whose views are all there.
-        for i in list(range(1, len(self.names))) + [0]:
-            atomic_write_image(out_dir / f"{self.names[i]}.png", self.remap(i, images[i]))
+        # depth first, R views, L last: a reader that sees L.png sees a scene whose views are all there
+        views = {self.names[i]: self.remap(i, images[i]) for i in list(range(1, len(self.names))) + [0]}
+        out.write_scene(job.name, views, None if depth is None else self.remap_depth_mm(depth))
 
 
-def _outputs(job: SceneJob, out_dir: Path, names: Sequence[str]) -> list[Path]:
-    files = [out_dir / f"{n}.png" for n in names]
-    if job.depth is not None:
-        files.append(out_dir / "depth.png")
-    return files
+def _outputs(job: SceneJob, out: RectifiedSet, names: Sequence[str]) -> list[Path]:
+    return out.scene_files(job.name, tuple(names), depth=job.depth is not None)
 
 
 def rectify_session(
@@ -154,25 +147,19 @@ def rectify_session(
 ) -> dict:
     """Rectify every completed scene; returns counts {"done", "skipped", "total", "out"}."""
     session = Path(session)
-    out_root = session / "rectified"
+    out = RectifiedSet(session)
     jobs = scene_jobs(session, len(rect.view_rotations))
     stamp = {"rig_sha256": sha256_file(rig_path) if rig_path and Path(rig_path).is_file() else None, "rect_size": list(rect.rect_size), "mirrored": rect.mirrored}
-    stamp_path = out_root / "rectify.json"
-    previous = None
-    if stamp_path.is_file():
-        try:
-            previous = json.loads(stamp_path.read_text())
-        except ValueError:
-            previous = None
+    previous = out.read_stamp()
     redo_all = force or previous is None or previous.get("rig_sha256") != stamp["rig_sha256"]
     if previous is not None and redo_all and not force:
         log.warning("%s: the rig changed since the last rectification; redoing every scene", session)
     if redo_all:  # before the new stamp: a scene without L.png (written last) is redone, even after an interrupted run
         for j in jobs:
-            (out_root / j.name / "L.png").unlink(missing_ok=True)
-    atomic_write_json(stamp_path, stamp)
+            out.view_path(j.name, RECTIFIED_VIEWS[0]).unlink(missing_ok=True)
+    out.write_stamp(stamp)
     rectifier = Rectifier(rect)
-    todo = [j for j in jobs if not all(p.is_file() for p in _outputs(j, out_root / j.name, rectifier.names))]
+    todo = [j for j in jobs if not all(p.is_file() for p in _outputs(j, out, rectifier.names))]
     workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
     bar = None
     if progress:
@@ -182,18 +169,18 @@ def rectify_session(
     try:
         if workers == 1:
             for j in todo:
-                rectifier.run_scene(j, out_root / j.name)
+                rectifier.run_scene(j, out)
                 if bar:
                     bar.update(1)
         else:
             with ThreadPoolExecutor(max_workers=workers) as pool:
-                for _ in pool.map(lambda j: rectifier.run_scene(j, out_root / j.name), todo):
+                for _ in pool.map(lambda j: rectifier.run_scene(j, out), todo):
                     if bar:
                         bar.update(1)
     finally:
         if bar:
             bar.close()
-    return {"done": len(todo), "skipped": len(jobs) - len(todo), "total": len(jobs), "out": str(out_root)}
+    return {"done": len(todo), "skipped": len(jobs) - len(todo), "total": len(jobs), "out": str(out.path)}
 
 
 def dy_stats(dy: np.ndarray) -> dict:

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.session import SessionFolder
 from mbrig.calibrate.detect import Detection, DetectionFailure, detect_images
 from mbrig.calibrate.errors import CalibrationError
 
@@ -140,21 +141,20 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
     if not root.is_dir():
         raise CalibrationError(f"{session}: no calib/stage/ captures; run `mbrig capture stage --out {session}` first (board fixed, camera moved)")
     ids: list[int]
-    if (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-        from mbrig.formats.session import SessionFolder
-
-        ids = SessionFolder(session).stage_captures()
+    folder = SessionFolder(session)
+    if folder.is_journaled():
+        ids = folder.stage_captures()
     else:
         ids = sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
     views: list[StageView] = []
     for i in ids:
-        folder = root / f"{i:04d}"
-        meta_path = folder / "meta.json"
+        capture_dir = folder.stage_dir(i)
+        meta_path = folder.meta_path(capture_dir)
         try:
             meta = json.loads(meta_path.read_text())
         except (OSError, ValueError) as exc:
             raise CalibrationError(f"{meta_path}: missing or unreadable ({exc}); re-capture stage set {i:04d}") from exc
-        got = _meta_views(meta, folder, i)
+        got = _meta_views(meta, capture_dir, i)
         if not got:
             raise CalibrationError(f"{meta_path}: lists no views (\"views\" or \"positions_mm\"); re-capture stage set {i:04d}")
         views += got
@@ -205,9 +205,6 @@ def calibrate_stage_views(
     if rotations not in ("after", "joint", "none"):
         raise ValueError(f"rotations must be 'after', 'joint' or 'none', not {rotations!r}")
     fit_rotations = rotations != "none"
-    import cv2
-    from scipy.optimize import least_squares
-
     if len(views) != len(detections):
         raise ValueError("views and detections must match")
     K = np.asarray(K, np.float64)
@@ -218,7 +215,23 @@ def calibrate_stage_views(
         raise CalibrationError("stage calibration needs views at >= 2 stage positions; capture the board at several positions")
     ref_key = min(pos_keys, key=abs)
     rot_keys = [p for p in pos_keys if p != ref_key] if fit_rotations else []
-    # Initial values: per view PnP; per capture a line fit of camera centres (board frame).
+    v0, board_init = _initial_values(views, detections, K, dist, captures, ref_key)
+    model = _StageModel(views, detections, K, dist, captures, rot_keys)
+    x_boards = [np.concatenate(board_init[c]) for c in captures]
+    fit = _fit_joint(model, v0, x_boards) if rotations == "joint" and rot_keys else _fit_after(model, v0, x_boards)
+    return _stage_result(fit, model, pos_keys)
+
+
+#: Rotation parameters in mrad keep the problem well scaled.
+_SCALE_ROT = 1e-3
+
+
+def _initial_values(views: Sequence[StageView], detections: Sequence[Detection], K: np.ndarray, dist: np.ndarray,
+                    captures: list[int], ref_key: float) -> tuple[np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]:
+    """Initial values: per view PnP; per capture a line fit of camera centres (board frame).
+    Returns the stage vector (camera frame, m per mm) and each capture's board pose at ``ref_key``."""
+    import cv2
+
     v_inits, board_init = [], {}
     for c in captures:
         idx = [i for i, v in enumerate(views) if v.capture == c]
@@ -236,100 +249,129 @@ def calibrate_stage_views(
         t0 = -R0 @ c0  # board pose seen from the camera at position 0
         board_init[c] = (cv2.Rodrigues(R0)[0].ravel(), t0)
         v_inits.append(R0 @ w)
-    v0 = np.mean(v_inits, axis=0)
-    nc, nr = len(captures), len(rot_keys)
-    cap_index = {c: j for j, c in enumerate(captures)}
-    rot_index = {p: j for j, p in enumerate(rot_keys)}
-    scale_rot = 1e-3  # rotation parameters in mrad keep the problem well scaled
+    return np.mean(v_inits, axis=0), board_init
 
-    def residuals_of(v, boards, rots):
+
+class _StageModel:
+    """The reprojection model: a stage vector, a board pose per capture and (optionally) a camera
+    rotation per stage position other than the reference one."""
+
+    def __init__(self, views: Sequence[StageView], detections: Sequence[Detection], K: np.ndarray, dist: np.ndarray,
+                 captures: list[int], rot_keys: list[float]) -> None:
+        self.views, self.detections, self.K, self.dist = views, detections, K, dist
+        self.nc, self.nr = len(captures), len(rot_keys)
+        self.cap_index = {c: j for j, c in enumerate(captures)}
+        self.rot_index = {p: j for j, p in enumerate(rot_keys)}
+
+    def residuals(self, v: np.ndarray, boards: np.ndarray, rots: np.ndarray | None) -> np.ndarray:
+        import cv2
+
         out = []
-        for view, det in zip(views, detections):
-            b = boards[cap_index[view.capture]]
+        for view, det in zip(self.views, self.detections):
+            b = boards[self.cap_index[view.capture]]
             R = cv2.Rodrigues(b[:3])[0]
             t = b[3:] - view.readback_mm * v
             key = round(view.commanded_mm, 4)
-            if rots is not None and key in rot_index:
-                dR = cv2.Rodrigues(rots[rot_index[key]] * scale_rot)[0]
+            if rots is not None and key in self.rot_index:
+                dR = cv2.Rodrigues(rots[self.rot_index[key]] * _SCALE_ROT)[0]
                 R, t = dR @ R, dR @ t
-            out.append((det.corners_px - _project(det.object_m, R, t, K, dist)).ravel())
+            out.append((det.corners_px - _project(det.object_m, R, t, self.K, self.dist)).ravel())
         return np.concatenate(out)
 
-    def covariance(sol):
-        r, J = sol.fun, sol.jac
-        sigma2 = float(r @ r) / max(1, r.size - len(sol.x))
-        try:
-            return sigma2 * np.linalg.inv(J.T @ J)
-        except np.linalg.LinAlgError:
-            return sigma2 * np.linalg.pinv(J.T @ J)
 
-    rots = np.zeros((nr, 3))
+@dataclass
+class _StageFit:
+    v: np.ndarray
+    boards: np.ndarray
+    rots: np.ndarray
+    v_cov: np.ndarray
+    rot_cov: np.ndarray
+    residuals: np.ndarray
+
+
+def _covariance(sol) -> np.ndarray:
+    r, J = sol.fun, sol.jac
+    sigma2 = float(r @ r) / max(1, r.size - len(sol.x))
+    try:
+        return sigma2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return sigma2 * np.linalg.pinv(J.T @ J)
+
+
+def _least_squares(fun, x0: np.ndarray):
+    from scipy.optimize import least_squares
+
+    return least_squares(fun, x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100 * len(x0))
+
+
+def _fit_joint(model: _StageModel, v0: np.ndarray, x_boards: list[np.ndarray]) -> _StageFit:
+    """Stage vector, board poses and per-position rotations fitted together."""
+    nc, nr = model.nc, model.nr
+    x0 = np.concatenate([v0] + x_boards + [np.zeros(3 * nr)])
+    sol = _least_squares(
+        lambda x: model.residuals(x[:3], x[3 : 3 + 6 * nc].reshape(nc, 6), x[3 + 6 * nc :].reshape(nr, 3)), x0)
+    cov = _covariance(sol)
     rot_cov = np.zeros((nr, 3, 3))
-    if rotations == "joint" and nr:
-        x0 = np.concatenate([v0] + [np.concatenate(board_init[c]) for c in captures] + [np.zeros(3 * nr)])
-        sol = least_squares(
-            lambda x: residuals_of(x[:3], x[3 : 3 + 6 * nc].reshape(nc, 6), x[3 + 6 * nc :].reshape(nr, 3)),
-            x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100 * len(x0),
-        )
-        cov = covariance(sol)
-        v, boards, rots = sol.x[:3], sol.x[3 : 3 + 6 * nc].reshape(nc, 6), sol.x[3 + 6 * nc :].reshape(nr, 3)
-        v_cov = cov[:3, :3]
+    for j in range(nr):
+        sl = slice(3 + 6 * nc + 3 * j, 3 + 6 * nc + 3 * j + 3)
+        rot_cov[j] = cov[sl, sl]
+    return _StageFit(v=sol.x[:3], boards=sol.x[3 : 3 + 6 * nc].reshape(nc, 6), rots=sol.x[3 + 6 * nc :].reshape(nr, 3),
+                     v_cov=cov[:3, :3], rot_cov=rot_cov, residuals=sol.fun)
+
+
+def _fit_after(model: _StageModel, v0: np.ndarray, x_boards: list[np.ndarray]) -> _StageFit:
+    """Stage 1: the translation model (stage vector + board poses), no rotations: the stage's
+    small rotations would otherwise trade off against the translation. Stage 2 (when there are
+    rotations to fit): with the stage vector fixed, per-position camera rotations (and board poses)."""
+    nc, nr = model.nc, model.nr
+    x0 = np.concatenate([v0] + x_boards)
+    sol = _least_squares(lambda x: model.residuals(x[:3], x[3:].reshape(nc, 6), None), x0)
+    cov = _covariance(sol)
+    v = sol.x[:3]
+    fit = _StageFit(v=v, boards=sol.x[3:].reshape(nc, 6), rots=np.zeros((nr, 3)), v_cov=cov[:3, :3],
+                    rot_cov=np.zeros((nr, 3, 3)), residuals=sol.fun)
+    if nr:
+        x1 = np.concatenate([fit.boards.ravel(), np.zeros(3 * nr)])
+        sol2 = _least_squares(lambda x: model.residuals(v, x[: 6 * nc].reshape(nc, 6), x[6 * nc :].reshape(nr, 3)), x1)
+        cov2 = _covariance(sol2)
+        fit.boards = sol2.x[: 6 * nc].reshape(nc, 6)
+        fit.rots = sol2.x[6 * nc :].reshape(nr, 3)
         for j in range(nr):
-            sl = slice(3 + 6 * nc + 3 * j, 3 + 6 * nc + 3 * j + 3)
-            rot_cov[j] = cov[sl, sl]
-        r = sol.fun
-    else:
-        # Stage 1: the translation model (stage vector + board poses), no rotations: the stage's
-        # small rotations would otherwise trade off against the translation.
-        x0 = np.concatenate([v0] + [np.concatenate(board_init[c]) for c in captures])
-        sol = least_squares(
-            lambda x: residuals_of(x[:3], x[3:].reshape(nc, 6), None), x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100 * len(x0)
-        )
-        cov = covariance(sol)
-        v = sol.x[:3]
-        boards = sol.x[3:].reshape(nc, 6)
-        v_cov = cov[:3, :3]
-        r = sol.fun
-        if nr:
-            # Stage 2: with the stage vector fixed, per-position camera rotations (and board poses).
-            x1 = np.concatenate([boards.ravel(), np.zeros(3 * nr)])
-            sol2 = least_squares(
-                lambda x: residuals_of(v, x[: 6 * nc].reshape(nc, 6), x[6 * nc :].reshape(nr, 3)),
-                x1, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100 * len(x1),
-            )
-            cov2 = covariance(sol2)
-            boards = sol2.x[: 6 * nc].reshape(nc, 6)
-            rots = sol2.x[6 * nc :].reshape(nr, 3)
-            for j in range(nr):
-                sl = slice(6 * nc + 3 * j, 6 * nc + 3 * j + 3)
-                rot_cov[j] = cov2[sl, sl]
-            r = sol2.fun
+            sl = slice(6 * nc + 3 * j, 6 * nc + 3 * j + 3)
+            fit.rot_cov[j] = cov2[sl, sl]
+        fit.residuals = sol2.fun
+    return fit
+
+
+def _stage_result(fit: _StageFit, model: _StageModel, pos_keys: list[float]) -> StageResult:
+    """Axis, scale and rotations (urad, per stage position) with their sigmas from a fit."""
+    v, r = fit.v, fit.residuals
     rms = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2))
     norm_v = float(np.linalg.norm(v))
     axis = v / norm_v
     scale = norm_v * 1e3
-    scale_sigma = float(np.sqrt(max(axis @ v_cov @ axis, 0.0))) * 1e3
+    scale_sigma = float(np.sqrt(max(axis @ fit.v_cov @ axis, 0.0))) * 1e3
     positions = np.array(pos_keys, dtype=np.float64)
     rot_dev = np.zeros((len(pos_keys), 3))
     rot_sig = np.zeros((len(pos_keys), 3))
-    for p, j in rot_index.items():
+    for p, j in model.rot_index.items():
         k = pos_keys.index(p)
-        rot_dev[k] = rots[j] * scale_rot * 1e6
-        rot_sig[k] = np.sqrt(np.maximum(np.diag(rot_cov[j]), 0)) * scale_rot * 1e6
+        rot_dev[k] = fit.rots[j] * _SCALE_ROT * 1e6
+        rot_sig[k] = np.sqrt(np.maximum(np.diag(fit.rot_cov[j]), 0)) * _SCALE_ROT * 1e6
     log.info("stage axis %s, scale %.5f +/- %.5f, RMS %.3f px", np.round(axis, 5), scale, scale_sigma, rms)
     return StageResult(
         axis_cam=axis,
         scale=scale,
         scale_sigma=scale_sigma,
         v_m_per_mm=v,
-        v_cov=v_cov,
+        v_cov=fit.v_cov,
         positions_mm=positions,
         rotation_dev_urad=rot_dev,
         rotation_sigma_urad=rot_sig,
         rms_px=rms,
-        n_views=len(views),
-        n_captures=nc,
-        board_poses=tuple((b[:3].copy(), b[3:].copy()) for b in boards),
+        n_views=len(model.views),
+        n_captures=model.nc,
+        board_poses=tuple((b[:3].copy(), b[3:].copy()) for b in fit.boards),
     )
 
 

@@ -103,9 +103,9 @@ class IntrinsicsCapture:
         resume_hint: str = "run the same command with --resume",
     ) -> None:
         if count < 1:
-            raise CaptureError(f"--count must be >= 1, got {count}")
+            raise CaptureError(f"count must be >= 1, got {count}", field="count")
         if min_corners < 4:
-            raise CaptureError(f"--min-corners must be >= 4, got {min_corners}")
+            raise CaptureError(f"min_corners must be >= 4, got {min_corners}", field="min_corners")
         self.camera, self.folder, self.board = camera, folder, board
         self.count, self.min_corners, self.min_difference = count, min_corners, min_difference
         self.flush_frames, self.average_frames = flush_frames, average_frames
@@ -240,7 +240,7 @@ def capture_stage_calibration(
     the user to move it on the real rig.
     """
     if len(positions_mm) < 2:
-        raise CaptureError("the stage calibration needs at least two positions (--positions 0:10:1)")
+        raise CaptureError("positions_mm: the stage calibration needs at least two positions, e.g. 0:10:1", field="positions_mm")
     folder = engine.folder
     plan = CapturePlan(positions_mm=tuple(positions_mm), settle_s=engine.plan.settle_s,
                        flush_frames=engine.plan.flush_frames, average_frames=engine.plan.average_frames)

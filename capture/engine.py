@@ -182,7 +182,7 @@ class CaptureEngine:
                 "completed": utc_now(),
                 "duration_s": round(self._clock() - t0, 4),
             }
-            atomic_write_json(directory / "meta.json", meta_out)
+            atomic_write_json(self.folder.meta_path(directory), meta_out)
             files = self._journal_files(directory, records)
             self.folder.append_journal({"kind": kind, "id": capture_id, "files": files, "t": utc_now()})
             self._done(kind).add(capture_id)
@@ -293,7 +293,8 @@ class CaptureEngine:
             if r.depth_file:
                 files.append({"path": self.folder.rel(directory / r.depth_file), "sha256": r.depth_sha256,
                               "shape": r.extra.get("depth_shape")})
-        files.append({"path": self.folder.rel(directory / "meta.json"), "sha256": sha256_file(directory / "meta.json")})
+        meta_path = self.folder.meta_path(directory)
+        files.append({"path": self.folder.rel(meta_path), "sha256": sha256_file(meta_path)})
         return files
 
     def _check_reachable(self, events: tuple[ViewEvent, ...]) -> None:
@@ -303,8 +304,9 @@ class CaptureEngine:
         bad = [ev.position_mm for ev in events if not lim.min_mm - 1e-9 <= ev.position_mm <= lim.max_mm + 1e-9]
         if bad:
             raise CaptureError(
-                f"--positions {format_positions(bad)} mm: outside the stage's travel {lim.min_mm:g}..{lim.max_mm:g} mm "
-                "(device and soft limits); nothing was moved: choose positions inside it"
+                f"positions_mm {format_positions(bad)} mm: outside the stage's travel {lim.min_mm:g}..{lim.max_mm:g} mm "
+                "(device and soft limits); nothing was moved: choose positions inside it",
+                field="positions_mm",
             )
 
     def _check_cancel(self) -> None:

@@ -61,19 +61,19 @@ class CapturePlan:
 
     def __post_init__(self) -> None:
         if len(self.positions_mm) < 1:
-            raise CaptureError("the plan needs at least one stage position (--positions 0,2,10)")
+            raise CaptureError("positions_mm: the plan needs at least one stage position, e.g. 0,2,10", field="positions_mm")
         if len(set(self.positions_mm)) != len(self.positions_mm):
-            raise CaptureError(f"--positions {format_positions(self.positions_mm)}: a position is repeated")
+            raise CaptureError(f"positions_mm {format_positions(self.positions_mm)}: a position is repeated", field="positions_mm")
         if self.settle_s < 0:
-            raise CaptureError(f"--settle-ms must be >= 0, got {self.settle_s * 1000:g}")
+            raise CaptureError(f"settle_ms must be >= 0, got {self.settle_s * 1000:g}", field="settle_ms")
         if self.flush_frames is not None and self.flush_frames < 0:
-            raise CaptureError(f"--flush must be >= 0, got {self.flush_frames}")
+            raise CaptureError(f"flush_frames must be >= 0, got {self.flush_frames}", field="flush_frames")
         if self.average_frames < 1:
-            raise CaptureError(f"--average must be >= 1, got {self.average_frames}")
+            raise CaptureError(f"average_frames must be >= 1, got {self.average_frames}", field="average_frames")
         if self.count is not None and self.count < 1:
-            raise CaptureError(f"--count must be >= 1, got {self.count}")
+            raise CaptureError(f"count must be >= 1, got {self.count}", field="count")
         if self.pause_s < 0:
-            raise CaptureError(f"--pause must be >= 0, got {self.pause_s}")
+            raise CaptureError(f"pause_s must be >= 0, got {self.pause_s}", field="pause_s")
 
     def flush_count(self, buffer_size: int) -> int:
         """Frames to discard after a move for a camera holding ``buffer_size`` frames."""
@@ -120,10 +120,10 @@ def parse_positions(text: str | Sequence[float]) -> tuple[float, ...]:
         values = tuple(float(p) for p in text.split(",") if p.strip() != "")
     except ValueError:
         raise CaptureError(
-            f"--positions {text!r}: give mm as a list (0,2,10) or a range start:stop:step (0:10:1)"
+            f"positions {text!r}: give mm as a list (0,2,10) or a range start:stop:step (0:10:1)", field="positions"
         ) from None
     if not values:
-        raise CaptureError("--positions is empty: give mm as a list, e.g. 0,2,10")
+        raise CaptureError("positions is empty: give mm as a list, e.g. 0,2,10", field="positions")
     return values
 
 

@@ -35,7 +35,7 @@ def parse_soft_limits(text: str | None) -> tuple[float, float] | None:
     try:
         lo, hi = (float(v) for v in text.split(","))
     except ValueError:
-        raise UsageError(f"--soft-limits {text!r}: give two numbers in mm, low,high, e.g. 0,20") from None
+        raise UsageError(f"soft_limits {text!r}: give two numbers in mm, low,high, e.g. 0,20", field="soft_limits") from None
     return lo, hi
 
 
@@ -54,21 +54,24 @@ def load_rig_config(path: str | os.PathLike[str]) -> RigConfig:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise UsageError(f"--rig-config {path}: cannot read it ({exc.strerror})") from None
+        raise UsageError(f"rig config {path}: cannot read it ({exc.strerror})", field="rig_config") from None
     try:
         data = parse_toml_or_json(text, path)
     except Exception as exc:  # tomllib.TOMLDecodeError, json.JSONDecodeError
-        raise UsageError(f"--rig-config {path}: not valid {path.suffix.lstrip('.').upper() or 'TOML'}: {exc}") from None
+        raise UsageError(f"rig config {path}: not valid {path.suffix.lstrip('.').upper() or 'TOML'}: {exc}",
+                         field="rig_config") from None
     if not isinstance(data, dict) or set(data) - {"stage"} or not isinstance(data.get("stage", {}), dict):
-        raise UsageError(f"--rig-config {path}: expected one [stage] table with {', '.join(_STAGE_KEYS)}")
+        raise UsageError(f"rig config {path}: expected one [stage] table with {', '.join(_STAGE_KEYS)}", field="rig_config")
     stage = data.get("stage", {})
     unknown = sorted(set(stage) - set(_STAGE_KEYS))
     if unknown:
-        raise UsageError(f"--rig-config {path}: unknown [stage] key(s) {', '.join(unknown)}; known: {', '.join(_STAGE_KEYS)}")
+        raise UsageError(f"rig config {path}: unknown [stage] key(s) {', '.join(unknown)}; known: {', '.join(_STAGE_KEYS)}",
+                         field="rig_config")
     microstep = stage.get("microstep_mm")
     if microstep is not None:
         if isinstance(microstep, bool) or not isinstance(microstep, (int, float)) or not 0 < microstep < 1:
-            raise UsageError(f"--rig-config {path}: [stage] microstep_mm = {microstep!r} must be a number of mm in (0, 1)")
+            raise UsageError(f"rig config {path}: [stage] microstep_mm = {microstep!r} must be a number of mm in (0, 1)",
+                             field="rig_config")
         microstep = float(microstep)
     limits = stage.get("soft_limits_mm")
     if limits is not None:
@@ -76,6 +79,7 @@ def load_rig_config(path: str | os.PathLike[str]) -> RigConfig:
               and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in limits)
               and limits[0] < limits[1])
         if not ok:
-            raise UsageError(f"--rig-config {path}: [stage] soft_limits_mm = {limits!r} must be [low, high] in mm, low < high")
+            raise UsageError(f"rig config {path}: [stage] soft_limits_mm = {limits!r} must be [low, high] in mm, low < high",
+                             field="rig_config")
         limits = (float(limits[0]), float(limits[1]))
     return RigConfig(microstep_mm=microstep, soft_limits_mm=limits, source=str(path))

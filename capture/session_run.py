@@ -64,12 +64,14 @@ def open_scene_session(
     done = folder.completed_scenes() if existing is not None else []
     if resume:
         if existing is None:
-            raise CaptureError(f"{folder.path}: nothing to resume (no session.json); drop --resume to start a session there")
+            raise CaptureError(f"{folder.path}: nothing to resume (no {folder.session_json.name}); drop --resume to start a session there")
         info = existing
-        if "positions_mm" in info and tuple(float(v) for v in info["positions_mm"]) != tuple(plan.positions_mm):
+        planned = folder.plan_positions(info)
+        if planned is not None and planned != tuple(plan.positions_mm):
             raise CaptureError(
-                f"--positions {','.join(f'{p:g}' for p in plan.positions_mm)} differ from the session's "
-                f"{','.join(f'{p:g}' for p in info['positions_mm'])}: resume with the same plan or use a new --out"
+                f"positions_mm {','.join(f'{p:g}' for p in plan.positions_mm)} differ from the session's "
+                f"{','.join(f'{p:g}' for p in planned)}: resume with the same plan or use a new --out",
+                field="positions_mm",
             )
         old_rig = info.get("rig") or {}
         for key in ("kind", "preset", "seed"):
@@ -95,7 +97,7 @@ def open_scene_session(
     info.update(
         software=software_versions(),
         rig=rig,
-        positions_mm=list(plan.positions_mm),
+        **folder.positions_entry(plan.positions_mm),
         plan=plan.to_json(),
         camera=camera,
         stage=stage,

@@ -58,7 +58,7 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
     try:
         faults = FaultConfig.parse(cfg.faults)
     except ValueError as exc:
-        raise CaptureError(f"--faults: {exc}") from None
+        raise CaptureError(f"faults: {exc}", field="faults") from None
     base = _sim_scene(make_scene, cfg.preset, cfg.seed, cfg)
     with contextlib.ExitStack() as stack:
         sim = stack.enter_context(ZaberSimulator(time_scale=cfg.time_scale, faults=faults))
@@ -136,7 +136,7 @@ def _sim_scene(make_scene: Callable[..., Any], preset: str, seed: int, cfg: SimR
     try:
         return make_scene(preset, **kwargs)
     except (KeyError, ValueError) as exc:
-        raise CaptureError(f"--preset {preset}: {exc}") from None
+        raise CaptureError(f"preset {preset}: {exc}", field="preset") from None
 
 
 def _depth_source(camera: Any) -> Callable[[], np.ndarray | None]:

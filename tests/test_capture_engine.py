@@ -196,7 +196,7 @@ def test_a_position_outside_the_soft_limits_is_refused_before_anything_moves(tmp
             first = _open(folder, PLAN, stage, rec)
             n = len(sim.commands)
             with CaptureEngine(stage, cam, folder, PLAN) as engine:
-                with pytest.raises(CaptureError, match=r"--positions 10 mm: outside the stage's travel 0\.\.5 mm") as exc:
+                with pytest.raises(CaptureError, match=r"^positions_mm 10 mm: outside the stage's travel 0\.\.5 mm") as exc:
                     engine.capture_scene(first)
             assert not isinstance(exc.value, CaptureAborted)  # refused up front, not aborted half way
             assert not any("move" in c for c in sim.commands[n:])

@@ -20,16 +20,17 @@ def test_parse_positions():
     assert parse_positions("0:10:1") == tuple(float(i) for i in range(11))
     assert parse_positions("0:1:0.25") == (0.0, 0.25, 0.5, 0.75, 1.0)
     for bad in ("", "a,b", "0:10", "10:0:1", "0:10:0"):
-        with pytest.raises(CaptureError, match="--positions"):
+        with pytest.raises(CaptureError, match="^positions ") as exc:
             parse_positions(bad)
+        assert exc.value.field == "positions"
 
 
 def test_plan_checks_and_serpentine_order():
     with pytest.raises(CaptureError, match="repeated"):
         CapturePlan(positions_mm=(0, 2, 2))
-    with pytest.raises(CaptureError, match="--average"):
+    with pytest.raises(CaptureError, match="^average_frames must be >= 1, got 0"):
         CapturePlan(average_frames=0)
-    with pytest.raises(CaptureError, match="--settle-ms"):
+    with pytest.raises(CaptureError, match="^settle_ms must be >= 0, got -100"):
         CapturePlan(settle_s=-0.1)
     plan = CapturePlan(positions_mm=(0.0, 2.0, 10.0), serpentine=True)
     fwd = plan.views(3, from_position_mm=0.0)

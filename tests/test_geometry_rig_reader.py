@@ -44,7 +44,7 @@ def _same(g: RigGeometry | None, fx: float, width: int, base: tuple[float, float
 @pytest.mark.timeout(60)
 def test_one_rig_json_gives_the_same_geometry_everywhere(session, tmp_path):
     from mbrig.train.models import build_model
-    from mbrig.train.predict import Rectifier, load_model
+    from mbrig.train.predict import RawImageRectifier, load_model
 
     from mbrig.formats.rigfile import load_rig
 
@@ -61,7 +61,7 @@ def test_one_rig_json_gives_the_same_geometry_everywhere(session, tmp_path):
     _same(info.geometry(), fx, width, base)
     _same(session_geometry(session), fx, width, base)  # evaluation
     _same(geometry_from_rig_dict(raw), fx, width, base)  # prediction's rig dicts
-    _same(Rectifier.from_file(session / "rig.json").geometry, fx, width, base)  # mbrig predict --calib
+    _same(RawImageRectifier.from_file(session / "rig.json").geometry, fx, width, base)  # mbrig predict --calib
 
     cfg = TrainConfig(model=ModelConfig(kind="multi", encoder="resnet18"), data=DataConfig(height=64, width=128))
     tuned = config_for_data(cfg, [session], near_m=0.3).model

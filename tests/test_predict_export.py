@@ -221,23 +221,23 @@ def test_export_needs_a_target(run_dir, capsys):
 
 def test_rectifier_for_a_plain_rig_dict_and_its_errors(images):
     from mbrig.train.errors import DatasetError
-    from mbrig.train.predict import Rectifier, read_rgb
+    from mbrig.train.predict import RawImageRectifier, read_rgb
 
     K = [[F_PX, 0, 127.5], [0, F_PX, 63.5], [0, 0, 1]]
     img = read_rgb(images / "img0.png")
     # no distortion, no rotation, the same K: rectification is the identity
-    same = Rectifier({"K": K, "dist": [0, 0, 0, 0, 0], "K_rect": K, "rect_size": [W, H], "size": [W, H],
+    same = RawImageRectifier({"K": K, "dist": [0, 0, 0, 0, 0], "K_rect": K, "rect_size": [W, H], "size": [W, H],
                       "baselines_mm": [2.0, 10.0]})
     out = same(img)
     assert np.abs(out[2:-2, 2:-2].astype(int) - img[2:-2, 2:-2].astype(int)).max() <= 1
     assert same.geometry is not None and same.geometry.fx_px == F_PX and same.geometry.wide_mm == 10.0
     # mirrored: the written views are flipped left-right
-    flipped = Rectifier({"K": K, "K_rect": K, "rect_size": [W, H], "mirrored": True})(img)
+    flipped = RawImageRectifier({"K": K, "K_rect": K, "rect_size": [W, H], "mirrored": True})(img)
     assert np.abs(flipped[2:-2, 2:-2].astype(int) - img[:, ::-1][2:-2, 2:-2].astype(int)).max() <= 1
     with pytest.raises(DatasetError, match="K_rect"):
-        Rectifier({"K": K})
+        RawImageRectifier({"K": K})
     with pytest.raises(DatasetError, match="calibrated for 512x256"):
-        Rectifier({"K": K, "K_rect": K, "rect_size": [W, H], "size": [512, 256]})(img)
+        RawImageRectifier({"K": K, "K_rect": K, "rect_size": [W, H], "size": [512, 256]})(img)
 
 
 def test_loaded_model_keeps_the_trained_output_ranges(tmp_path):

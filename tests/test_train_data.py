@@ -14,7 +14,8 @@ import torch
 
 from mbrig.train import data as D
 from mbrig.train.errors import DatasetError
-from mbrig.train.virtual_sets import depth_to_png_mm, write_layered_set
+from mbrig.formats.rectified import encode_depth_mm
+from mbrig.train.virtual_sets import write_layered_set
 
 torch.set_num_threads(1)
 
@@ -198,7 +199,7 @@ def test_views_of_different_sizes_are_refused_before_resizing(tmp_path, layered)
 
 def test_depth_png_millimetres():
     d = np.array([[0.5, 0.0, np.inf], [np.nan, 1.2344, 70.0]])
-    mm = depth_to_png_mm(d)
+    mm = encode_depth_mm(d, saturate=True)  # what the synthetic sets write
     assert mm.dtype == np.uint16 and mm.tolist() == [[500, 0, 0], [0, 1234, 65535]]
 
 

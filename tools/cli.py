@@ -7,7 +7,10 @@ Each subcommand lives in a module ``mbrig.tools.cmd_<name>`` that defines
 * ``run(args) -> int``: does the work (through the packages) and returns the exit code.
 
 A user's mistake or a device fault is an :class:`mbrig.MbrigError`: it is printed as one
-line ``mbrig: error: ...`` with a non-zero exit; ``--debug`` shows the traceback.
+line ``mbrig: error: ...`` with a non-zero exit; ``--debug`` shows the traceback. An error
+about one setting carries its ``field`` (``near_m``); :func:`error_message` names the flag
+instead (``--near-m``), through :data:`FIELD_FLAGS` for the fields whose flag is not simply
+the field's name with dashes.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from collections.abc import Sequence
 from mbrig import __version__
 from mbrig.errors import MbrigError
 
-__all__ = ["main", "build_parser", "COMMANDS", "OneLineParser"]
+__all__ = ["main", "build_parser", "COMMANDS", "OneLineParser", "FIELD_FLAGS", "flag_for", "error_message"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +53,37 @@ examples:
   mbrig stage move 10 --port socket://127.0.0.1:9550
   mbrig CMD --help                                   # what CMD does, with an example
 """
+
+
+#: Library fields whose command-line flag is not ``--`` + the field with dashes for underscores.
+FIELD_FLAGS: dict[str, str] = {
+    "positions_mm": "--positions",
+    "flush_frames": "--flush",
+    "average_frames": "--average",
+    "pause_s": "--pause",
+}
+
+
+def flag_for(field: str) -> str:
+    """The command-line flag of a library field: ``near_m`` -> ``--near-m``."""
+    return FIELD_FLAGS.get(field, "--" + field.replace("_", "-"))
+
+
+def error_message(exc: MbrigError) -> str:
+    """The one line the command line prints for ``exc``: a message about a field names its flag.
+
+    A message that starts with the field (``near_m 0: ...``, or ``rig config F: ...`` for
+    ``rig_config``) gets the flag in its place (``--near-m 0: ...``); any other message about a
+    field is prefixed with it (``--near-m: ...``)."""
+    text = str(exc)
+    field = getattr(exc, "field", None)
+    if not field:
+        return text
+    flag = flag_for(field)
+    for name in (field, field.replace("_", " ")):
+        if text.startswith(name) and text[len(name):len(name) + 1] in ("", " ", ":"):
+            return flag + text[len(name):]
+    return f"{flag}: {text}"
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -119,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MbrigError as exc:
         if debug:
             raise
-        print(f"mbrig: error: {exc}", file=sys.stderr)
+        print(f"mbrig: error: {error_message(exc)}", file=sys.stderr)
         return exc.exit_code
     except BrokenPipeError:  # the output was piped into a reader that quit (`| head`): not an error to report
         try:  # keep Python's exit-time flush from failing on the closed pipe

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 
 HELP = "calibrate the camera (intrinsics + quality report) and the stage axis / true baselines"
 DESCRIPTION = (
@@ -32,28 +33,19 @@ def register(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="calib_cmd", metavar="STEP")
     p = sub.add_parser("intrinsics", help="camera matrix and distortion from board views", epilog="example:\n  mbrig calibrate intrinsics SESSION --board board.toml\n", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", metavar="SESSION_OR_GLOB", help="a session folder (uses calib/intrinsics/), a folder of images, or a glob in quotes")
-    p.add_argument("--board", help="board spec (.toml/.json); default SESSION/board.toml")
+    args_mod.add_board(p)
     p.add_argument("--model", choices=("standard", "rational", "simple"), default="standard", help="distortion model: standard = k1 k2 p1 p2 k3 (default), rational = + k4 k5 k6, simple = k3 fixed at 0")
     p.add_argument("--out", help="output folder (default: the session folder, or the images' folder)")
-    p.add_argument("--workers", type=int, default=None, help="detection threads (default: all cores)")
+    args_mod.add_workers(p, help="detection threads (default: all cores)")
     p.add_argument("--no-png", action="store_true", help="skip report.png")
     p = sub.add_parser("stage", help="stage axis, scale and true baselines; the rectification", epilog="example:\n  mbrig calibrate stage SESSION --board board.toml\n", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", metavar="SESSION")
-    p.add_argument("--board", help="board spec (.toml/.json); default SESSION/board.toml")
+    args_mod.add_board(p)
     p.add_argument("--rig", help="rig.json with the intrinsics (default SESSION/rig.json); updated in place")
     p.add_argument("--positions", help="the scenes' capture plan in mm, e.g. 0,2,10 (default: session.json; needed before any scene is captured)")
     p.add_argument("--alpha", type=float, default=0.0, help="rectification crop: 0 = only valid pixels (default), 1 = keep all")
     p.add_argument("--rotations", choices=("after", "joint", "none"), default="after", help="stage rotations: fitted after the translation (default), jointly (board captures at several distances), or not at all")
-    p.add_argument("--workers", type=int, default=None, help="detection threads (default: all cores)")
-
-
-def _positions(text: str | None) -> list[float] | None:
-    if text is None:
-        return None
-    try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise UsageError(f"--positions {text!r}: give millimetres separated by commas, e.g. 0,2,10") from None
+    args_mod.add_workers(p, help="detection threads (default: all cores)")
 
 
 def _span(lo: float, hi: float, plan: list[float]) -> str:
@@ -65,6 +57,8 @@ def _span(lo: float, hi: float, plan: list[float]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage
+    from mbrig.formats.rigfile import RIG_FILE
+    from mbrig.formats.session import SessionFolder
 
     cmd = getattr(args, "calib_cmd", None)
     if cmd == "intrinsics":
@@ -74,9 +68,7 @@ def run(args: argparse.Namespace) -> int:
         session = src if src.is_dir() else None
         board = find_board(args.board, session)
         images = expand_images(args.source)
-        if session is not None and (session / "journal.jsonl").is_file() and (session / "session.json").is_file():
-            from mbrig.formats.session import SessionFolder
-
+        if session is not None and SessionFolder(session).is_journaled():
             journaled = SessionFolder(session).intrinsics_images()
             if journaled:
                 images = journaled
@@ -89,13 +81,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"dropped {d.source}: {d.reason}")
         for v in verdicts:
             print(v.line())
-        print(f"wrote {out / 'rig.json'}, camera.yaml, camera_info.yaml, report.json" + ("" if args.no_png else ", report.png"))
+        print(f"wrote {out / RIG_FILE}, camera.yaml, camera_info.yaml, report.json" + ("" if args.no_png else ", report.png"))
         return 0
     if cmd == "stage":
         if not 0.0 <= args.alpha <= 1.0:
             raise UsageError(f"--alpha {args.alpha:g}: give 0 (only valid pixels) .. 1 (every source pixel)")
         board = find_board(args.board, args.session)
-        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=_positions(args.positions), alpha=args.alpha, workers=args.workers, progress=True, rotations=args.rotations)
+        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=args_mod.parse_positions_list(args.positions), alpha=args.alpha, workers=args.workers, progress=True, rotations=args.rotations)
         sig = rig.quality["stage"]["axis_sigma_mrad"]
         print(f"stage axis (camera frame) {', '.join(f'{a:+.6f}' for a in stage.axis_cam)}  (sigma x/y/z {sig[0]:.2f}/{sig[1]:.2f}/{sig[2]:.2f} mrad)")
         print(f"stage scale {stage.scale:.5f} +/- {stage.scale_sigma:.5f} mm per commanded mm; RMS {stage.rms_px:.3f} px over {stage.n_views} views in {stage.n_captures} captures")
@@ -112,6 +104,6 @@ def run(args: argparse.Namespace) -> int:
                   f"captures ({lo:g}..{hi:g} mm): the camera rotation there was not measured; capture the stage views "
                   f"over the whole plan (`mbrig capture stage --out {args.session} --resume --positions "
                   f"{_span(lo, hi, rig.positions_mm)}`), then rerun `mbrig calibrate stage {args.session}`", file=sys.stderr)
-        print(f"rectified size {rig.rect_size[0]}x{rig.rect_size[1]}, mirrored {'yes' if rig.mirrored else 'no'}; wrote {args.rig or Path(args.session) / 'rig.json'}")
+        print(f"rectified size {rig.rect_size[0]}x{rig.rect_size[1]}, mirrored {'yes' if rig.mirrored else 'no'}; wrote {args.rig or SessionFolder(args.session).rig_path}")
         return 0
     raise UsageError("name a step: intrinsics or stage (see `mbrig calibrate --help`)")

@@ -13,14 +13,13 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
     from mbrig.formats.board import BoardSpec
-    from mbrig.capture.camera import CameraSettings
     from mbrig.capture.engine import CaptureEngine, SceneResult
     from mbrig.capture.plan import CapturePlan
     from mbrig.capture.rig import OpenedRig
-    from mbrig.capture.rig_config import RigConfig
     from mbrig.formats.session import SessionFolder
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
@@ -54,27 +53,17 @@ def _common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--out", required=True, metavar="SESSION", help="session folder (created if missing)")
     g.add_argument("--resume", action="store_true", help="continue a session after the last journaled capture")
     g.add_argument("--rig", choices=("real", "sim"), default="real", help="real hardware or the virtual rig (default real)")
-    g.add_argument("--port", help="stage port: /dev/ttyUSB0, a pty path or socket://HOST:PORT (real rig)")
+    args_mod.add_port(g, help="stage port: /dev/ttyUSB0, a pty path or socket://HOST:PORT (real rig)")
     g.add_argument("--camera", default="0", help="camera index, /dev/videoN, a video file or an image pattern (default 0)")
     g.add_argument("--backend", default="auto", help="OpenCV backend: auto (V4L2 on Linux), any, v4l2, dshow, msmf, ...")
     g.add_argument("--home", action="store_true",
                    help="home the stage before capturing; without it a stage with no reference (WR) is refused "
                         "at the start (the virtual rig always homes)")
-    g.add_argument("--soft-limits", metavar="LO,HI", help="the rig's soft limits in mm, e.g. 0,20: a position outside is refused")
-    g.add_argument("--microstep-mm", type=float, help="override the stage profile's microstep size in mm (real rig)")
-    g.add_argument("--rig-config", metavar="FILE", help="rig config (TOML/JSON): [stage] microstep_mm, soft_limits_mm")
+    args_mod.add_stage_config(g, soft_limits_help="the rig's soft limits in mm, e.g. 0,20: a position outside is refused",
+                              microstep_help="override the stage profile's microstep size in mm (real rig)",
+                              rig_config_help="rig config (TOML/JSON): [stage] microstep_mm, soft_limits_mm")
     g = p.add_argument_group("camera")
-    g.add_argument("--width", type=int, default=None, help="frame width (default 1280 real, 640 sim)")
-    g.add_argument("--height", type=int, default=None, help="frame height (default 720 real, 480 sim)")
-    g.add_argument("--fourcc", default=None, help="pixel format: MJPG (720p and above) or YUYV")
-    g.add_argument("--fps", type=float, default=30.0)
-    g.add_argument("--exposure", type=float, default=156.0, help="V4L2 exposure (100 us units); LifeCam values are snapped")
-    g.add_argument("--auto-exposure", action="store_true", help="leave auto exposure on (not recommended)")
-    g.add_argument("--white-balance", type=int, default=4500, metavar="K", help="fixed white balance temperature")
-    g.add_argument("--focus", type=int, default=0, help="fixed focus (autofocus off)")
-    g.add_argument("--strict", action="store_true", help="a camera setting that does not read back as asked is an error")
-    g.add_argument("--any-exposure", action="store_true",
-                   help="the camera takes any exposure (not a LifeCam): do not snap to 5, 10, 20, 39, ... 20000")
+    args_mod.add_camera_options(g)
     g = p.add_argument_group("timing")
     g.add_argument("--settle-ms", type=float, default=300.0, help="wait after IDLE before grabbing (default 300)")
     g.add_argument("--flush", type=int, default=None, metavar="N", help="frames discarded after a move (default buffer+2)")
@@ -155,20 +144,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
-def _settings(args: argparse.Namespace) -> "CameraSettings":
-    from mbrig.capture.camera import CameraSettings
-    from mbrig.capture.opencv_camera import default_fourcc
-
-    sim = args.rig == "sim"
-    width = args.width or (640 if sim else 1280)
-    height = args.height or (480 if sim else 720)
-    return CameraSettings(
-        width=width, height=height, fourcc=args.fourcc or default_fourcc(width, height), fps=args.fps,
-        auto_exposure=args.auto_exposure, exposure=None if args.auto_exposure else args.exposure,
-        white_balance_k=args.white_balance, focus=args.focus,
-    )
-
-
 def _board(args: argparse.Namespace) -> "BoardSpec":
     from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
 
@@ -184,8 +159,8 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRi
     from mbrig.capture.rig import open_real_rig
     from mbrig.sim.rig import SimRigConfig, open_sim_rig
 
-    settings = _settings(args)
-    rig_cfg = _rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
+    settings = args_mod.camera_settings(args, sim=args.rig == "sim")
+    rig_cfg = args_mod.rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
     if args.rig == "sim":
         if args.time_scale <= 0:
             raise UsageError(f"--time-scale must be > 0, got {args.time_scale}")
@@ -202,18 +177,16 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRi
             realism = Realism.clean(supersampling=1)
         cfg = SimRigConfig(preset=args.preset, seed=args.seed, width=settings.width, height=settings.height,
                            time_scale=args.time_scale, faults=args.faults, board=board, realism=realism,
-                           soft_limits_mm=_soft_limits(args, rig_cfg))
+                           soft_limits_mm=args_mod.soft_limits(args, rig_cfg))
         with open_sim_rig(cfg, settings, strict=args.strict) as rig:
             _report_camera(rig.camera_record)
             yield rig
     else:
         if not args.port and args.capture_mode != "intrinsics":  # the board moves by hand: no stage needed
             raise UsageError("--port is needed on the real rig (e.g. /dev/ttyUSB0), or use --rig sim")
-        microstep_mm = args.microstep_mm if args.microstep_mm is not None else rig_cfg.microstep_mm
-        if microstep_mm is not None and not microstep_mm > 0:
-            raise UsageError(f"--microstep-mm must be > 0, got {microstep_mm}")
+        microstep_mm = args_mod.microstep_mm(args, rig_cfg)
         with open_real_rig(args.port, args.camera, settings, backend=args.backend, strict=args.strict, home=args.home,
-                           exposure_steps=() if args.any_exposure else None, soft_limits_mm=_soft_limits(args, rig_cfg),
+                           exposure_steps=() if args.any_exposure else None, soft_limits_mm=args_mod.soft_limits(args, rig_cfg),
                            microstep_mm=microstep_mm, require_homed=args.capture_mode != "intrinsics") as rig:
             _report_camera(rig.camera_record)
             yield rig
@@ -225,20 +198,6 @@ def _report_camera(record: dict[str, Any]) -> None:
         print(f"mbrig: warning: camera: {w}", file=sys.stderr)
     for n in record.get("notes", []):
         print(f"mbrig: note: camera: {n}", file=sys.stderr)
-
-
-def _rig_config(args: argparse.Namespace) -> "RigConfig":
-    from mbrig.capture.rig_config import RigConfig, load_rig_config
-
-    path = getattr(args, "rig_config", None)
-    return load_rig_config(path) if path else RigConfig()
-
-
-def _soft_limits(args: argparse.Namespace, cfg: "RigConfig") -> tuple[float, float] | None:
-    """--soft-limits, else the rig config's, else none."""
-    from mbrig.capture.rig_config import parse_soft_limits
-
-    return parse_soft_limits(getattr(args, "soft_limits", None)) or cfg.soft_limits_mm
 
 
 def run(args: argparse.Namespace) -> int:
@@ -265,32 +224,29 @@ def _plan(args: argparse.Namespace, positions: str, count: int | None) -> "Captu
 def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     from tqdm import tqdm
 
-    from mbrig.capture.engine import CaptureEngine
-    from mbrig.capture.session_run import open_scene_session, run_scenes
+    from mbrig.capture.pipeline import capture_scenes
 
     plan = _plan(args, args.positions, args.count)
-    hint = _resume_hint(args)
+    bars: list[Any] = []
+
+    def start(first: int, left: int) -> None:
+        if left == 0:
+            print(f"{folder.path} already holds {first} of {args.count} scenes: nothing left to capture")
+        bars.append(tqdm(total=args.count, initial=first, unit="scene", desc="capture", file=sys.stderr,
+                         dynamic_ncols=True, disable=None))
+
     t0 = time.monotonic()
     with _open_rig(args) as rig:
-        first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                                   resume=args.resume, command=_command_text())
-        with CaptureEngine(rig.stage, rig.camera, folder, plan, depth_source=rig.depth_source,
-                           camera_meta=rig.camera_meta, frame_size=rig.frame_size, resume_hint=hint) as engine:
-            if args.count is not None:
-                # --count is the session's total: a resumed run captures what is left of it.
-                left = max(0, args.count - first)
-                if left == 0:
-                    print(f"{folder.path} already holds {first} of {args.count} scenes: nothing left to capture")
-                bar = tqdm(total=args.count, initial=first, unit="scene", desc="capture", file=sys.stderr,
-                           dynamic_ncols=True, disable=None)
-                try:
-                    results = run_scenes(engine, first, left, before_scene=rig.before_scene,
-                                         after_scene=lambda r: bar.update(1), pause_s=args.pause)
-                finally:
-                    bar.close()
-            else:
-                results = _lab_mode(engine, first, rig)
+        try:  # --count is the session's total: a resumed run captures what is left of it
+            outcome = capture_scenes(rig, folder, plan, total=args.count, resume=args.resume, command=_command_text(),
+                                     resume_hint=_resume_hint(args), on_start=start,
+                                     after_scene=lambda r: bars[0].update(1),
+                                     interactive=lambda engine, first: _lab_mode(engine, first, rig))
+        finally:
+            for bar in bars:
+                bar.close()
     dt = time.monotonic() - t0
+    results = outcome.results
     ids = [r.id for r in results]
     per = sum(r.duration_s for r in results) / len(results) if results else 0.0
     print(f"captured {len(results)} scenes" + (f" ({ids[0]:04d}..{ids[-1]:04d})" if ids else "")
@@ -341,52 +297,50 @@ def _lab_loop(engine: "CaptureEngine", first: int, rig: "OpenedRig", results: "l
 
 
 def _run_calib(args: argparse.Namespace, folder: "SessionFolder", mode: str) -> int:
-    from mbrig.capture.calib_capture import IntrinsicsCapture, capture_stage_calibration, open_calib_session
-    from mbrig.capture.engine import CaptureEngine
-
     total = ("--count", args.count) if mode == "intrinsics" else ("--poses", args.poses)
     if total[1] < 1:  # the session's total; 0 would "capture" nothing and exit 0
         raise UsageError(f"{total[0]} must be >= 1, got {total[1]}")
     board = _board(args)
-    hint = _resume_hint(args)
     positions = args.positions if mode == "stage" else "0"
     plan = _plan(args, positions, None)
     with _open_rig(args, board) as rig:
-        open_calib_session(folder, kind="intrinsics" if mode == "intrinsics" else "stage", rig=rig.info,
-                           camera=rig.camera_record, stage=rig.stage_record, board=board, resume=args.resume,
-                           command=_command_text(), positions_mm=plan.positions_mm)
-        kind = "intrinsics" if mode == "intrinsics" else "stage"
-        have = len(folder.completed(kind))
-        want = args.count if mode == "intrinsics" else args.poses
-        if want - have <= 0:  # --count / --poses are the session's totals
-            print(f"{folder.path} already holds {have} {kind} captures (asked for {want}): nothing left to capture")
-            return 0
         if mode == "intrinsics":
-            pose_base = 1000 * folder.next_id("intrinsics")  # a resumed run shows the board new poses
+            return _run_intrinsics(args, folder, rig, board, plan)
+        return _run_stage(args, folder, rig, board, plan)
 
-            def before(i: int) -> None:
-                if rig.before_calib is not None:
-                    rig.before_calib(pose_base + i)
 
-            cap = IntrinsicsCapture(rig.camera, folder, board, count=want - have, min_corners=args.min_corners,
-                                    flush_frames=args.flush, average_frames=args.average, before_frame=before,
-                                    on_frame=lambda text, c: print(text, file=sys.stderr), resume_hint=hint)
-            kept = cap.run()
-            print(f"kept {len(kept)} intrinsics frames from {cap.tried} looked at; coverage {cap.coverage.bar()}")
-            print(f"{folder.path} holds {len(folder.completed('intrinsics'))} intrinsics frames")
-            return 0
+def _run_intrinsics(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
+                    plan: "CapturePlan") -> int:
+    from mbrig.capture.pipeline import capture_intrinsics
 
-        def between(i: int) -> None:
-            if rig.before_calib is None:
-                print(f"pose {i:04d}: move the board to a new pose, then Enter", end="", file=sys.stderr, flush=True)
-                if not sys.stdin.readline():
-                    raise KeyboardInterrupt
+    out = capture_intrinsics(rig, folder, board, plan, total=args.count, min_corners=args.min_corners,
+                             resume=args.resume, command=_command_text(), resume_hint=_resume_hint(args),
+                             on_frame=lambda text, c: print(text, file=sys.stderr))
+    if out.nothing_left:  # --count is the session's total
+        print(f"{folder.path} already holds {out.have} intrinsics captures (asked for {out.total}): nothing left to capture")
+        return 0
+    print(f"kept {len(out.kept)} intrinsics frames from {out.tried} looked at; coverage {out.coverage.bar()}")
+    print(f"{folder.path} holds {len(folder.completed('intrinsics'))} intrinsics frames")
+    return 0
 
-        with CaptureEngine(rig.stage, rig.camera, folder, plan, camera_meta=rig.camera_meta, frame_size=rig.frame_size,
-                           resume_hint=hint) as engine:
-            results = capture_stage_calibration(
-                engine, plan.positions_mm, poses=want - have, before_pose=rig.before_calib, between_poses=between,
-                after_pose=lambda r: print(f"pose {r.id:04d}: {len(r.views)} views in {r.duration_s:.1f} s", file=sys.stderr))
-    print(f"captured {len(results)} stage-calibration poses at {len(plan.positions_mm)} positions; "
+
+def _run_stage(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
+               plan: "CapturePlan") -> int:
+    from mbrig.capture.pipeline import capture_stage
+
+    def between(i: int) -> None:
+        if rig.before_calib is None:
+            print(f"pose {i:04d}: move the board to a new pose, then Enter", end="", file=sys.stderr, flush=True)
+            if not sys.stdin.readline():
+                raise KeyboardInterrupt
+
+    out = capture_stage(rig, folder, board, plan, total=args.poses, resume=args.resume, command=_command_text(),
+                        resume_hint=_resume_hint(args), between_poses=between,
+                        after_pose=lambda r: print(f"pose {r.id:04d}: {len(r.views)} views in {r.duration_s:.1f} s",
+                                                   file=sys.stderr))
+    if out.nothing_left:  # --poses is the session's total
+        print(f"{folder.path} already holds {out.have} stage captures (asked for {out.total}): nothing left to capture")
+        return 0
+    print(f"captured {len(out.results)} stage-calibration poses at {len(plan.positions_mm)} positions; "
           f"{folder.path} holds {len(folder.stage_captures())}")
     return 0

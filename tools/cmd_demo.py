@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from mbrig.errors import UsageError
-from mbrig.tools.cmd_eval import parse_size
+from mbrig.imagesize import ImageSize
+from mbrig.tools.args import parse_size
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.encoder == "vgg" and size is None:  # VGG needs sides divisible by 128
         budget = replace_budget(budget, height=128, width=256)
     multiple = input_multiple(budget.encoder)
-    if budget.height % multiple or budget.width % multiple:
+    if not ImageSize(budget.height, budget.width).divisible_by(multiple):
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides divisible "
                          f"by {multiple}")
     import dataclasses

@@ -6,8 +6,9 @@ import argparse
 import logging
 
 from mbrig.errors import UsageError
+from mbrig.tools.args import parse_size
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "parse_size", "parse_baselines", "pick_device"]
+__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "parse_baselines", "pick_device"]
 
 log = logging.getLogger(__name__)
 
@@ -34,20 +35,6 @@ the run's own split file (RUN/split.json) when it exists, else the trainer's aut
 split with the first run's seed and fractions (the same as training when the same sessions are
 given). --split all evaluates every scene with ground truth.
 """
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """``"256x512"`` (HxW) -> (256, 512)."""
-    if text is None:
-        return None
-    try:
-        h, w = text.lower().split("x")
-        hw = int(h), int(w)
-    except ValueError:
-        raise UsageError(f"--size {text!r}: give HxW in px, e.g. --size 256x512") from None
-    if hw[0] <= 0 or hw[1] <= 0:
-        raise UsageError(f"--size {text!r}: both sides must be > 0")
-    return hw
 
 
 def parse_baselines(text: str | None) -> tuple[float, float] | None:

@@ -6,7 +6,7 @@ import argparse
 import logging
 
 from mbrig.errors import UsageError
-from mbrig.tools.cmd_eval import parse_size
+from mbrig.tools.args import parse_size
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 

@@ -7,7 +7,8 @@ import logging
 from pathlib import Path
 
 from mbrig.errors import UsageError
-from mbrig.tools.cmd_eval import add_model_options, parse_baselines, parse_size, pick_device
+from mbrig.tools.args import parse_size
+from mbrig.tools.cmd_eval import add_model_options, parse_baselines, pick_device
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -51,7 +52,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.predict import Rectifier, list_images, load_model, predict_camera, predict_images
+    from mbrig.train.predict import RawImageRectifier, list_images, load_model, predict_camera, predict_images
 
     if (args.input is None) == (args.camera is None):
         raise UsageError("give an IMAGE or FOLDER, or --camera N (one of them)")
@@ -60,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     size = parse_size(args.size)
     baselines = parse_baselines(args.baselines_mm)
     loaded = load_model(args.checkpoint, device=pick_device(args.device), graph=args.graph)
-    rectifier = Rectifier.from_file(args.calib) if args.calib else None
+    rectifier = RawImageRectifier.from_file(args.calib) if args.calib else None
     geometry = rectifier.geometry if rectifier is not None and rectifier.geometry is not None else loaded.geometry
     if geometry is not None and (args.focal_px is not None or baselines is not None):
         geometry = geometry.with_overrides(fx_px=args.focal_px, baselines_mm=baselines)

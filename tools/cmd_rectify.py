@@ -6,7 +6,7 @@ import argparse
 import json
 import logging
 
-from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 
 HELP = "rectify a session's scenes into rectified/NNNN/{L,R1,R2}.png (or --check the rectification)"
 DESCRIPTION = (
@@ -30,10 +30,10 @@ log = logging.getLogger(__name__)
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", metavar="SESSION")
     parser.add_argument("--calib", help="rig.json (default SESSION/rig.json)")
-    parser.add_argument("--workers", type=int, default=None, help="threads (default: all cores)")
+    args_mod.add_workers(parser)
     parser.add_argument("--force", action="store_true", help="redo every scene even if its outputs exist")
     parser.add_argument("--check", action="store_true", help="measure dy after rectification instead of rectifying")
-    parser.add_argument("--board", help="board spec for --check on the stage captures (default SESSION/board.toml if present)")
+    args_mod.add_board(parser, help="board spec for --check on the stage captures (default SESSION/board.toml if present)")
     parser.add_argument("--picture", help="where --check draws the epipolar picture (default SESSION/rectified/epipolar_check.png)")
 
 
@@ -42,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.formats.errors import BoardSpecError
     from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
 
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers must be >= 1, got {args.workers}")
+    args_mod.check_workers(args)
     if args.check:
         try:
             board = find_board(args.board, args.session)

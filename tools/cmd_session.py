@@ -72,8 +72,9 @@ def run(args: argparse.Namespace) -> int:
     cam = info.get("camera", {}).get("readback", {})
     print(f"session     {folder.path}  (started {info.get('started', '?')}, mbrig {info.get('software', {}).get('mbrig', '?')})")
     print(f"rig         {rig.get('kind', '?')}" + (f"  preset {rig.get('preset')} seed {rig.get('seed')}" if rig.get("kind") == "sim" else ""))
-    if "positions_mm" in info:
-        print(f"plan        positions {', '.join(f'{p:g}' for p in info['positions_mm'])} mm")
+    planned = folder.plan_positions(info)
+    if planned is not None:
+        print(f"plan        positions {', '.join(f'{p:g}' for p in planned)} mm")
     if cam:
         print(f"camera      {cam.get('width')}x{cam.get('height')} {cam.get('fourcc', '')}")
     for kind in ("scene", "intrinsics", "stage"):

@@ -9,6 +9,7 @@ import threading
 from typing import TYPE_CHECKING
 
 from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
     from mbrig.sim.zaber.simulator import ZaberSimulator
@@ -37,14 +38,12 @@ _ACTIONS = ("info", "home", "move", "pos", "stop", "estop", "warnings")
 
 
 def _add_port_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--port", required=True, help="serial device, pty path or socket://HOST:PORT")
+    args_mod.add_port(p, required=True)
     p.add_argument("--device", type=int, default=1, help="device address on the chain (default 1)")
     p.add_argument("--axis", type=int, default=1, help="axis number (default 1)")
-    p.add_argument("--soft-limits", metavar="LO,HI", help="the rig's soft limits in mm, e.g. 0,20")
     p.add_argument("--allow-unhomed", action="store_true", help="allow moves before homing (careful)")
-    p.add_argument("--microstep-mm", type=float, help="override the profile's microstep size (mm)")
-    p.add_argument("--rig-config", metavar="FILE", help="rig config (TOML/JSON) with [stage] microstep_mm and "
-                                                        "soft_limits_mm; the flags above override it")
+    args_mod.add_stage_config(p, rig_config_help="rig config (TOML/JSON) with [stage] microstep_mm and "
+                                                 "soft_limits_mm; the flags above override it")
     p.add_argument("--reply-timeout", type=float, default=0.5, help="seconds to wait for a reply (default 0.5)")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="the simulator's time scale, to shorten move timeouts (default 1)")
@@ -101,18 +100,14 @@ def run(args: argparse.Namespace) -> int:
 
 def _drive(args: argparse.Namespace) -> int:
     from mbrig.capture import zaber_protocol as zp
-    from mbrig.capture.rig_config import RigConfig, load_rig_config, parse_soft_limits
     from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 
-    cfg = load_rig_config(args.rig_config) if args.rig_config else RigConfig()
-    microstep_mm = args.microstep_mm if args.microstep_mm is not None else cfg.microstep_mm
-    if microstep_mm is not None and not microstep_mm > 0:
-        raise UsageError(f"--microstep-mm must be > 0, got {microstep_mm}")
+    cfg = args_mod.rig_config(args)
+    microstep_mm = args_mod.microstep_mm(args, cfg)
     profile = A_LSQ600D if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
-    soft_limits = parse_soft_limits(args.soft_limits) or cfg.soft_limits_mm
+    soft_limits = args_mod.soft_limits(args, cfg)
     for flag, value in (("--reply-timeout", args.reply_timeout), ("--time-scale", args.time_scale)):
-        if not value > 0:
-            raise UsageError(f"{flag} must be > 0, got {value:g}")
+        args_mod.require_positive(flag, value)
     stage = ZaberStage(args.port, profile=profile, soft_limits_mm=soft_limits,
                        allow_unhomed=args.allow_unhomed, device=args.device, axis=args.axis,
                        reply_timeout_s=args.reply_timeout, time_scale=args.time_scale)

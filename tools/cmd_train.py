@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import logging
 import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 from mbrig.errors import UsageError
+from mbrig.tools.args import image_size_arg
 
 HELP = "train the multi-baseline depth network (or a single-baseline baseline) on rectified sessions"
 DESCRIPTION = """\
@@ -38,20 +44,12 @@ examples:
   torchrun --nproc-per-node 4 --no-python mbrig train --data lab/session1 --amp --out runs/multi4
 """
 
+__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "default_workers"]
+
 log = logging.getLogger(__name__)
 
-# Settings saved in the run: not allowed beside --resume (the saved ones are used).
-_CONFIG_ARGS = ("model", "pair", "encoder", "epochs", "batch", "size", "lr", "amp", "channels_last", "workers",
-                "device", "seed", "baseline_ratio", "checkpoint_every", "log_every", "threads", "split",
-                "split_seed", "val_fraction", "test_fraction", "color_aug_prob", "max_disp", "near_m")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size {text!r} must be HxW in px, e.g. 256x512") from None
-    return h, w
+# Flags that shape the run but are no config field: refused beside --resume like the field flags.
+_RUN_ARGS = ("split", "baseline_ratio", "near_m")
 
 
 def default_workers() -> int:
@@ -63,41 +61,94 @@ def default_workers() -> int:
     return max(1, min(8, cores // local))
 
 
+def _field_default(path: str) -> Any:
+    """The default of the TrainConfig field at ``path`` ("optim.batch_size"): the dataclasses hold
+    the only defaults."""
+    from mbrig.train.train_config import TrainConfig
+
+    value: Any = TrainConfig()
+    for part in path.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _pair_fields(first: str, second: str) -> Callable[[Any], dict[str, Any]]:
+    """A flag whose value is a pair (height, width / small, wide) that sets two fields; a value
+    with named ``height`` and ``width`` (an image size object) is read by name."""
+
+    def fields_of(value: Any) -> dict[str, Any]:
+        if hasattr(value, "height") and hasattr(value, "width"):
+            value = (value.height, value.width)
+        a, b = value
+        return {first: a, second: b}
+
+    return fields_of
+
+
+def _config_flag(parser: argparse.ArgumentParser, flag: str, fields: str | Callable[[Any], dict[str, Any]],
+                 help: str, *, default_text: str | None = None, **kw: Any) -> None:
+    """Add ``flag`` (default None: not given) that sets the TrainConfig field ``fields`` (a dotted
+    path, or a function from the value to {path: value}); its help shows the dataclass default."""
+    dest = flag.lstrip("-").replace("-", "_")
+    if default_text is None:
+        default_text = _show(_field_default(fields)) if isinstance(fields, str) else ""
+    text = f"{help} (default {default_text})" if default_text else help
+    if kw.get("action") is None and "choices" not in kw and "metavar" not in kw:
+        kw["metavar"] = dest.upper()
+    parser.add_argument(flag, dest=dest, default=None, help=text, **kw)
+    parser.get_default("_config_fields")[dest] = fields
+
+
 def register(parser: argparse.ArgumentParser) -> None:
+    from mbrig.train.config import ENCODERS, MODEL_KINDS, PAIRS
+
+    parser.set_defaults(_config_fields={})
+    flag = functools.partial(_config_flag, parser)
     parser.add_argument("--data", nargs="+", metavar="SESSION", help="rectified session folder(s)")
     parser.add_argument("--out", metavar="RUN", help="run folder to create")
     parser.add_argument("--resume", metavar="RUN", help="continue the run in RUN with its saved settings")
-    parser.add_argument("--model", choices=("multi", "single"), default=None, help="network (default multi)")
-    parser.add_argument("--pair", choices=("small", "wide"), default=None, help="pair of the single model (default wide)")
-    parser.add_argument("--encoder", choices=("vgg", "resnet18"), default=None, help="encoder (default vgg)")
-    parser.add_argument("--epochs", type=int, default=None, help="epochs (default 100)")
-    parser.add_argument("--batch", type=int, default=None, help="batch size per process (default 8)")
-    parser.add_argument("--size", type=_size, default=None, metavar="HxW", help="training size (default 256x512)")
-    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (default 1e-4)")
-    parser.add_argument("--amp", action="store_true", default=None, help="mixed precision (CUDA)")
-    parser.add_argument("--channels-last", action="store_true", default=None, help="channels_last memory format")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="data loading processes (default: CPU cores / processes on this machine, at most 8)")
-    parser.add_argument("--device", default=None, help="auto (default: CUDA if present), cpu, cuda, cuda:N")
-    parser.add_argument("--seed", type=int, default=None, help="seed of weights, order and augmentation (default 0)")
+    flag("--model", "model.kind", "network", choices=MODEL_KINDS)
+    flag("--pair", "model.pair", "pair of the single model", choices=PAIRS)
+    flag("--encoder", "model.encoder", "encoder", choices=ENCODERS)
+    flag("--epochs", "optim.epochs", "epochs", type=int)
+    flag("--batch", "optim.batch_size", "batch size per process", type=int)
+    flag("--size", _pair_fields("data.height", "data.width"), "training size", type=image_size_arg, metavar="HxW",
+         default_text=f"{_field_default('data.height')}x{_field_default('data.width')}")
+    flag("--lr", "optim.lr", "Adam learning rate", type=float)
+    flag("--amp", "amp", "mixed precision (CUDA)", action="store_true")
+    flag("--channels-last", "channels_last", "channels_last memory format", action="store_true")
+    flag("--workers", "data.workers", "data loading processes", type=int,
+         default_text="CPU cores / processes on this machine, at most 8")
+    flag("--device", "device", "auto (CUDA if present), cpu, cuda, cuda:N")
+    flag("--seed", "seed", "seed of weights, order and augmentation", type=int)
     parser.add_argument("--baseline-ratio", default=None, metavar="auto|R",
                         help="wide/small baseline ratio for the multi model (default auto: from rig.json or the plan)")
     heads = parser.add_mutually_exclusive_group()
-    heads.add_argument("--max-disp", type=_max_disp, default=None, metavar="SMALL,WIDE",
-                       help="disparity head ranges as fractions of the width (default the official 0.08,0.3, "
-                            "set for 10/54 cm street baselines)")
+    flag = functools.partial(_config_flag, heads)
+    flag("--max-disp", _pair_fields("model.max_disp_small", "model.max_disp_wide"),
+         "disparity head ranges as fractions of the width, set for 10/54 cm street baselines", type=_max_disp,
+         metavar="SMALL,WIDE",
+         default_text=f"the official {_show(_field_default('model.max_disp_small'))},"
+                      f"{_show(_field_default('model.max_disp_wide'))}")
     heads.add_argument("--near-m", type=float, default=None, metavar="Z",
                        help="size the heads to the rig instead: twice the disparity of a point at Z m, from "
                             "rig.json's focal length and baselines (e.g. 0.15 for a 2/10 mm lab rig)")
+    flag = functools.partial(_config_flag, parser)
     parser.add_argument("--split", metavar="FILE", default=None, help="JSON split file by scene")
-    parser.add_argument("--split-seed", type=int, default=None, help="seed of the automatic split (default 0)")
-    parser.add_argument("--val-fraction", type=float, default=None, help="automatic split: val share (default 0.1)")
-    parser.add_argument("--test-fraction", type=float, default=None, help="automatic split: test share (default 0.1)")
-    parser.add_argument("--color-aug-prob", type=float, default=None, help="colour augmentation probability (0.5)")
-    parser.add_argument("--checkpoint-every", type=int, default=None, metavar="STEPS",
-                        help="also checkpoint every STEPS steps inside an epoch (default: epoch ends only)")
-    parser.add_argument("--log-every", type=int, default=None, metavar="STEPS", help="CSV row every STEPS (10)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    flag("--split-seed", "data.split_seed", "seed of the automatic split", type=int)
+    flag("--val-fraction", "data.val_fraction", "automatic split: val share", type=float)
+    flag("--test-fraction", "data.test_fraction", "automatic split: test share", type=float)
+    flag("--color-aug-prob", "data.color_aug_prob", "colour augmentation probability", type=float)
+    flag("--checkpoint-every", "checkpoint_every_steps", "also checkpoint every STEPS steps inside an epoch",
+         type=int, metavar="STEPS", default_text="0: epoch ends only")
+    flag("--log-every", "log_every_steps", "CSV row every STEPS", type=int, metavar="STEPS")
+    flag("--threads", "threads", "torch CPU threads", type=int, default_text="0: torch's choice")
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")
     parser.add_argument("--allow-data-change", action="store_true", help="resume even if the data fingerprint differs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -113,40 +164,61 @@ def _max_disp(text: str) -> tuple[float, float]:
     return small, wide
 
 
-def _build_config(args: argparse.Namespace):
-    from mbrig.train.config import ModelConfig
-    from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
+def _given_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """{dotted field path: value} of the config flags given on the command line."""
+    out: dict[str, Any] = {}
+    for dest, fields in args._config_fields.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            out.update({fields: value} if isinstance(fields, str) else fields(value))
+    return out
+
+
+def _replace_fields(config: Any, values: dict[str, Any]) -> Any:
+    """``config`` with the fields at the dotted paths of ``values`` replaced (dataclasses.replace,
+    once per nested config, so its checks see all its new values together)."""
+    here: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for path, value in values.items():
+        head, _, rest = path.partition(".")
+        if rest:
+            nested.setdefault(head, {})[rest] = value
+        else:
+            here[head] = value
+    for name, sub in nested.items():
+        here[name] = _replace_fields(getattr(config, name), sub)
+    return dataclasses.replace(config, **here) if here else config
+
+
+def _build_config(args: argparse.Namespace, rig: Any = None):
+    """The TrainConfig of the flags given (the dataclasses' defaults elsewhere; workers default to
+    :func:`default_workers`) and the sessions' rig (``rig``: read once by the caller)."""
+    from mbrig.train.train_config import TrainConfig
     from mbrig.train.trainer import config_for_data
 
-    def given(name: str, default):
-        v = getattr(args, name)
-        return default if v is None else v
-
-    height, width = given("size", (256, 512))
-    heads = {} if args.max_disp is None else {"max_disp_small": args.max_disp[0], "max_disp_wide": args.max_disp[1]}
-    model = ModelConfig(kind=given("model", "multi"), pair=given("pair", "wide"), encoder=given("encoder", "vgg"),
-                        **heads)
-    data = DataConfig(height=height, width=width, workers=given("workers", default_workers()),
-                      split_seed=given("split_seed", 0),
-                      val_fraction=given("val_fraction", 0.1), test_fraction=given("test_fraction", 0.1),
-                      color_aug_prob=given("color_aug_prob", 0.5))
-    optim = OptimConfig(epochs=given("epochs", 100), batch_size=given("batch", 8), lr=given("lr", 1e-4))
-    cfg = TrainConfig(model=model, data=data, optim=optim, seed=given("seed", 0), device=given("device", "auto"),
-                      amp=bool(given("amp", False)), channels_last=bool(given("channels_last", False)),
-                      checkpoint_every_steps=given("checkpoint_every", 0), log_every_steps=given("log_every", 10),
-                      threads=given("threads", 0))
-    ratio = given("baseline_ratio", "auto")
+    values = _given_fields(args)
+    values.setdefault("data.workers", default_workers())
+    cfg = _replace_fields(TrainConfig(), values)
+    ratio = "auto" if args.baseline_ratio is None else args.baseline_ratio
     if ratio == "auto":
-        return config_for_data(cfg, args.data, near_m=args.near_m)
+        return config_for_data(cfg, args.data, near_m=args.near_m, rig=rig)
     if args.near_m is not None:
         raise UsageError("--near-m sizes the heads from the rig's baselines: use it with --baseline-ratio auto")
     try:
         r = float(ratio)
     except ValueError:
         raise UsageError(f"--baseline-ratio {ratio!r} must be 'auto' or a number (wide / small baseline)") from None
-    import dataclasses
+    return _replace_fields(cfg, {"model.baseline_ratio": r})
 
-    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, baseline_ratio=r))
+
+def _read_rig(data_dirs: Sequence[str]) -> Any:
+    """The sessions' combined rig, read once for the config and the trainer (None: a session
+    folder is missing; :func:`config_for_data` then says which)."""
+    from mbrig.train import data as D
+
+    if not all(Path(d).is_dir() for d in data_dirs):
+        return None
+    return D.combine_rig_info([D.read_rig_info(d) for d in data_dirs])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -154,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
 
     progress = not args.no_progress
     if args.resume:
-        extra = [f"--{n.replace('_', '-')}" for n in _CONFIG_ARGS if getattr(args, n, None) is not None]
+        extra = [f"--{n.replace('_', '-')}" for n in (*args._config_fields, *_RUN_ARGS)
+                 if getattr(args, n, None) is not None]
         if extra or args.out:
             raise UsageError(f"--resume uses the run's saved settings; drop {', '.join(extra + (['--out'] if args.out else []))}")
         summary = resume(args.resume, args.data, max_steps=args.max_steps, progress=progress,
@@ -164,9 +237,10 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("give the training data with --data SESSION [SESSION ...] (folders holding rectified/)")
         if not args.out:
             raise UsageError("give the run folder with --out RUN (or continue one with --resume RUN)")
-        cfg = _build_config(args)
+        rig = _read_rig(args.data)  # once: for the config (baseline ratio, --near-m) and the trainer
+        cfg = _build_config(args, rig)
         summary = train(cfg, args.data, args.out, split_file=args.split, max_steps=args.max_steps, progress=progress,
-                        allow_data_change=args.allow_data_change)
+                        allow_data_change=args.allow_data_change, rig=rig)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     val = f", val loss {summary.val_loss:.4f}" if summary.val_loss is not None else ""

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from mbrig.errors import MbrigError, UsageError
+from mbrig.formats.rigfile import RIG_FILE
 from mbrig.tools.depth_experiment import MODELS_ALL, ModelSpec, TrainBudget, TrainedRun
 
 __all__ = ["DemoConfig", "StepRecord", "DemoResult", "run_demo", "prepare_out", "STEPS", "MARKER"]
@@ -177,13 +178,11 @@ class _Demo:
 
     # ------------------------------------------------------------------ 2. capture
     def step_capture(self, rec: StepRecord) -> None:
-        from mbrig.capture.calib_capture import IntrinsicsCapture, capture_stage_calibration, open_calib_session
         from mbrig.capture.camera import CameraSettings
-        from mbrig.capture.engine import CaptureEngine
+        from mbrig.capture.pipeline import INTRINSICS_POSITIONS_MM, capture_intrinsics, capture_scenes, capture_stage
         from mbrig.capture.plan import CapturePlan, parse_positions
-        from mbrig.sim.rig import SimRigConfig, open_sim_rig
         from mbrig.formats.session import SessionFolder
-        from mbrig.capture.session_run import open_scene_session, run_scenes
+        from mbrig.sim.rig import SimRigConfig, open_sim_rig
 
         cfg, say = self.cfg, self.say
         folder = SessionFolder(self.session)
@@ -192,61 +191,52 @@ class _Demo:
         sim_cfg = SimRigConfig(preset="small-objects", seed=cfg.seed, width=cfg.width, height=cfg.height,
                                time_scale=cfg.time_scale, board=self.board)
         settle_s = cfg.settle_ms / 1000.0
-        hint = "rerun `mbrig demo` (it starts a new demo folder)"
-        command = "mbrig demo" + (" --quick" if cfg.quick else "")
+        common: dict[str, Any] = dict(resume=False, command="mbrig demo" + (" --quick" if cfg.quick else ""),
+                                      resume_hint="rerun `mbrig demo` (it starts a new demo folder)")
         with folder.lock(), open_sim_rig(sim_cfg, settings) as rig:
-            self.rig_info = dict(rig.info)
-            ident = rig.stage_record["identity"]
-            self.rig_info["driver_microstep_mm"] = ident.get("microstep_mm")
-            say(f"  simulated Zaber stage on {rig.info['port']} (pty, time scale x{cfg.time_scale:g}), opened by the real "
-                f"driver: {ident.get('name', ident.get('device_id', 'stage'))}, homed; virtual camera {cfg.width}x{cfg.height}")
-            rec.lines.append(f"simulated Zaber stage on a pty ({rig.info['port']}), driven by mbrig's Zaber driver over "
-                             f"pyserial; virtual webcam {cfg.width}x{cfg.height}; stage speed-up x{cfg.time_scale:g}, "
-                             f"settle {cfg.settle_ms:g} ms")
+            self._say_rig(rec, rig)
             # intrinsics: the randomiser moves the board between frames
-            open_calib_session(folder, kind="intrinsics", rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                               board=self.board, resume=False, command=command, positions_mm=(0.0,))
-            cap = IntrinsicsCapture(rig.camera, folder, self.board, count=cfg.intrinsics_frames, min_corners=12,
-                                    before_frame=lambda i: rig.before_calib(i) if rig.before_calib else None,
-                                    resume_hint=hint)
-            kept = cap.run()
-            line = f"intrinsics: kept {len(kept)} board views of {cap.tried} looked at; coverage {cap.coverage.bar()}"
-            say("  " + line)
-            rec.lines.append(line)
+            intr = capture_intrinsics(rig, folder, self.board, CapturePlan(positions_mm=INTRINSICS_POSITIONS_MM, settle_s=settle_s),
+                                      total=cfg.intrinsics_frames, min_corners=12, **common)
+            self._line(rec, f"intrinsics: kept {len(intr.kept)} board views of {intr.tried} looked at; "
+                            f"coverage {intr.coverage.bar()}")
             # stage: the board fixed, the camera at every position of the plan
             stage_plan = CapturePlan(positions_mm=parse_positions(cfg.stage_positions), settle_s=settle_s)
-            open_calib_session(folder, kind="stage", rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                               board=self.board, resume=False, command=command, positions_mm=stage_plan.positions_mm)
-            with CaptureEngine(rig.stage, rig.camera, folder, stage_plan, camera_meta=rig.camera_meta,
-                               frame_size=rig.frame_size, resume_hint=hint) as engine:
-                poses = capture_stage_calibration(engine, stage_plan.positions_mm, poses=cfg.stage_poses,
-                                                  before_pose=rig.before_calib)
-            line = (f"stage: {len(poses)} board pose(s) at {len(stage_plan.positions_mm)} stage positions "
-                    f"({', '.join(f'{p:g}' for p in stage_plan.positions_mm)} mm)")
-            say("  " + line)
-            rec.lines.append(line)
+            poses = capture_stage(rig, folder, self.board, stage_plan, total=cfg.stage_poses, **common).results
+            self._line(rec, f"stage: {len(poses)} board pose(s) at {len(stage_plan.positions_mm)} stage positions "
+                            f"({', '.join(f'{p:g}' for p in stage_plan.positions_mm)} mm)")
             # scenes: the randomiser re-arranges the objects, the stage visits 0, 2, 10 mm
             plan = CapturePlan(positions_mm=tuple(cfg.positions_mm), settle_s=settle_s, count=cfg.scenes)
-            first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                                       resume=False, command=command)
-            t0 = time.perf_counter()
-            with CaptureEngine(rig.stage, rig.camera, folder, plan, depth_source=rig.depth_source,
-                               camera_meta=rig.camera_meta, frame_size=rig.frame_size, resume_hint=hint) as engine:
-                results = run_scenes(engine, first, cfg.scenes, before_scene=rig.before_scene,
-                                     after_scene=lambda r: say(f"  scene {r.id:04d}: {len(r.views)} views in {r.duration_s:.2f} s"))
-            dt = time.perf_counter() - t0
-            line = (f"scenes: {len(results)} small-object scenes at {', '.join(f'{p:g}' for p in plan.positions_mm)} mm "
-                    f"in {dt:.1f} s, with the renderer's exact depth per view")
-            say("  " + line)
-            rec.lines.append(line)
+            scenes = capture_scenes(rig, folder, plan, total=cfg.scenes, **common, after_scene=lambda r: say(
+                f"  scene {r.id:04d}: {len(r.views)} views in {r.duration_s:.2f} s"))
+            self._line(rec, f"scenes: {len(scenes.results)} small-object scenes at "
+                            f"{', '.join(f'{p:g}' for p in plan.positions_mm)} mm in {scenes.seconds:.1f} s, "
+                            "with the renderer's exact depth per view")
         report = folder.check()
         rec.lines.append("session check: " + " / ".join(report.lines()))
         say("  session check: " + ("OK" if report.ok else "NOT OK"))
         if not report.ok:
             raise MbrigError(f"{self.session}: the session check found problems: " + "; ".join(report.lines()[1:]))
-        rec.data.update(intrinsics_frames=len(kept), stage_positions=list(stage_plan.positions_mm), scenes=len(results))
-        rec.files.update({"session folder": self.session, "session.json": folder.session_json,
+        rec.data.update(intrinsics_frames=len(intr.kept), stage_positions=list(stage_plan.positions_mm),
+                        scenes=len(scenes.results))
+        rec.files.update({"session folder": self.session, folder.session_json.name: folder.session_json,
                           "journal": folder.journal_path})
+
+    def _say_rig(self, rec: StepRecord, rig: Any) -> None:
+        """Record what the virtual rig is (its stage as the real driver identified it)."""
+        cfg = self.cfg
+        self.rig_info = dict(rig.info)
+        ident = rig.stage_record["identity"]
+        self.rig_info["driver_microstep_mm"] = ident.get("microstep_mm")
+        self.say(f"  simulated Zaber stage on {rig.info['port']} (pty, time scale x{cfg.time_scale:g}), opened by the real "
+                 f"driver: {ident.get('name', ident.get('device_id', 'stage'))}, homed; virtual camera {cfg.width}x{cfg.height}")
+        rec.lines.append(f"simulated Zaber stage on a pty ({rig.info['port']}), driven by mbrig's Zaber driver over "
+                         f"pyserial; virtual webcam {cfg.width}x{cfg.height}; stage speed-up x{cfg.time_scale:g}, "
+                         f"settle {cfg.settle_ms:g} ms")
+
+    def _line(self, rec: StepRecord, line: str) -> None:
+        self.say("  " + line)
+        rec.lines.append(line)
 
     # ------------------------------------------------------------------ 3. intrinsics
     def step_intrinsics(self, rec: StepRecord) -> None:
@@ -270,7 +260,7 @@ class _Demo:
         rec.lines += [v.line() for v in verdicts]
         rec.data.update(fx=float(K[0, 0]), fy=float(K[1, 1]), cx=float(K[0, 2]), cy=float(K[1, 2]), rms_px=float(result.rms_px))
         rec.files.update({"calibration report": self.session / "report.png", "report.json": self.session / "report.json",
-                          "rig.json": self.session / "rig.json", "camera.yaml (OpenCV)": self.session / "camera.yaml",
+                          RIG_FILE: self.session / RIG_FILE, "camera.yaml (OpenCV)": self.session / "camera.yaml",
                           "camera_info.yaml (ROS)": self.session / "camera_info.yaml"})
 
     # ------------------------------------------------------------------ 4. stage
@@ -300,7 +290,7 @@ class _Demo:
         rec.lines.append(f"rectified size {rig.rect_size[0]}x{rig.rect_size[1]}, mirrored {'yes' if rig.mirrored else 'no'}")
         self.say("  " + "; ".join(ln for ln in rec.lines if ln.startswith("baseline")))
         rec.data.update(baselines_mm=[float(b) for b in rig.baselines_mm], stage_scale=float(stage.scale))
-        rec.files["rig.json"] = self.session / "rig.json"
+        rec.files[RIG_FILE] = self.session / RIG_FILE
 
     # ------------------------------------------------------------------ 5. rectify
     def step_rectify(self, rec: StepRecord) -> None:
@@ -353,9 +343,9 @@ class _Demo:
 
     # ------------------------------------------------------------------ 8. eval
     def step_eval(self, rec: StepRecord) -> None:
-        from mbrig.tools.depth_experiment import evaluate_runs, full_range_comparison
+        from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison
 
-        outcome = evaluate_runs(self.trained, [self.session], self.split_file, self.eval_dir, ranges="small-objects",
+        outcome = evaluate_test_split(self.trained, [self.session], self.split_file, self.eval_dir, ranges="small-objects",
                                 pp=self.cfg.pp, figure_scenes=self.cfg.figure_scenes, device=self.cfg.budget.device,
                                 title="Demo evaluation")
         rec.data["table_md"] = outcome.table_md

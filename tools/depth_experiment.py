@@ -31,7 +31,7 @@ __all__ = [
     "MODELS_ALL",
     "write_split_file",
     "train_models",
-    "evaluate_runs",
+    "evaluate_test_split",
     "full_range_comparison",
     "metrics_table_png",
 ]
@@ -173,9 +173,9 @@ def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequ
     return out
 
 
-def evaluate_runs(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], split_file: Path, out_dir: Path, *,
-                  ranges: str = "small-objects", pp: bool = True, figure_scenes: int = 2, device: str = "auto",
-                  title: str = "Evaluation", progress: bool = False) -> EvalOutcome:
+def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], split_file: Path, out_dir: Path, *,
+                        ranges: str = "small-objects", pp: bool = True, figure_scenes: int = 2, device: str = "auto",
+                        title: str = "Evaluation", progress: bool = False) -> EvalOutcome:
     """Evaluate the runs on the test scenes of ``split_file`` (:func:`mbrig.train.eval_report.evaluate_runs`:
     eval.md, eval.csv, qualitative.png), plus metrics_table.png, in ``out_dir``; ``progress``: a bar over
     the scenes."""

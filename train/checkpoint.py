@@ -16,7 +16,8 @@ dicts only, so ``weights_only=True`` loads it without unpickling code)::
     created, torch_version, mbrig_version: str; loss: the last logged loss (float)
     train only: optimizer, scheduler, scaler (state dicts), rng {"torch", "numpy", "python", "cuda"}
 
-``RUN/last.pt`` is written during training (and kept when a NaN loss stops it); ``RUN/model.pt``
+The payload is laid out by :func:`mbrig.train.train_state.checkpoint_payload` (the one builder,
+for both kinds). ``RUN/last.pt`` is written during training (and kept when a NaN loss stops it); ``RUN/model.pt``
 when training ends. :func:`load_checkpoint` accepts either, or the RUN folder.
 
 last.pt holds the whole model and the optimiser's two Adam moments (three times the weights: a
@@ -150,8 +151,8 @@ def read_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     """The checkpoint dict, loaded with ``weights_only=True``; a foreign or corrupt file is an error."""
     p = resolve_checkpoint(path)
     try:
-        # mmap: tensors are read on use (a resume reads last.pt twice; an atomic rewrite later
-        # replaces the file's name, never the mapped bytes).
+        # mmap: tensors are read on use (a resume reads last.pt once and keeps it while training;
+        # an atomic rewrite later replaces the file's name, never the mapped bytes).
         ckpt = torch.load(p, map_location=map_location, weights_only=True, mmap=True)
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds for a bad file
         lines = [ln for ln in str(exc).splitlines() if ln.strip()] or [""]

@@ -5,7 +5,9 @@ the Monodepth-style ``single`` stereo baseline on one pair), with which encoder,
 disparity ranges of the sigmoid heads (as fractions of the image width). :class:`LossConfig`
 holds the loss weights. Both round-trip through plain dicts (``to_dict`` / ``from_dict``) so
 they can live in checkpoints (``torch.load(weights_only=True)`` accepts dicts of str/float/int)
-and JSON run files.
+and JSON run files, through the one config reader and writer of the training package,
+:func:`config_from_dict` and :func:`config_to_dict` (also used by
+:class:`~mbrig.train.train_config.TrainConfig` and its parts).
 
 Defaults follow the official code of Imran et al. (saadi297/MultiBaselineDepth): decoder 1's
 disparity is ``0.08 * sigmoid``, decoders 2 and 3 ``0.3 * sigmoid``; SSIM weight 0.85;
@@ -17,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, ClassVar, TypeVar
 
 from mbrig.errors import UsageError
 from mbrig.train.errors import TrainError
@@ -30,7 +32,12 @@ __all__ = [
     "PAIRS",
     "ENCODERS",
     "input_multiple",
+    "DictConfig",
+    "config_from_dict",
+    "config_to_dict",
 ]
+
+_C = TypeVar("_C")
 
 MODEL_KINDS: tuple[str, ...] = ("multi", "single")
 PAIRS: tuple[str, ...] = ("small", "wide")
@@ -54,37 +61,90 @@ def input_multiple(encoder: str) -> int:
     return _INPUT_MULTIPLE[encoder]
 
 
-def _from_dict(cls: type, data: Any, what: str) -> Any:
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return dataclasses.MISSING
+
+
+def _checked(value: Any, default: Any, name: str, what: str) -> Any:
+    """``value`` for a field whose default is ``default``, of the default's kind (or an error)."""
+    if dataclasses.is_dataclass(default):
+        return config_from_dict(type(default), value)
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{what} key {name!r} must be true or false, got {value!r}")
+    elif isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{what} key {name!r} must be a number, got {value!r}")
+        value = float(value)
+    elif isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{what} key {name!r} must be an integer, got {value!r}")
+    elif isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{what} key {name!r} must be a string, got {value!r}")
+    elif isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{what} key {name!r} must be a list of {len(default)} values, got {value!r}")
+        value = tuple(value)
+    return value
+
+
+def config_from_dict(cls: type[_C], data: Any) -> _C:
+    """The one reader of config dicts: ``cls`` (a frozen config dataclass, nested ones included)
+    from the plain dict :func:`config_to_dict` writes. Missing keys take the defaults; an unknown
+    key or a value of the wrong kind is a :class:`ConfigError`; lists become tuples."""
+    what = getattr(cls, "CONFIG_NAME", cls.__name__)
     if not isinstance(data, dict):
         raise ConfigError(f"{what} must be a dict of settings, got {type(data).__name__}")
-    known = {f.name: f for f in fields(cls)}
+    known = {f.name: f for f in fields(cls) if f.init}
     unknown = sorted(set(data) - set(known))
     if unknown:
         raise ConfigError(
-            f"{what} has unknown key(s) {', '.join(map(repr, unknown))}; "
+            f"{what} has unknown key(s) {', '.join(map(repr, unknown))} (written by a newer mbrig?); "
             f"known keys are {', '.join(known)}"
         )
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        default = known[name].default
-        if isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{what} key {name!r} must be true or false, got {value!r}")
-        elif isinstance(default, float):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{what} key {name!r} must be a number, got {value!r}")
-            value = float(value)
-        elif isinstance(default, int):
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{what} key {name!r} must be an integer, got {value!r}")
-        elif isinstance(default, str) and not isinstance(value, str):
-            raise ConfigError(f"{what} key {name!r} must be a string, got {value!r}")
-        kwargs[name] = value
+    kwargs = {name: _checked(value, _default(known[name]), name, what) for name, value in data.items()}
     return cls(**kwargs)
 
 
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _plain(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A config dataclass (nested ones included) as a plain dict of str, int, float, bool and
+    lists, for JSON and ``torch.load(weights_only=True)``; :func:`config_from_dict` reads it."""
+    return _plain(config)
+
+
+class DictConfig:
+    """Mixin of the frozen config dataclasses: ``to_dict`` / ``from_dict`` through the one reader
+    and writer (:func:`config_to_dict`, :func:`config_from_dict`). CONFIG_NAME names it in errors."""
+
+    CONFIG_NAME: ClassVar[str] = "config"
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the settings (:func:`config_to_dict`)."""
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls: type[_C], data: dict[str, Any]) -> _C:
+        """Inverse of :meth:`to_dict`; missing keys take defaults, unknown keys are an error."""
+        return config_from_dict(cls, data)
+
+
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(DictConfig):
     """Which network to build.
 
     kind: ``"multi"`` (three decoders on a shared encoder, the paper) or ``"single"``
@@ -97,6 +157,8 @@ class ModelConfig:
     max_disp_small: the small-pair heads' range, d = max * sigmoid (fraction of image width).
     max_disp_wide: the wide-pair heads' range (decoders 2 and 3, and single with pair wide).
     """
+
+    CONFIG_NAME: ClassVar[str] = "model config"
 
     kind: str = "multi"
     pair: str = "wide"
@@ -135,18 +197,11 @@ class ModelConfig:
         """The batch key of the single model's right view: R1 (small) or R2 (wide)."""
         return "R1" if self.pair == "small" else "R2"
 
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict of the settings (str and float values only)."""
-        return dataclasses.asdict(self)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; missing keys take defaults, unknown keys are an error."""
-        return _from_dict(cls, data, "model config")
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(DictConfig):
     """Loss weights.
 
     ssim_weight: alpha in L_a = alpha (1 - SSIM) / 2 + (1 - alpha) |I - I'| (0.85).
@@ -161,6 +216,8 @@ class LossConfig:
         and the multi-baseline code's smoothness takes only the first 4 entries of the list
         [x-terms..., y-terms...], i.e. horizontal gradients only.
     """
+
+    CONFIG_NAME: ClassVar[str] = "loss config"
 
     ssim_weight: float = 0.85
     smooth_weight: float = 0.1
@@ -182,12 +239,3 @@ class LossConfig:
             )
         if not (self.lr_weight >= 0.0):
             raise ConfigError(f"lr_weight {self.lr_weight!r} must be >= 0")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict of the settings."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> LossConfig:
-        """Inverse of :meth:`to_dict`; missing keys take defaults, unknown keys are an error."""
-        return _from_dict(cls, data, "loss config")

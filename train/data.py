@@ -30,6 +30,9 @@ import torch
 from torch.utils.data import Dataset
 
 from mbrig.fileio import atomic_write_json, sha256_file
+from mbrig.formats.rectified import RECTIFIED_DIR, VIEW_NAMES, RectifiedSet, decode_depth_mm
+from mbrig.formats.rigfile import RIG_FILE
+from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import DatasetError
 from mbrig.train.geometry import RigInfo, parse_rig
 
@@ -55,7 +58,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-VIEWS: tuple[str, ...] = ("L", "R1", "R2")
+VIEWS: tuple[str, ...] = VIEW_NAMES
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 
 
@@ -85,21 +88,19 @@ def discover_scenes(session: str | Path) -> list[SceneRef]:
     interrupted); a session with no ``rectified/`` folder or no complete scene is an error.
     """
     session = Path(session)
-    rect = session / "rectified"
+    rectified = RectifiedSet(session)
+    rect = rectified.path
     if not session.is_dir():
-        raise DatasetError(f"{session}: no such session folder (give SESSION folders holding rectified/)")
-    if not rect.is_dir():
-        raise DatasetError(f"{session}: no rectified/ folder; run `mbrig rectify {session}` first")
+        raise DatasetError(f"{session}: no such session folder (give SESSION folders holding {RECTIFIED_DIR}/)")
+    if not rectified.exists():
+        raise DatasetError(f"{session}: no {RECTIFIED_DIR}/ folder; run `mbrig rectify {session}` first")
     scenes: list[SceneRef] = []
-    for d in sorted(p for p in rect.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        paths = {v: d / f"{v}.png" for v in VIEWS}
-        missing = [v for v, p in paths.items() if not p.is_file()]
+    for sc in rectified.scenes():
+        missing = sc.missing
         if missing:
-            log.warning("%s: skipping scene, missing %s", d, ", ".join(f"{m}.png" for m in missing))
+            log.warning("%s: skipping scene, missing %s", sc.path, ", ".join(f"{m}.png" for m in missing))
             continue
-        depth = d / "depth.png"
-        scenes.append(SceneRef(session, d.name, paths["L"], paths["R1"], paths["R2"],
-                               depth if depth.is_file() else None))
+        scenes.append(SceneRef(session, sc.name, sc.views["L"], sc.views["R1"], sc.views["R2"], sc.depth))
     if not scenes:
         raise DatasetError(f"{rect}: no complete scene (NNNN/L.png, R1.png, R2.png); run `mbrig rectify {session}`")
     return scenes
@@ -128,17 +129,18 @@ def read_rig_info(session: str | Path) -> RigInfo:
     Warns (once per session) when rig.json changed after ``mbrig rectify`` ran.
     """
     session = Path(session)
-    rig_path = session / "rig.json"
+    folder = SessionFolder(session)
+    rig_path = folder.rig_path
     rig = _read_json(rig_path) or {}
-    stamp = _read_json(session / "rectified" / "rectify.json") or {}
+    stamp = _read_json(folder.rectified().stamp_path) or {}
     if (rig and stamp.get("rig_sha256") and str(session) not in _STALE_WARNED
             and stamp["rig_sha256"] != sha256_file(rig_path)):
         _STALE_WARNED.add(str(session))
-        log.warning("%s: rig.json changed since `mbrig rectify` ran: the rectified views are from the old calibration; "
+        log.warning("%s: " + RIG_FILE + " changed since `mbrig rectify` ran: the rectified views are from the old calibration; "
                     "run `mbrig rectify %s` again", session, session)
     info = parse_rig(rig, None, source=str(rig_path))
     if info.baselines_mm is None:  # only then does the capture plan matter
-        info = parse_rig(rig, _read_json(session / "session.json"), source=str(rig_path))
+        info = parse_rig(rig, _read_json(folder.session_json), source=str(rig_path))
     return info
 
 
@@ -271,7 +273,7 @@ def read_depth_m(path: str | Path) -> np.ndarray:
     d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if d is None or d.ndim != 2 or d.dtype != np.uint16:
         raise DatasetError(f"{path}: not a single-channel uint16 depth PNG (millimetres, 0 = invalid)")
-    return d.astype(np.float32) / 1000.0
+    return decode_depth_mm(d)
 
 
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.session import SessionFolder
 from mbrig.fileio import atomic_write_text
 from mbrig.train.errors import DatasetError
 from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv
@@ -43,7 +44,7 @@ def default_ranges(sessions: Sequence[str | Path]) -> tuple[DepthRange, ...]:
     """The Table I ranges of the sessions' preset (session.json "preset"), else small-objects."""
     for s in sessions:
         try:
-            data = json.loads((Path(s) / "session.json").read_text(encoding="utf-8"))
+            data = json.loads(SessionFolder(s).session_json.read_text(encoding="utf-8"))
         except (OSError, ValueError):
             continue
         if isinstance(data, dict) and data.get("preset") == "street":

@@ -18,7 +18,7 @@ import io
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 from mbrig.fileio import atomic_write_text
 from mbrig.train.data import SceneRef, discover_scenes, read_depth_m, read_rgb, read_rig_info, resolve_split
 from mbrig.train.errors import DatasetError
+from mbrig.formats.rigfile import RIG_FILE
 from mbrig.train.geometry import RigGeometry
 from mbrig.train.metrics import (
     LOWER_IS_BETTER,
@@ -36,7 +37,7 @@ from mbrig.train.metrics import (
     MetricAccumulator,
     image_metrics,
 )
-from mbrig.train.predict import LoadedModel, disparity_to_depth_m, infer_disparity
+from mbrig.train.predict import LoadedModel, infer_disparity
 
 __all__ = [
     "EvalRow",
@@ -127,15 +128,16 @@ def session_geometry(session: str | Path, width_hint: int | None = None,
     """
     session = Path(session)
     info = read_rig_info(session)
-    fx = fx_px if fx_px is not None else info.focal_px
-    width = info.rect_size[0] if info.rect_size else width_hint
-    base = tuple(baselines_mm) if baselines_mm is not None else info.baselines_mm
-    if fx is None or width is None:
-        raise DatasetError(f"{session}/rig.json: no K_rect (rectified focal length); run `mbrig calibrate` or pass --focal-px")
-    if base is None:
-        raise DatasetError(f"{session}: no baselines in rig.json nor positions_mm in session.json; pass --baselines-mm SMALL,WIDE")
-    src = f"{session}/rig.json" + ("" if info.source == "rig.json" else f" (baselines: {info.source})")
-    return RigGeometry(float(fx), int(width), (float(base[0]), float(base[1])), src)
+    if fx_px is not None:
+        info = replace(info, K_rect=None, fx_px=float(fx_px))
+    if baselines_mm is not None:
+        info = replace(info, baselines_mm=(float(baselines_mm[0]), float(baselines_mm[1])))
+    if info.focal_px is None or (info.rect_size is None and width_hint is None):
+        raise DatasetError(f"{session}/{RIG_FILE}: no K_rect (rectified focal length); run `mbrig calibrate` or pass --focal-px")
+    geometry = info.geometry(f"{session}/{RIG_FILE}", width_hint)
+    if geometry is None:
+        raise DatasetError(f"{session}: no baselines in {RIG_FILE} nor positions_mm in session.json; pass --baselines-mm SMALL,WIDE")
+    return geometry
 
 
 def select_scenes(sessions: Sequence[str | Path], split: str = "test", split_file: str | Path | None = None,
@@ -157,7 +159,7 @@ def select_scenes(sessions: Sequence[str | Path], split: str = "test", split_fil
                       test_fraction=float(getattr(data_cfg, "test_fraction", 0.1)))
         parts = resolve_split(scenes, split_file, **kw)
         if split not in parts:
-            raise DatasetError(f"--split {split!r} is unknown: use test, val, train or all")
+            raise DatasetError(f"split {split!r} is unknown: use test, val, train or all", field="split")
         if not parts[split]:
             raise DatasetError(
                 f"the {split} split of {', '.join(map(str, sessions))} holds no scene ({len(scenes)} scene(s) in all, too "
@@ -213,16 +215,15 @@ def evaluate_models(
             geo_cache[scene.session] = session_geometry(scene.session, image.shape[1], fx_px, baselines_mm)
         geo = geo_cache[scene.session]
         # the rectified focal length at the ground truth's width
-        geo_gt = RigGeometry(geo.fx_at(gt.shape[1]), gt.shape[1], geo.baselines_mm, geo.source)
+        geo_gt = geo.at_width(gt.shape[1])
         fig_disp: list[np.ndarray] = []
         fig_depth: list[np.ndarray] = []
         for mi, m in enumerate(models):
-            baseline = m.baseline_mm(geo_gt)
             for pp in pp_modes:
                 disp = infer_disparity(m, image, pp=pp, size=size)
                 if disp.shape != gt.shape:
                     disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
-                depth = disparity_to_depth_m(disp, geo_gt, baseline)
+                depth = geo_gt.depth(disp, m.depth_pair)
                 for r in ranges:
                     acc.add((mi, pp, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
                 if i in pick and not pp:

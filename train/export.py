@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from mbrig.fileio import atomic_write_bytes, atomic_write_json
+from mbrig.imagesize import ImageSize
 from mbrig.train.errors import TrainError
 from mbrig.train.predict import LoadedModel
 
@@ -60,9 +61,9 @@ class ExportCheck:
 
 def example_input(loaded: LoadedModel, size: tuple[int, int] | None = None, batch: int = 1, seed: int = 0) -> torch.Tensor:
     """A random (batch, 3, H, W) image in [0, 1] at ``size`` or the model's training size."""
-    hw = size or loaded.input_size or (256, 512)
+    hw = ImageSize(*(size or loaded.input_size or (256, 512)))
     m = loaded.multiple
-    if hw[0] % m or hw[1] % m:
+    if not hw.divisible_by(m):
         raise ExportError(f"export size {hw[0]}x{hw[1]} must be divisible by {m} for the {loaded.encoder} encoder")
     g = torch.Generator().manual_seed(seed)
     return torch.rand(batch, 3, hw[0], hw[1], generator=g)

@@ -1,27 +1,29 @@
-"""The one reader of rig files for training, evaluation and prediction, and the geometry that
-turns a disparity into metric depth.
+"""The camera-and-rig geometry of training, evaluation and prediction: :class:`RigGeometry`
+(focal length, width, baselines; depth <-> disparity, rescaling, head ranges) and :class:`RigInfo`
+(what a session's rig says, parts possibly unknown).
 
-:func:`parse_rig` is the only code on the training side that knows the rig.json format. It reads
-
-* a ``rig.json`` written by ``mbrig calibrate`` (:mod:`mbrig.formats.rigfile`, format
-  ``mbrig-rig``): ``baselines_mm`` (one entry per view after L: R1, R2, ...), ``K_rect`` (3x3, of
-  the rectified images) and ``rect_size`` ``[w, h]``;
-* the ``rig`` entry a checkpoint stores (:meth:`RigInfo.to_dict`: ``baselines_mm`` [small, wide],
-  ``K_rect``, ``rect_size``, ``focal_px``);
-* optionally the session's ``session.json`` capture plan ``positions_mm`` (L first) for the
-  baselines when the rig has none (commanded, not measured: a warning says so).
-
-Everything else reads through it: :func:`mbrig.train.data.read_rig_info` (a session folder: the
-files, then this), :func:`geometry_from_rig_dict` (prediction's ``--calib rig.json`` and a
-checkpoint's stored rig), :func:`mbrig.train.evaluate.session_geometry`. So one rig.json gives the
-same baselines and focal length in training, evaluation, prediction and export.
+The rig.json format is read by :mod:`mbrig.formats.rigfile` alone (:func:`~mbrig.formats.rigfile.rig_from_dict`,
+with :func:`~mbrig.formats.rigfile.migrate_rig_dict` for files without ``"format"``: the older
+training sets, hand-written rig dicts and a checkpoint's ``rig`` entry). Here
+:func:`rig_info_from_rig` converts its :class:`~mbrig.formats.rigfile.Rig` into a :class:`RigInfo`;
+:func:`parse_rig` and :func:`geometry_from_rig_dict` are that conversion of a rig dict, optionally
+with a session.json capture plan ``positions_mm`` (L first) for the baselines when the rig has none
+(commanded, not measured: a warning says so). :func:`mbrig.train.data.read_rig_info` (a session
+folder), prediction's ``--calib rig.json``, a checkpoint's stored rig and
+:func:`mbrig.train.evaluate.session_geometry` all go through it, so one rig.json gives the same
+baselines and focal length in training, evaluation, prediction and export.
 
 Baselines are those of the views the rectification writes as R1 and R2 (the first two after L),
 in that order; mbrig's data contract is R1 small, R2 wide, and a rig that says otherwise is an
 error rather than a silent swap. The baseline that converts a model's output is the one its
 disparity belongs to: the wide one for the multi model (decoder 3 predicts the wide pair's
 disparity, as the paper converts it) and for ``single`` with pair wide; the small one for
-``single`` with pair small.
+``single`` with pair small (:func:`pair_for_model`).
+
+Disparity is a fraction of the image width throughout (what the networks output):
+``depth_m = fx_px * B_m / (disp_frac * width_px)``. The one clamping rule
+(:func:`depth_from_disparity`): where the disparity is not finite or not > 0, or the depth
+exceeds ``max_depth_m``, the depth is ``max_depth_m``.
 """
 
 from __future__ import annotations
@@ -34,23 +36,29 @@ from typing import Any
 
 import numpy as np
 
+from mbrig.formats.errors import RigFileError
+from mbrig.formats.rigfile import RIG_FILE, Rig, rig_from_dict
 from mbrig.train.errors import DatasetError
 
 __all__ = [
+    "MAX_DEPTH_M",
     "RigInfo",
     "RigGeometry",
+    "depth_from_disparity",
+    "disparity_from_depth",
+    "rig_info_from_rig",
     "parse_rig",
     "geometry_from_rig_dict",
+    "pair_for_model",
     "baseline_mm_for_model",
 ]
 
 log = logging.getLogger(__name__)
 
-#: Accepted spellings, first found wins: the rectified intrinsics and the rectified image size.
-_K_KEYS = ("K_rect", "K_new", "P_rect")
-_SIZE_KEYS = ("rect_size", "size_rect", "size")
-#: Names of the two views in a dict of baselines, in (R1, R2) order.
-_PAIR_KEYS = (("R1", "R2"), ("small", "wide"), ("1", "2"))
+#: Depth (m) given to a disparity that is not > 0 and the cap of every converted depth.
+MAX_DEPTH_M = 1e4
+#: The official code's head ranges (fractions of the width), the cap of :meth:`RigGeometry.head_ranges`.
+OFFICIAL_MAX_DISP = (0.08, 0.3)
 
 _PLAN_WARNED: set[str] = set()  # sources already warned about baselines taken from the capture plan
 
@@ -84,6 +92,39 @@ class RigGeometry:
     def fx_at(self, width_px: int) -> float:
         """The focal length in px at another image width (resizing scales f with the width)."""
         return self.fx_px * width_px / self.width_px
+
+    def at_width(self, width_px: int) -> RigGeometry:
+        """This geometry for images resized to ``width_px`` (fx rescaled; itself when the width is the same)."""
+        if int(width_px) == self.width_px:
+            return self
+        return replace(self, fx_px=self.fx_at(int(width_px)), width_px=int(width_px))
+
+    def baseline_mm(self, pair: str) -> float:
+        """The baseline (mm) of ``pair``: "small" (L-R1) or "wide" (L-R2)."""
+        if pair not in ("small", "wide"):
+            raise DatasetError(f"pair {pair!r}: use small or wide")
+        return self.small_mm if pair == "small" else self.wide_mm
+
+    def depth(self, disp_frac: Any, pair: str = "wide", max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
+        """Depth (m, float32, the shape of ``disp_frac``) from disparity as a fraction of width of
+        images at ``width_px``, for ``pair``'s baseline; clamped as :func:`depth_from_disparity`."""
+        return depth_from_disparity(disp_frac, self.fx_px, self.width_px, self.baseline_mm(pair) / 1000.0,
+                                    max_depth_m).astype(np.float32)
+
+    def disparity(self, depth_m: Any, pair: str = "wide") -> np.ndarray:
+        """Disparity (fraction of width, float64, the shape of ``depth_m``) of depths in m for
+        ``pair``; 0 where the depth is not finite or not > 0 (:func:`disparity_from_depth`)."""
+        return disparity_from_depth(depth_m, self.fx_px, self.width_px, self.baseline_mm(pair) / 1000.0)
+
+    def head_ranges(self, near_m: float, margin: float = 2.0) -> tuple[float, float]:
+        """Disparity head ranges (small, wide) as fractions of the width for a nearest depth ``near_m`` (m).
+
+        Each is ``margin`` times the disparity of a point at ``near_m``:
+        ``margin * (fx / width) * baseline / near_m``, capped at the official 0.08 and 0.3.
+        """
+        f_frac = self.fx_px / self.width_px
+        small, wide = (margin * f_frac * b / 1000.0 / near_m for b in self.baselines_mm)
+        return min(small, OFFICIAL_MAX_DISP[0]), min(wide, OFFICIAL_MAX_DISP[1])
 
     def to_dict(self) -> dict[str, Any]:
         return {"fx_px": self.fx_px, "width_px": self.width_px, "baselines_mm": list(self.baselines_mm), "source": self.source}
@@ -135,13 +176,13 @@ class RigInfo:
         """fx of K_rect at ``rect_size`` (else ``fx_px``), or None."""
         return float(self.K_rect[0][0]) if self.K_rect is not None else self.fx_px
 
-    def geometry(self, source: str = "rig.json", width_hint: int | None = None) -> RigGeometry | None:
+    def geometry(self, source: str = RIG_FILE, width_hint: int | None = None) -> RigGeometry | None:
         """The :class:`RigGeometry` (focal length at ``rect_size``'s width, else at ``width_hint``),
         or None when the focal length, the width or the baselines are unknown."""
         width = self.rect_size[0] if self.rect_size is not None else width_hint
         if self.focal_px is None or width is None or self.baselines_mm is None:
             return None
-        src = source if self.source == "rig.json" else f"{source} (baselines from {self.source})"
+        src = source if self.source == RIG_FILE else f"{source} (baselines from {self.source})"
         return RigGeometry(float(self.focal_px), int(width), self.baselines_mm, src)
 
     def to_dict(self) -> dict[str, Any]:
@@ -155,19 +196,32 @@ class RigInfo:
         }
 
 
-# ----------------------------------------------------------------------------------- the reader
+# ------------------------------------------------------------------------------ conversions
 
-def _number(v: Any) -> float | None:
-    """A finite number, or the "value" (also "mm", "mean", "baseline_mm") of a dict; else None."""
-    if isinstance(v, Mapping):
-        for key in ("value", "mm", "mean", "baseline_mm", "value_mm"):
-            if key in v:
-                return _number(v[key])
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None
-    f = float(v)
-    return f if math.isfinite(f) else None
+def depth_from_disparity(disp_frac: Any, fx_px: float, width_px: int, baseline_m: float,
+                         max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
+    """Depth (m, float64, the shape of ``disp_frac``) from disparity as a fraction of width.
+
+    ``fx_px``: focal length in px at image width ``width_px``; ``baseline_m``: the baseline the
+    disparity belongs to. ``depth = fx_px * baseline_m / (disp_frac * width_px)``; the one clamping
+    rule: where the disparity is not finite or not > 0, or the depth exceeds ``max_depth_m``, the
+    depth is ``max_depth_m``.
+    """
+    d = np.asarray(disp_frac.detach().cpu().numpy() if hasattr(disp_frac, "detach") else disp_frac, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = fx_px * baseline_m / (d * width_px)
+    z[~np.isfinite(z) | ~np.isfinite(d) | (d <= 0)] = max_depth_m
+    return np.minimum(z, max_depth_m)
+
+
+def disparity_from_depth(depth_m: Any, fx_px: float, width_px: int, baseline_m: float) -> np.ndarray:
+    """Inverse of :func:`depth_from_disparity`: disparity (fraction of width, float64) of depths in
+    m; 0 where the depth is not finite or not > 0."""
+    z = np.asarray(depth_m.detach().cpu().numpy() if hasattr(depth_m, "detach") else depth_m, dtype=np.float64)
+    out = np.zeros_like(z)
+    ok = np.isfinite(z) & (z > 0)
+    out[ok] = fx_px * baseline_m / (z[ok] * width_px)
+    return out
 
 
 def _check_order(small: float, wide: float, what: str, source: str) -> tuple[float, float]:
@@ -178,28 +232,16 @@ def _check_order(small: float, wide: float, what: str, source: str) -> tuple[flo
     return small, wide
 
 
-def _baselines(v: Any, source: str) -> tuple[float, float] | None:
-    """(R1, R2) baselines in mm from ``baselines_mm``, or None when absent or unusable.
+def _number(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
 
-    Accepts [b1, b2, ...] (R1, R2 are the first two; a leading 0 for L is dropped), entries as
-    numbers or {"value": mm, "sigma": ...}, {"values": [...]}, or a dict with R1/R2, small/wide
-    or "1"/"2". Signs are dropped (a stage moving towards negative positions).
-    """
-    if v is None:
-        return None
-    if isinstance(v, Mapping):
-        pair = next(((v[a], v[b]) for a, b in _PAIR_KEYS if a in v and b in v), None)
-        if pair is None:
-            inner = v.get("values", v.get("value"))
-            return _baselines(inner, source) if isinstance(inner, (list, tuple)) else None
-        items: list[Any] = list(pair)
-    elif isinstance(v, (list, tuple)):
-        items = list(v)
-    else:
-        return None
-    nums = [_number(x) for x in items]
-    if nums and nums[0] == 0.0:
-        nums = nums[1:]  # the reference view L
+
+def _rig_baselines(rig: Rig, source: str) -> tuple[float, float] | None:
+    """(R1, R2) baselines in mm: the first two of the rig's per-view ``baselines_mm``, or None."""
+    nums = [_number(b) for b in (rig.baselines_mm or [])]
     if len(nums) < 2 or any(n is None or n == 0.0 for n in nums[:2]):
         return None
     if len(nums) > 2:
@@ -224,60 +266,19 @@ def _plan_baselines(session: Mapping[str, Any], source: str) -> tuple[float, flo
     return _check_order(b1, b2, f"the capture plan {list(positions)} mm of session.json", source)
 
 
-def _k_rect(d: Mapping[str, Any]) -> tuple[tuple[float, float, float], ...] | None:
-    raw = next((d[k] for k in _K_KEYS if d.get(k) is not None), None)
-    if raw is None:
-        return None
-    try:
-        arr = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError):
-        return None
-    if arr.shape in ((9,), (12,)):
-        arr = arr.reshape(3, -1)
-    if arr.shape not in ((3, 3), (3, 4)):
-        return None
-    arr = arr[:, :3]  # P_rect: [K | t]
-    if not (np.isfinite(arr).all() and arr[0, 0] > 0):
-        return None
-    return tuple(tuple(float(x) for x in row) for row in arr)
+def rig_info_from_rig(rig: Rig, session: Mapping[str, Any] | None = None, source: str = RIG_FILE) -> RigInfo:
+    """The :class:`RigInfo` of a formats :class:`~mbrig.formats.rigfile.Rig`.
 
-
-def _size(d: Mapping[str, Any]) -> tuple[int, int] | None:
-    for key in _SIZE_KEYS:
-        s = d.get(key)
-        if s is None:
-            continue
-        if (isinstance(s, (list, tuple)) and len(s) == 2
-                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in s)):
-            return int(s[0]), int(s[1])
-        return None  # the first spelling present decides
-    return None
-
-
-def parse_rig(rig: Mapping[str, Any] | None, session: Mapping[str, Any] | None = None,
-              source: str = "rig.json") -> RigInfo:
-    """Baselines and rectified intrinsics from a rig dict (rig.json, or a checkpoint's ``rig``).
-
-    Baselines: ``baselines_mm`` (see :func:`_baselines`); else the capture plan ``positions_mm``
-    of ``session`` (a session.json dict), with a warning. Focal length: ``K_rect`` (3x3, flat 9,
-    or 3x4 ``P_rect``; also spelled ``K_new``), else ``focal_px``; a nested ``rectified`` dict is
-    looked into when the top level has neither. Width: ``rect_size`` [w, h] (else ``size``).
-    Unknown parts are None; only a rig that contradicts the R1-small, R2-wide contract raises
-    :class:`DatasetError`. ``source`` names the file in messages.
+    Baselines: the rig's first two ``baselines_mm``; else the capture plan ``positions_mm`` of
+    ``session`` (a session.json dict), with a warning. Focal length: ``K_rect`` (3x3 px), else the
+    migrated ``focal_px``. Width: ``rect_size`` [w, h] (a current-format rig without one: ``size``).
+    Only a rig that contradicts the R1-small, R2-wide contract raises :class:`DatasetError`.
     """
-    rig = rig if isinstance(rig, Mapping) else {}
-    intr: Mapping[str, Any] = rig
-    nested = rig.get("rectified")
-    if _k_rect(rig) is None and rig.get("focal_px") is None and isinstance(nested, Mapping):
-        intr = nested
-    K = _k_rect(intr)
-    fx = None
-    if K is None:
-        fx = _number(intr.get("focal_px"))
-        fx = fx if fx is not None and fx > 0 else None
-    size = _size(intr)
-    baselines = _baselines(rig.get("baselines_mm"), source)
-    origin = "rig.json" if baselines is not None else "none"
+    K = None if rig.K_rect is None else tuple(tuple(float(x) for x in row) for row in np.asarray(rig.K_rect, dtype=np.float64).reshape(3, 3))
+    size = rig.rect_size if rig.rect_size is not None or rig.version == 0 else rig.size
+    size = None if size is None else (int(size[0]), int(size[1]))
+    baselines = _rig_baselines(rig, source)
+    origin = RIG_FILE if baselines is not None else "none"
     if baselines is None and isinstance(session, Mapping):
         baselines = _plan_baselines(session, source)
         if baselines is not None:
@@ -286,18 +287,34 @@ def parse_rig(rig: Mapping[str, Any] | None, session: Mapping[str, Any] | None =
                 _PLAN_WARNED.add(source)
                 log.warning("%s has no measured baselines_mm: using the commanded positions of session.json, "
                             "%g and %g mm (run `mbrig calibrate stage` for measured ones)", source, *baselines)
+    fx = float(rig.focal_px) if K is None and rig.focal_px is not None else None
     return RigInfo(baselines, K, size, origin, fx)
 
 
-def geometry_from_rig_dict(d: Mapping[str, Any], source: str = "rig.json", session: Mapping[str, Any] | None = None) -> RigGeometry | None:
+def parse_rig(rig: Mapping[str, Any] | None, session: Mapping[str, Any] | None = None,
+              source: str = RIG_FILE) -> RigInfo:
+    """:func:`rig_info_from_rig` of a rig dict (rig.json contents, or a checkpoint's ``rig``),
+    read by :func:`mbrig.formats.rigfile.rig_from_dict` (raw camera optional); a malformed
+    current-format rig raises :class:`DatasetError`. ``source`` names the file in messages."""
+    try:
+        r = rig_from_dict(dict(rig) if isinstance(rig, Mapping) else {}, source, require_camera=False)
+    except RigFileError as exc:
+        raise DatasetError(str(exc)) from None
+    return rig_info_from_rig(r, session, source)
+
+
+def geometry_from_rig_dict(d: Mapping[str, Any], source: str = RIG_FILE, session: Mapping[str, Any] | None = None) -> RigGeometry | None:
     """The :class:`RigGeometry` of a rig dict (and optionally session.json for the baselines), or
     None when the focal length, width or baselines are missing: :func:`parse_rig`, then
     :meth:`RigInfo.geometry`."""
     return parse_rig(d, session, source).geometry(source)
 
 
+def pair_for_model(kind: str, pair: str = "wide") -> str:
+    """The pair a model's inference disparity belongs to: "small" for single with pair small, else "wide"."""
+    return "small" if kind == "single" and pair == "small" else "wide"
+
+
 def baseline_mm_for_model(geometry: RigGeometry, kind: str, pair: str = "wide") -> float:
     """The baseline (mm) a model's inference disparity belongs to: wide for multi, else its pair's."""
-    if kind == "single" and pair == "small":
-        return geometry.small_mm
-    return geometry.wide_mm
+    return geometry.baseline_mm(pair_for_model(kind, pair))

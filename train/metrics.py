@@ -13,9 +13,9 @@ Conventions (those of Monodepth / monodepth2's evaluation):
 * median scaling (``pred *= median(gt) / median(pred)`` per image, before clamping) is an
   option, off by default: stereo-trained models predict metric depth from the measured baseline.
 
-Disparity to depth: the network outputs disparity as a fraction of the image width
-(``disp_frac``); with the focal length ``f_px`` at a width ``width_px`` and a baseline ``B`` (m),
-``depth = f_px * B / (disp_frac * width_px)``. Because ``f_px / width_px`` does not change when an
+Disparity to depth (:mod:`mbrig.train.geometry`, the one conversion): the network outputs
+disparity as a fraction of the image width (``disp_frac``); with the focal length ``f_px`` at a
+width ``width_px`` and a baseline ``B`` (m), ``depth = f_px * B / (disp_frac * width_px)``. Because ``f_px / width_px`` does not change when an
 image is resized, any resolution works as long as ``f_px`` and ``width_px`` belong together.
 """
 
@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from mbrig.errors import UsageError
+from mbrig.train.geometry import depth_from_disparity, disparity_from_depth
 
 __all__ = [
     "METRIC_NAMES",
@@ -109,13 +110,13 @@ def parse_ranges(text: str) -> tuple[DepthRange, ...]:
         part = part.strip().removesuffix("m").strip()
         lo, sep, hi = part.partition("-")
         if not sep:
-            raise UsageError(f"--ranges: {part!r} is not MIN-MAX in metres (e.g. --ranges 0.1-0.5,0.5-2)")
+            raise UsageError(f"ranges: {part!r} is not MIN-MAX in metres (e.g. 0.1-0.5,0.5-2)", field="ranges")
         try:
             out.append(DepthRange(float(lo), float(hi)))
         except ValueError:
-            raise UsageError(f"--ranges: {part!r} is not MIN-MAX in metres (e.g. --ranges 0.1-0.5,0.5-2)") from None
+            raise UsageError(f"ranges: {part!r} is not MIN-MAX in metres (e.g. 0.1-0.5,0.5-2)", field="ranges") from None
     if not out:
-        raise UsageError("--ranges: give at least one MIN-MAX range in metres")
+        raise UsageError("ranges: give at least one MIN-MAX range in metres", field="ranges")
     return tuple(out)
 
 
@@ -126,25 +127,22 @@ def _np(a: Any) -> np.ndarray:
 
 
 def disp_to_depth(disp_frac: Any, f_px: float, baseline_m: float, width_px: int, min_disp_frac: float = 1e-6) -> np.ndarray:
-    """Metric depth (m) from disparity as a fraction of width.
+    """Metric depth (m, float64) from disparity as a fraction of width.
 
     ``disp_frac``: any shape; ``f_px``: focal length in px at width ``width_px``; ``baseline_m``:
-    the baseline the disparity belongs to. Disparity is floored at ``min_disp_frac`` so depth is
-    finite (the range cap clamps it afterwards).
+    the baseline the disparity belongs to. :func:`mbrig.train.geometry.depth_from_disparity` with
+    its cap at the depth of a disparity of ``min_disp_frac`` (so depth is finite; the range cap
+    clamps it afterwards).
     """
     if f_px <= 0 or baseline_m <= 0 or width_px <= 0:
         raise UsageError(f"disparity to depth needs f_px > 0, baseline > 0, width > 0 (got {f_px}, {baseline_m}, {width_px})")
-    d = np.maximum(_np(disp_frac), min_disp_frac)
-    return f_px * baseline_m / (d * width_px)
+    return depth_from_disparity(_np(disp_frac), f_px, width_px, baseline_m,
+                                max_depth_m=f_px * baseline_m / (min_disp_frac * width_px))
 
 
 def depth_to_disp(depth_m: Any, f_px: float, baseline_m: float, width_px: int) -> np.ndarray:
     """Inverse of :func:`disp_to_depth`: disparity as a fraction of width (0 where depth <= 0)."""
-    z = _np(depth_m)
-    out = np.zeros_like(z)
-    ok = np.isfinite(z) & (z > 0)
-    out[ok] = f_px * baseline_m / (z[ok] * width_px)
-    return out
+    return disparity_from_depth(_np(depth_m), f_px, width_px, baseline_m)
 
 
 def compute_depth_errors(gt: Any, pred: Any) -> dict[str, float]:

@@ -29,10 +29,12 @@ import torch
 from torch import nn
 
 from mbrig.fileio import atomic_write_image, atomic_write_npy
+from mbrig.imagesize import ImageSize
+from mbrig.formats.rectified import encode_depth_mm
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError
-from mbrig.train.geometry import RigGeometry, baseline_mm_for_model, geometry_from_rig_dict
+from mbrig.train.geometry import RigGeometry, baseline_mm_for_model, geometry_from_rig_dict, pair_for_model
 from mbrig.train.postprocess import infer_with_pp
-from mbrig.train.rectifier import Rectifier
+from mbrig.train.raw_rectify import RawImageRectifier
 
 __all__ = [
     "LoadedModel",
@@ -43,10 +45,8 @@ __all__ = [
     "loaded_from_model",
     "choose_input_size",
     "infer_disparity",
-    "disparity_to_depth_m",
     "colorize_disparity",
-    "depth_to_png_mm",
-    "Rectifier",
+    "RawImageRectifier",
     "PredictionFiles",
     "write_prediction",
     "list_images",
@@ -93,6 +93,11 @@ class LoadedModel:
 
     def baseline_mm(self, geometry: RigGeometry) -> float:
         return baseline_mm_for_model(geometry, self.kind, self.pair)
+
+    @property
+    def depth_pair(self) -> str:
+        """The pair ("small" / "wide") the inference disparity belongs to (:func:`pair_for_model`)."""
+        return pair_for_model(self.kind, self.pair)
 
 
 def loaded_from_model(model: nn.Module, model_cfg: Any, input_size: tuple[int, int] | None = None,
@@ -175,7 +180,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", label: str 
         model_cfg = train_cfg.model
     meta = {k: v for k, v in ckpt.items() if k not in ("model", "optimizer", "scheduler", "scaler", "rng", "config")}
     del ckpt
-    size = (int(train_cfg.data.height), int(train_cfg.data.width))
+    size = ImageSize(int(train_cfg.data.height), int(train_cfg.data.width))
     geometry = None
     geo = meta.get("geometry") or meta.get("rig")
     if isinstance(geo, Mapping):
@@ -190,15 +195,15 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", label: str 
     return loaded
 
 
-def choose_input_size(image_hw: tuple[int, int], loaded: LoadedModel, size: tuple[int, int] | None = None) -> tuple[int, int]:
-    """The (H, W) the network runs at: ``size``, else the training size, else the image rounded."""
-    hw = size or loaded.input_size
+def choose_input_size(image_hw: tuple[int, int], loaded: LoadedModel, size: tuple[int, int] | None = None) -> ImageSize:
+    """The (H, W) the network runs at: ``size``, else the training size, else the image rounded
+    to the encoder's multiple."""
     m = loaded.multiple
-    if hw is None:
-        hw = (max(m, int(round(image_hw[0] / m)) * m), max(m, int(round(image_hw[1] / m)) * m))
-    if hw[0] % m or hw[1] % m:
+    given = size or loaded.input_size
+    hw = ImageSize(int(given[0]), int(given[1])) if given is not None else ImageSize(*image_hw[:2]).rounded_to(m)
+    if not hw.divisible_by(m):
         raise TrainError(f"input size {hw[0]}x{hw[1]} must be divisible by {m} for the {loaded.encoder} encoder; pass --size HxW")
-    return int(hw[0]), int(hw[1])
+    return hw
 
 
 def _to_tensor(image_rgb: np.ndarray, size_hw: tuple[int, int], device: torch.device) -> torch.Tensor:
@@ -250,25 +255,6 @@ def infer_disparity(loaded: LoadedModel, image_rgb: np.ndarray, pp: bool = False
     return d.astype(np.float32)
 
 
-def disparity_to_depth_m(disp_frac: np.ndarray, geometry: RigGeometry, baseline_mm: float,
-                         max_depth_m: float = 1e4) -> np.ndarray:
-    """Depth (m) from disparity as a fraction of width: f_px * B / (disp_frac * W_px)."""
-    d = np.asarray(disp_frac, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        z = geometry.fx_px * (baseline_mm / 1000.0) / (d * geometry.width_px)
-    z[~np.isfinite(z) | (d <= 0)] = max_depth_m
-    return np.minimum(z, max_depth_m).astype(np.float32)
-
-
-def depth_to_png_mm(depth_m: np.ndarray) -> np.ndarray:
-    """uint16 millimetres, 0 where invalid or beyond 65.535 m (the rectified depth.png format)."""
-    mm = np.round(np.asarray(depth_m, dtype=np.float64) * 1000.0)
-    ok = np.isfinite(mm) & (mm >= 1) & (mm <= 65535)
-    out = np.zeros(mm.shape, dtype=np.uint16)
-    out[ok] = mm[ok].astype(np.uint16)
-    return out
-
-
 def colorize_disparity(disp: np.ndarray, vmax: float | None = None, cmap: str = "magma") -> np.ndarray:
     """BGR uint8 picture of a disparity map, scaled to ``vmax`` (default its 95th percentile)."""
     import matplotlib
@@ -305,7 +291,7 @@ def write_prediction(out_dir: str | Path, stem: str, disp_frac: np.ndarray, dept
         depth_npy = out_dir / f"{stem}_depth.npy"
         depth_png = out_dir / f"{stem}_depth.png"
         atomic_write_npy(depth_npy, depth_m.astype(np.float32))
-        atomic_write_image(depth_png, depth_to_png_mm(depth_m))
+        atomic_write_image(depth_png, encode_depth_mm(depth_m))
     return PredictionFiles(disp_npy, color_png, depth_npy, depth_png)
 
 
@@ -334,7 +320,7 @@ __all__ += ["read_rgb"]
 
 
 def _predict_one(loaded: LoadedModel, image_rgb: np.ndarray, out_dir: Path, stem: str,
-                 rectifier: Rectifier | None, geometry: RigGeometry | None, pp: bool,
+                 rectifier: RawImageRectifier | None, geometry: RigGeometry | None, pp: bool,
                  size: tuple[int, int] | None) -> PredictionFiles:
     if rectifier is not None:
         image_rgb = rectifier(image_rgb)
@@ -342,14 +328,12 @@ def _predict_one(loaded: LoadedModel, image_rgb: np.ndarray, out_dir: Path, stem
     depth = None
     if geometry is not None:
         # the focal length belongs to geometry.width_px; the image may be at another width
-        geo = geometry if geometry.width_px == image_rgb.shape[1] else RigGeometry(
-            geometry.fx_at(image_rgb.shape[1]), image_rgb.shape[1], geometry.baselines_mm, geometry.source)
-        depth = disparity_to_depth_m(disp, geo, loaded.baseline_mm(geo))
+        depth = geometry.at_width(image_rgb.shape[1]).depth(disp, loaded.depth_pair)
     return write_prediction(out_dir, stem, disp, depth)
 
 
 def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: str | Path,
-                   rectifier: Rectifier | None = None, geometry: RigGeometry | None = None,
+                   rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
                    pp: bool = False, size: tuple[int, int] | None = None,
                    progress: Callable[[Iterator[Any]], Iterator[Any]] | None = None) -> list[PredictionFiles]:
     """Predict each image file into ``out_dir`` (stems keep the input names)."""
@@ -363,7 +347,7 @@ def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: s
 
 
 def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames: int = 1,
-                   flush: int = 5, rectifier: Rectifier | None = None, geometry: RigGeometry | None = None,
+                   flush: int = 5, rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
                    pp: bool = False, size: tuple[int, int] | None = None) -> list[PredictionFiles]:
     """Grab ``frames`` frames from a camera (index, device path or video file) and predict each.
 

@@ -16,15 +16,21 @@ import csv
 import io
 import logging
 import math
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from mbrig.fileio import append_line_fsync, atomic_write_image, atomic_write_text
 
-__all__ = ["CsvLog", "read_csv", "TensorBoardLog", "disparity_picture", "truncate_csv_after_step"]
+if TYPE_CHECKING:
+    from mbrig.train.train_config import TrainConfig
+    from mbrig.train.train_state import TrainState
+
+__all__ = ["CsvLog", "read_csv", "TensorBoardLog", "RunLogs", "disparity_picture", "truncate_csv_after_step"]
 
 log = logging.getLogger(__name__)
 
@@ -135,3 +141,63 @@ def disparity_picture(left_rgb: np.ndarray, disp_frac: np.ndarray, max_disp_frac
     top = max(float(np.percentile(d, 99)), 1e-6)
     colored = cv2.applyColorMap(np.round(np.clip(d / top, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
     return atomic_write_image(path, np.concatenate([cv2.cvtColor(left, cv2.COLOR_RGB2BGR), colored], axis=0))
+
+
+class RunLogs:
+    """Rank 0's log.csv (a row of window means every ``log_every_steps``), val.csv and TensorBoard
+    (nothing is written with ``out`` None or on other ranks), and this call's throughput: the wait
+    for data and the step time over its steps after the first (warm-up: workers, allocator)."""
+
+    def __init__(self, out: Path | None, cfg: TrainConfig, is_main: bool = True) -> None:
+        from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS
+
+        self.loss_keys: list[str] = list(MULTI_LOG_KEYS if cfg.model.kind == "multi" else SINGLE_LOG_KEYS)
+        self.log_every = cfg.log_every_steps
+        self.on = out is not None and is_main
+        self.csv = CsvLog(out / "log.csv", ["epoch", "step", "learning_rate", *self.loss_keys, "images_per_s",
+                                            "data_share"]) if self.on else None
+        self.val = CsvLog(out / "val.csv", ["epoch", "step", "val_loss"]) if self.on else None
+        self.tb = TensorBoardLog(out / "tensorboard") if self.on else None
+        self.wait_s, self.busy_s, self.timed_images, self.steps = 0.0, 0.0, 0, 0
+        self._reset_window()
+
+    def _reset_window(self) -> None:
+        self.win: dict[str, float] = {}
+        self.win_n, self.win_imgs, self.win_wait, self.win_t0 = 0, 0, 0.0, time.perf_counter()
+
+    def step(self, logs: dict[str, Any], n_img: int, t0: float, t1: float, t2: float) -> None:
+        """Count one step: fetched its batch from t0 to t1, done at t2."""
+        self.steps += 1
+        if self.steps > 1:  # the first step of a call warms up: not timed
+            self.wait_s += t1 - t0
+            self.busy_s += t2 - t0
+            self.timed_images += n_img
+        for k in self.loss_keys:
+            self.win[k] = self.win.get(k, 0.0) + float(logs.get(k, float("nan")))
+        self.win_n += 1
+        self.win_imgs += n_img
+        self.win_wait += t1 - t0
+
+    def maybe_row(self, state: TrainState, lr: float, epoch_end: bool) -> None:
+        """Write the window's row at every ``log_every_steps``-th step and at an epoch's last step."""
+        if not self.on or not (state.step % self.log_every == 0 or epoch_end):
+            return
+        dt = time.perf_counter() - self.win_t0
+        row = {"epoch": state.epoch, "step": state.step, "learning_rate": lr,
+               **{k: v / self.win_n for k, v in self.win.items()},
+               "images_per_s": self.win_imgs / dt if dt > 0 else float("nan"),
+               "data_share": self.win_wait / dt if dt > 0 else float("nan")}
+        self.csv.append(row)
+        self.tb.scalars(state.step, {k: float(v) for k, v in row.items() if k not in ("epoch", "step")})
+        self._reset_window()
+
+    def val_row(self, epoch: int, step: int, val_loss: float) -> None:
+        if self.on:
+            self.val.append({"epoch": epoch, "step": step, "val_loss": val_loss})
+            self.tb.scalars(step, {"val_loss": val_loss}, prefix="val")
+
+    def rates(self) -> tuple[float, float]:
+        """(images per second, data share) over this call's timed steps (0, 0 without any)."""
+        if self.busy_s <= 0:
+            return 0.0, 0.0
+        return self.timed_images / self.busy_s, self.wait_s / self.busy_s

@@ -12,13 +12,12 @@ flips, and 100 epochs (the code's default; the paper trained 70).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
-from mbrig.train.config import LossConfig, ModelConfig
+from mbrig.train.config import DictConfig, LossConfig, ModelConfig
 from mbrig.train.errors import TrainError
 
 __all__ = ["DataConfig", "OptimConfig", "TrainConfig", "lr_factor", "step_lr_factor"]
@@ -35,7 +34,7 @@ def _pair(value: Any, name: str) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
-class DataConfig:
+class DataConfig(DictConfig):
     """What the network sees.
 
     height, width: training input size in px (for the VGG encoder both divisible by 128);
@@ -44,6 +43,8 @@ class DataConfig:
     workers: DataLoader worker processes decoding PNGs (0 = in the training process);
     split_seed, val_fraction, test_fraction: the automatic by-scene split when no split file is given.
     """
+
+    CONFIG_NAME: ClassVar[str] = "data config"
 
     height: int = 256
     width: int = 512
@@ -74,7 +75,7 @@ class DataConfig:
 
 
 @dataclass(frozen=True)
-class OptimConfig:
+class OptimConfig(DictConfig):
     """Adam and the step schedule.
 
     lr: base learning rate; the factor is 1 before ``lr_milestones[0]`` of all steps, then
@@ -82,6 +83,8 @@ class OptimConfig:
     1/2, 1/4 of the base rate). batch_size is per process (under torchrun the global batch is
     batch_size x world size).
     """
+
+    CONFIG_NAME: ClassVar[str] = "optim config"
 
     epochs: int = 100
     batch_size: int = 8
@@ -121,8 +124,10 @@ def step_lr_factor(step: int, total_steps: int, milestones: Sequence[float], fac
 
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """One training run, whole. Saved in every checkpoint; ``to_dict``/``from_dict`` round-trip it.
+class TrainConfig(DictConfig):
+    """One training run, whole. Saved in every checkpoint; ``to_dict``/``from_dict`` round-trip it
+    (through :func:`mbrig.train.config.config_from_dict`, the one config reader: missing keys take
+    the defaults, unknown keys and values of the wrong kind are a ConfigError, a TrainError).
 
     seed: seeds the model initialisation, the sampling order and the augmentation draws;
     device: "auto" (CUDA when present, else CPU), "cpu", "cuda" or "cuda:N";
@@ -130,6 +135,8 @@ class TrainConfig:
     checkpoint_every_steps: also checkpoint every N steps inside an epoch (0: at epoch ends only);
     log_every_steps: CSV/TensorBoard row every N steps; threads: torch CPU threads (0: torch's choice).
     """
+
+    CONFIG_NAME: ClassVar[str] = "training config"
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -148,50 +155,3 @@ class TrainConfig:
             raise TrainError("checkpoint_every_steps must be >= 0 and log_every_steps >= 1")
         if self.threads < 0:
             raise TrainError(f"threads must be >= 0, got {self.threads}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain dict (str, int, float, bool, lists) for JSON and ``torch.load(weights_only=True)``."""
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name in ("model", "loss"):
-                out[f.name] = _plain(value.to_dict())
-            elif dataclasses.is_dataclass(value):
-                out[f.name] = _plain(dataclasses.asdict(value))
-            else:
-                out[f.name] = value
-        return out
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        """Inverse of :meth:`to_dict`; unknown keys are an error, missing ones take defaults."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise TrainError(f"unknown training config keys {sorted(unknown)} (written by a newer mbrig?)")
-        kw: dict[str, Any] = {k: v for k, v in d.items() if k not in ("model", "loss", "data", "optim")}
-        if "model" in d:
-            kw["model"] = ModelConfig.from_dict(dict(d["model"]))
-        if "loss" in d:
-            kw["loss"] = LossConfig.from_dict(dict(d["loss"]))
-        if "data" in d:
-            kw["data"] = _sub(DataConfig, d["data"])
-        if "optim" in d:
-            kw["optim"] = _sub(OptimConfig, d["optim"])
-        return cls(**kw)
-
-
-def _sub(kind: type, d: dict[str, Any]) -> Any:
-    known = {f.name for f in dataclasses.fields(kind)}
-    unknown = set(d) - known
-    if unknown:
-        raise TrainError(f"unknown {kind.__name__} keys {sorted(unknown)}")
-    return kind(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-
-def _plain(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj

@@ -14,6 +14,13 @@ export use, without the training-only decoders; see :mod:`mbrig.train.checkpoint
 summary.json. Resuming reloads model, optimiser, scheduler, scaler and RNG states, replays the same
 sampling order of the interrupted epoch and skips its finished steps, so a resumed run follows the
 uninterrupted one step for step (bit for bit on CPU with the same thread count).
+
+The run in parts (each callable alone, e.g. in tests): :func:`prepare_run` reads the sessions, the
+split and the rig once (:class:`RunData`); :func:`~mbrig.train.train_state.new_state` builds a
+:class:`~mbrig.train.train_state.TrainState` and :func:`load_state` puts a last.pt back into it;
+:func:`train_epoch` runs the steps of one epoch (or what is left of it), :func:`validate` the val
+split, :func:`save_state` writes last.pt from the one payload builder
+:func:`~mbrig.train.train_state.checkpoint_payload`.
 """
 
 from __future__ import annotations
@@ -36,19 +43,21 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from mbrig.fileio import atomic_write_json
 from mbrig.train import data as D
-from mbrig.train.checkpoint import (capture_rng_state, inference_state_dict, read_checkpoint, restore_rng_state,
-                                    save_checkpoint)
-from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, broadcast_flag, distributed_context
+from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
+from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
-from mbrig.train.rig_config import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
-from mbrig.train.runlog import CsvLog, TensorBoardLog, disparity_picture, truncate_csv_after_step
-from mbrig.train.train_config import TrainConfig, step_lr_factor
+from mbrig.imagesize import ImageSize
+from mbrig.train.rig_heads import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
+from mbrig.train.runlog import RunLogs, disparity_picture, truncate_csv_after_step
+from mbrig.train.train_config import TrainConfig
+from mbrig.train.train_state import (StepSchedule, TrainState, checkpoint_payload, load_state, new_state,
+                                     save_state)
 
-__all__ = ["RunSummary", "train", "resume", "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint",
-           "StepSchedule"]
+__all__ = ["RunSummary", "RunData", "RunLogs", "TrainState", "train", "resume", "prepare_run", "train_epoch",
+           "train_step", "validate", "save_state", "load_state", "new_state", "checkpoint_payload",
+           "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint", "StepSchedule"]
 
 log = logging.getLogger(__name__)
-
 
 @dataclass(frozen=True)
 class RunSummary:
@@ -74,18 +83,6 @@ class RunSummary:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
-
-
-class StepSchedule:
-    """LambdaLR factor: 1, then halved at 3/5 and quartered at 4/5 of all steps (picklable state)."""
-
-    def __init__(self, total_steps: int, milestones: Sequence[float], factors: Sequence[float]) -> None:
-        self.total_steps = int(total_steps)
-        self.milestones = [float(m) for m in milestones]
-        self.factors = [float(f) for f in factors]
-
-    def __call__(self, step: int) -> float:
-        return step_lr_factor(step, self.total_steps, self.milestones, self.factors)
 
 
 @contextlib.contextmanager
@@ -115,6 +112,9 @@ def _stop_on_signals() -> Iterator[list[bool]]:
             signal.signal(s, h)
 
 
+_SINGLE = DistInfo(0, 1, 0, torch.device("cpu"))
+
+
 def _scenes(data_dirs: Sequence[str | Path]) -> list[D.SceneRef]:
     if not data_dirs:
         raise DatasetError("no data: give one or more rectified SESSION folders with --data")
@@ -135,10 +135,6 @@ def _batches(sampler: DistributedSampler, batch_size: int, skip: int) -> list[li
     return batches[skip:]
 
 
-def _all_finite(model: torch.nn.Module) -> bool:
-    return bool(torch.stack([p.detach().isfinite().all() for p in model.parameters()]).all())
-
-
 def _unwrap(model: torch.nn.Module) -> torch.nn.Module:
     return model.module if isinstance(model, torch.nn.parallel.DistributedDataParallel) else model
 
@@ -154,284 +150,154 @@ def _to_device(batch: dict[str, Any], device: torch.device, channels_last: bool)
     return out
 
 
-def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *, max_steps: int | None = None,
-           progress: bool = True, allow_data_change: bool = False) -> RunSummary:
-    """Continue the run in ``run_dir`` from its last.pt, with its saved config and split.
+@dataclass(frozen=True)
+class RunData:
+    """What a run reads once from its sessions: the split, the rig (and the checkpoints' ``rig`` and
+    ``data`` entries), the datasets and the training sampler, and the step counts."""
 
-    ``data_dirs`` default to the sessions the run was started with.
-    """
-    run_dir = Path(run_dir)
-    ckpt = read_checkpoint(run_dir / "last.pt") if (run_dir / "last.pt").is_file() else None
-    if ckpt is None:
-        raise CheckpointError(f"{run_dir}: no last.pt to resume from; start the run with `mbrig train --out {run_dir}`")
-    cfg = TrainConfig.from_dict(ckpt["config"])
-    dirs = list(data_dirs) if data_dirs else list(ckpt.get("data", {}).get("sessions", []))
-    return train(cfg, dirs, run_dir, resume=True, max_steps=max_steps, progress=progress,
-                 allow_data_change=allow_data_change)
-
-
-def train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out_dir: str | Path, *, resume: bool = False,
-          split_file: str | Path | None = None, max_steps: int | None = None, progress: bool = True,
-          allow_data_change: bool = False) -> RunSummary:
-    """Train ``cfg`` on the rectified sessions ``data_dirs``, writing the run to ``out_dir``.
-
-    resume: continue from ``out_dir/last.pt`` (config and split are the saved ones; ``cfg`` must
-    equal the saved config); split_file: a JSON split (else the seeded split of ``cfg.data``);
-    max_steps: stop (with a checkpoint) after this many optimiser steps in total.
-    Raises TrainingDiverged when the loss becomes NaN/inf (last.pt is left as it was).
-    """
-    out = Path(out_dir)
-    ckpt = None
-    if resume:
-        ckpt = read_checkpoint(out / "last.pt")
-        saved = TrainConfig.from_dict(ckpt["config"])
-        if saved != cfg:
-            raise CheckpointError(f"{out}/last.pt was trained with another config; resume without changing settings")
-        split_file = out / "split.json"
-        if not split_file.is_file():
-            raise CheckpointError(f"{split_file}: missing; the run cannot resume with the same scenes")
-    elif (out / "last.pt").exists():
-        raise TrainError(f"{out} already holds a run (last.pt); resume it with --resume {out} or choose another --out")
-    multiple = cfg.model.input_multiple
-    if cfg.data.height % multiple or cfg.data.width % multiple:
-        raise TrainError(f"training size {cfg.data.height}x{cfg.data.width} (HxW): both sides must be divisible by "
-                         f"{multiple} for the {cfg.model.encoder} encoder, e.g. --size 256x512")
-
-    threads_before, cudnn_benchmark_before = torch.get_num_threads(), torch.backends.cudnn.benchmark
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    try:
-        with distributed_context(cfg.device) as info:
-            return _train(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change)
-    finally:  # the Python API leaves the caller's process settings as it found them
-        torch.set_num_threads(threads_before)
-        torch.backends.cudnn.benchmark = cudnn_benchmark_before
+    split: dict[str, list[D.SceneRef]]
+    rig: D.RigInfo
+    rig_meta: dict[str, Any]
+    data_meta: dict[str, Any]
+    train_ds: D.TripletDataset
+    val_ds: D.TripletDataset | None
+    sample_ds: D.TripletDataset
+    sampler: DistributedSampler
+    steps_per_epoch: int
+    total_steps: int
 
 
-def _train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: DistInfo,
-           ckpt: dict[str, Any] | None, split_file: str | Path | None, max_steps: int | None,
-           progress: bool, allow_data_change: bool) -> RunSummary:
-    from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS, compute_loss
-    from mbrig.train.models import build_model
-
-    t_start = time.perf_counter()
-    device = info.device
-    if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest kernels
-    amp = cfg.amp and device.type == "cuda"
-    if cfg.amp and not amp:
-        log.warning("--amp needs CUDA; training in float32 on %s", device)
+def prepare_run(cfg: TrainConfig, data_dirs: Sequence[str | Path], info: DistInfo = _SINGLE, *,
+                split_file: str | Path | None = None, rig: D.RigInfo | None = None) -> RunData:
+    """Read the sessions ``data_dirs`` once: scenes, split (``split_file``, else the seeded split of
+    ``cfg.data``), fingerprint, and the rig (``rig`` when the caller has read it already, as
+    ``mbrig train`` does for the config); build the datasets and this process's sampler."""
     scenes = _scenes(data_dirs)
     split = D.resolve_split(scenes, split_file, cfg.data.split_seed, cfg.data.val_fraction, cfg.data.test_fraction)
     used = [s for name in D.SPLITS for s in split[name]]
-    fingerprint = D.data_fingerprint(used)
-    if ckpt is not None and ckpt.get("data", {}).get("fingerprint") != fingerprint and not allow_data_change:
-        raise CheckpointError(f"{out}: the data differ from those the run was trained on (fingerprint); "
-                              "give the same --data, or --allow-data-change")
-    rig = D.combine_rig_info([D.read_rig_info(Path(d)) for d in data_dirs])
+    data_meta = {"fingerprint": D.data_fingerprint(used), "sessions": [str(Path(d).resolve()) for d in data_dirs],
+                 **{f"n_{k}": len(v) for k, v in split.items()}}
+    if rig is None:
+        rig = D.combine_rig_info([D.read_rig_info(Path(d)) for d in data_dirs])
     if rig.baseline_ratio is not None and abs(rig.baseline_ratio - cfg.model.baseline_ratio) > 0.02 * rig.baseline_ratio:
         log.warning("the model's baseline ratio %.3f differs from the data's %.3f (%s)", cfg.model.baseline_ratio,
                     rig.baseline_ratio, rig.source)
-    rig_meta = rig_meta_for_checkpoint(rig, cfg)
-    data_meta = {"fingerprint": fingerprint, "sessions": [str(Path(d).resolve()) for d in data_dirs],
-                 **{f"n_{k}": len(v) for k, v in split.items()}}
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        if ckpt is None:
-            for stale in ("log.csv", "val.csv"):  # from a start killed before its first checkpoint
-                (out / stale).unlink(missing_ok=True)
-            D.write_split(out / "split.json", split)
-            atomic_write_json(out / "train_config.json", cfg.to_dict())
-    barrier(info)
-
     train_ds = D.TripletDataset.from_config(split["train"], cfg.data, augment=True, seed=cfg.seed)
     val_ds = D.TripletDataset.from_config(split["val"], cfg.data, augment=False, seed=cfg.seed) if split["val"] else None
     sample_ds = val_ds or D.TripletDataset.from_config(split["train"][:1], cfg.data, augment=False, seed=cfg.seed)
     sampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True,
                                  seed=cfg.seed, drop_last=False)
-    B = cfg.optim.batch_size
-    steps_per_epoch = math.ceil(len(sampler) / B)
-    total_steps = cfg.optim.epochs * steps_per_epoch
+    steps_per_epoch = math.ceil(len(sampler) / cfg.optim.batch_size)
+    return RunData(split, rig, rig_meta_for_checkpoint(rig, cfg), data_meta, train_ds, val_ds, sample_ds, sampler,
+                   steps_per_epoch, cfg.optim.epochs * steps_per_epoch)
 
-    torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model).to(device)
-    if cfg.channels_last:
-        model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=cfg.optim.betas, eps=cfg.optim.eps)
-    schedule = StepSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    epoch, step_in_epoch, step, images_seen = 0, 0, 0, 0
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        if ckpt.get("scaler"):
-            scaler.load_state_dict(ckpt["scaler"])
-        restore_rng_state(ckpt["rng"])
-        epoch, step_in_epoch, step = int(ckpt["epoch"]), int(ckpt["step_in_epoch"]), int(ckpt["step"])
-        images_seen = int(ckpt.get("images_seen", 0))
-        if int(ckpt.get("total_steps", total_steps)) != total_steps:
-            raise CheckpointError(f"{out}: the number of steps per epoch changed (different data?); cannot resume exactly")
-        if info.is_main:
-            for name in ("log.csv", "val.csv"):
-                truncate_csv_after_step(out / name, step)
-        log.info("resuming %s at epoch %d, step %d of %d", out, epoch + 1, step, total_steps)
-    net: torch.nn.Module = model
-    if info.distributed:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    loss_keys = list(MULTI_LOG_KEYS if cfg.model.kind == "multi" else SINGLE_LOG_KEYS)
-    csv_log = CsvLog(out / "log.csv", ["epoch", "step", "learning_rate", *loss_keys, "images_per_s", "data_share"]) if info.is_main else None
-    val_log = CsvLog(out / "val.csv", ["epoch", "step", "val_loss"]) if info.is_main else None
-    tb = TensorBoardLog(out / "tensorboard") if info.is_main else None
+def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], cfg: TrainConfig, info: DistInfo,
+               stop_requested: bool = False, checkpoint_path: Path | str = "last.pt") -> tuple[float, dict, bool, float]:
+    """One optimiser step on ``batch`` (already on the device). Returns (loss averaged over the
+    processes, the loss terms, whether any process asked to stop, the learning rate used); the
+    counters of ``state`` are the caller's. Raises TrainingDiverged on a NaN/inf loss."""
+    from mbrig.train.losses import compute_loss
 
-    def checkpoint(last_loss: float | None) -> None:
-        if not _all_finite(model):
-            raise TrainingDiverged(f"the weights became NaN/inf at step {step}; {out / 'last.pt'} keeps the last good state")
-        failure: OSError | None = None
-        if info.is_main:
-            try:
-                save_checkpoint(out / "last.pt", {
-                    "kind": "train", "config": cfg.to_dict(), "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "scaler": scaler.state_dict() if amp else {}, "rng": capture_rng_state(),
-                    "epoch": epoch, "step": step, "step_in_epoch": step_in_epoch, "total_steps": total_steps,
-                    "images_seen": images_seen, "loss": last_loss, "rig": rig_meta, "data": data_meta})
-            except OSError as exc:
-                failure = exc
-        if broadcast_flag(failure is not None, info):  # also the barrier: no process waits forever
-            raise CheckpointError(f"{out / 'last.pt'}: the checkpoint could not be written ({failure or 'on rank 0'}); "
-                                  "free disk space or fix permissions, then --resume (the previous last.pt is intact)")
+    device = info.device
+    with torch.autocast(device.type, enabled=state.amp):
+        outputs = net(batch["L"])
+    # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
+    loss, logs = compute_loss(cfg.model, cfg.loss, outputs, batch)
+    reduced = all_reduce_mean(torch.stack([loss.detach().float(),
+                                           torch.tensor(float(stop_requested), device=device)]), info)
+    mean_loss = float(reduced[0])
+    if not math.isfinite(mean_loss):
+        raise TrainingDiverged(
+            f"loss became {mean_loss} at epoch {state.epoch + 1}, step {state.step + 1}; {checkpoint_path} keeps the "
+            "last good checkpoint (try a lower --lr, or check the data)")
+    lr_used = state.optimizer.param_groups[0]["lr"]
+    state.optimizer.zero_grad(set_to_none=True)
+    state.scaler.scale(loss).backward()
+    state.scaler.step(state.optimizer)
+    state.scaler.update()
+    state.scheduler.step()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    logs["loss"] = mean_loss
+    return mean_loss, logs, bool(reduced[1] > 0), lr_used
 
+
+def _progress_bar(cfg: TrainConfig, state: TrainState, steps_per_epoch: int) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=steps_per_epoch, initial=state.step_in_epoch, unit="step",
+                desc=f"epoch {state.epoch + 1}/{cfg.optim.epochs}", dynamic_ncols=True)
+
+
+def train_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: TrainConfig, info: DistInfo = _SINGLE,
+                *, out: Path | None = None, logs: RunLogs | None = None, stop: list[bool] | None = None,
+                max_steps: int | None = None, progress: bool = False) -> str:
+    """The steps left in epoch ``state.epoch`` (from ``state.step_in_epoch``, in the epoch's seeded
+    order). Returns "finished" (the epoch is done: ``state.epoch`` is the next one), "stopped"
+    (``max_steps`` reached) or "interrupted" (``stop[0]`` rose on some process). With ``out``
+    (the run folder) last.pt is written every ``cfg.checkpoint_every_steps`` and on a stop."""
+    logs = logs if logs is not None else RunLogs(None, cfg, info.is_main)
+    stop = stop if stop is not None else [False]
+    last = (out or Path()) / "last.pt"
+    run.sampler.set_epoch(state.epoch)
+    run.train_ds.epoch = state.epoch
+    loader = DataLoader(run.train_ds, batch_sampler=_batches(run.sampler, cfg.optim.batch_size, state.step_in_epoch),
+                        num_workers=cfg.data.workers, pin_memory=info.device.type == "cuda", persistent_workers=False)
+    bar = _progress_bar(cfg, state, run.steps_per_epoch) if progress and info.is_main else None
     status = "finished"
-    last_loss: float | None = None
-    val_loss: float | None = None
-    wait_s, busy_s, timed_images, steps_here = 0.0, 0.0, 0, 0
-    win: dict[str, float] = {}
-    win_n, win_t0, win_imgs, win_wait = 0, time.perf_counter(), 0, 0.0
-    if max_steps is not None and step >= max_steps:
-        status = "stopped"
-    with _stop_on_signals() as stop_flag, contextlib.ExitStack() as stack:
-        if tb is not None:
-            stack.enter_context(tb)
-        while epoch < cfg.optim.epochs and status == "finished":
-            sampler.set_epoch(epoch)
-            train_ds.epoch = epoch
-            batches = _batches(sampler, B, step_in_epoch)
-            loader = DataLoader(train_ds, batch_sampler=batches, num_workers=cfg.data.workers,
-                                pin_memory=device.type == "cuda", persistent_workers=False)
-            bar = None
-            if progress and info.is_main:
-                from tqdm import tqdm
-
-                bar = stack.enter_context(tqdm(total=steps_per_epoch, initial=step_in_epoch, unit="step",
-                                               desc=f"epoch {epoch + 1}/{cfg.optim.epochs}", dynamic_ncols=True))
-            net.train()
-            it = iter(loader)
-            while True:
-                t0 = time.perf_counter()
-                try:
-                    batch = next(it)
-                except StopIteration:
-                    break
-                t1 = time.perf_counter()
-                batch = _to_device(batch, device, cfg.channels_last)
-                with torch.autocast(device.type, enabled=amp):
-                    outputs = net(batch["L"])
-                # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
-                loss, logs = compute_loss(cfg.model, cfg.loss, outputs, batch)
-                reduced = all_reduce_mean(torch.stack([loss.detach().float(),
-                                                       torch.tensor(float(stop_flag[0]), device=device)]), info)
-                mean_loss = float(reduced[0])
-                if not math.isfinite(mean_loss):
-                    raise TrainingDiverged(
-                        f"loss became {mean_loss} at epoch {epoch + 1}, step {step + 1}; {out / 'last.pt'} keeps the "
-                        "last good checkpoint (try a lower --lr, or check the data)")
-                lr_used = optimizer.param_groups[0]["lr"]
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
-                scheduler.step()
-                if device.type == "cuda":
-                    torch.cuda.synchronize(device)
-                t2 = time.perf_counter()
-                step += 1
-                step_in_epoch += 1
-                n_img = len(batch["L"]) * info.world_size
-                images_seen += n_img
-                steps_here += 1
-                if steps_here > 1:  # the first step of a call warms up (workers, allocator): not timed
-                    wait_s += t1 - t0
-                    busy_s += t2 - t0
-                    timed_images += n_img
-                last_loss = mean_loss
-                logs["loss"] = mean_loss
-                for k in loss_keys:
-                    win[k] = win.get(k, 0.0) + float(logs.get(k, float("nan")))
-                win_n += 1
-                win_imgs += n_img
-                win_wait += t1 - t0
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{mean_loss:.4f}", refresh=False)
-                if info.is_main and (step % cfg.log_every_steps == 0 or step_in_epoch == steps_per_epoch):
-                    dt = time.perf_counter() - win_t0
-                    row = {"epoch": epoch, "step": step, "learning_rate": lr_used,
-                           **{k: v / win_n for k, v in win.items()},
-                           "images_per_s": win_imgs / dt if dt > 0 else float("nan"),
-                           "data_share": win_wait / dt if dt > 0 else float("nan")}
-                    csv_log.append(row)
-                    tb.scalars(step, {k: float(v) for k, v in row.items() if k not in ("epoch", "step")})
-                    win, win_n, win_imgs, win_wait, win_t0 = {}, 0, 0, 0.0, time.perf_counter()
-                stop_now = bool(reduced[1] > 0)
-                if stop_now or (max_steps is not None and step >= max_steps):
-                    status = "interrupted" if stop_now else "stopped"
-                    if step_in_epoch == steps_per_epoch:
-                        epoch, step_in_epoch = epoch + 1, 0
-                    checkpoint(last_loss)
-                    break
-                if (cfg.checkpoint_every_steps and step % cfg.checkpoint_every_steps == 0
-                        and step_in_epoch < steps_per_epoch):
-                    checkpoint(last_loss)
-            if bar is not None:
-                bar.close()
-            del it, loader
-            if status != "finished":
+    net.train()
+    try:
+        it = iter(loader)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                batch = next(it)
+            except StopIteration:
                 break
-            # End of epoch: validation, a sample picture, a checkpoint.
-            epoch, step_in_epoch = epoch + 1, 0
-            val_loss = _validate(net, val_ds, cfg, info, compute_loss) if val_ds is not None else None
-            if info.is_main:
-                if val_loss is not None:
-                    val_log.append({"epoch": epoch - 1, "step": step, "val_loss": val_loss})
-                    tb.scalars(step, {"val_loss": val_loss}, prefix="val")
-                _sample_picture(model, sample_ds, cfg, device, out / "samples" / f"epoch_{epoch:03d}.png")
-            checkpoint(last_loss)
+            t1 = time.perf_counter()
+            batch = _to_device(batch, info.device, cfg.channels_last)
+            loss, step_logs, stop_now, lr = train_step(net, state, batch, cfg, info, stop[0], last)
+            t2 = time.perf_counter()
+            n_img = len(batch["L"]) * info.world_size
+            state.step, state.step_in_epoch = state.step + 1, state.step_in_epoch + 1
+            state.images_seen += n_img
+            state.last_loss = loss
+            logs.step(step_logs, n_img, t0, t1, t2)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss:.4f}", refresh=False)
+            epoch_end = state.step_in_epoch == run.steps_per_epoch
+            logs.maybe_row(state, lr, epoch_end)
+            if stop_now or (max_steps is not None and state.step >= max_steps):
+                status = "interrupted" if stop_now else "stopped"
+                if epoch_end:
+                    state.epoch, state.step_in_epoch = state.epoch + 1, 0
+                _checkpoint(out, cfg, state, run, info)
+                break
+            if cfg.checkpoint_every_steps and state.step % cfg.checkpoint_every_steps == 0 and not epoch_end:
+                _checkpoint(out, cfg, state, run, info)
+        del it
+    finally:
+        if bar is not None:
+            bar.close()
+    del loader
+    if status == "finished":
+        state.epoch, state.step_in_epoch = state.epoch + 1, 0
+    return status
 
-    model_path = None
-    if status == "finished" and info.is_main:
-        model_path = out / "model.pt"
-        save_checkpoint(model_path, {"kind": "model", "config": cfg.to_dict(), "weights": "inference",
-                                     "model": inference_state_dict(model.state_dict(), cfg.model.kind),
-                                     "epoch": epoch, "step": step, "step_in_epoch": 0, "total_steps": total_steps,
-                                     "images_seen": images_seen, "loss": last_loss, "val_loss": val_loss,
-                                     "rig": rig_meta, "data": data_meta})
-    seconds = time.perf_counter() - t_start
-    summary = RunSummary(out, status, epoch, step, total_steps, images_seen, last_loss, val_loss, out / "last.pt",
-                         model_path, seconds, timed_images / busy_s if busy_s > 0 else 0.0,
-                         wait_s / busy_s if busy_s > 0 else 0.0, rig_meta)
-    if info.is_main:
-        atomic_write_json(out / "summary.json", summary.to_dict())
-    barrier(info)
-    return summary
+
+def _checkpoint(out: Path | None, cfg: TrainConfig, state: TrainState, run: RunData, info: DistInfo) -> None:
+    if out is not None:
+        save_state(out / "last.pt", cfg, state, run.rig_meta, run.data_meta, info)
 
 
 @torch.no_grad()
-def _validate(net: torch.nn.Module, val_ds: D.TripletDataset, cfg: TrainConfig, info: DistInfo, compute_loss) -> float:
-    """Mean loss over the val split (sharded over processes, no augmentation)."""
+def validate(net: torch.nn.Module, val_ds: D.TripletDataset, cfg: TrainConfig, info: DistInfo = _SINGLE) -> float:
+    """Mean loss over the val split (sharded over processes, no augmentation); the model is left
+    in training mode."""
+    from mbrig.train.losses import compute_loss
+
     model = _unwrap(net)
     model.eval()
     sampler = DistributedSampler(val_ds, num_replicas=info.world_size, rank=info.rank, shuffle=False)
@@ -461,3 +327,142 @@ def _sample_picture(model: torch.nn.Module, ds: D.TripletDataset, cfg: TrainConf
     model.train()
     max_disp = cfg.model.max_disp_wide if cfg.model.kind == "multi" else cfg.model.single_max_disp
     disparity_picture(item["L"].permute(1, 2, 0).numpy(), disp, max_disp, path)
+
+
+def _end_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: TrainConfig, info: DistInfo, out: Path,
+               logs: RunLogs) -> None:
+    """After epoch ``state.epoch - 1``: validation, a sample picture, a checkpoint."""
+    state.val_loss = validate(net, run.val_ds, cfg, info) if run.val_ds is not None else None
+    if info.is_main:
+        if state.val_loss is not None:
+            logs.val_row(state.epoch - 1, state.step, state.val_loss)
+        _sample_picture(state.model, run.sample_ds, cfg, info.device, out / "samples" / f"epoch_{state.epoch:03d}.png")
+    _checkpoint(out, cfg, state, run, info)
+
+
+def _read_last(run_dir: Path) -> dict[str, Any]:
+    if not (run_dir / "last.pt").is_file():
+        raise CheckpointError(f"{run_dir}: no last.pt to resume from; start the run with `mbrig train --out {run_dir}`")
+    return read_checkpoint(run_dir / "last.pt")
+
+
+def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *, max_steps: int | None = None,
+           progress: bool = True, allow_data_change: bool = False) -> RunSummary:
+    """Continue the run in ``run_dir`` from its last.pt, with its saved config and split.
+
+    ``data_dirs`` default to the sessions the run was started with. last.pt is read once.
+    """
+    run_dir = Path(run_dir)
+    ckpt = _read_last(run_dir)
+    cfg = TrainConfig.from_dict(ckpt["config"])
+    dirs = list(data_dirs) if data_dirs else list(ckpt.get("data", {}).get("sessions", []))
+    return _launch(cfg, dirs, run_dir, ckpt, None, max_steps, progress, allow_data_change, None)
+
+
+def train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out_dir: str | Path, *, resume: bool = False,
+          split_file: str | Path | None = None, max_steps: int | None = None, progress: bool = True,
+          allow_data_change: bool = False, rig: D.RigInfo | None = None) -> RunSummary:
+    """Train ``cfg`` on the rectified sessions ``data_dirs``, writing the run to ``out_dir``.
+
+    resume: continue from ``out_dir/last.pt`` (config and split are the saved ones; ``cfg`` must
+    equal the saved config); split_file: a JSON split (else the seeded split of ``cfg.data``);
+    max_steps: stop (with a checkpoint) after this many optimiser steps in total; rig: the
+    sessions' combined rig when the caller has read it (else it is read here).
+    Raises TrainingDiverged when the loss becomes NaN/inf (last.pt is left as it was).
+    """
+    out = Path(out_dir)
+    ckpt = read_checkpoint(out / "last.pt") if resume else None
+    return _launch(cfg, data_dirs, out, ckpt, split_file, max_steps, progress, allow_data_change, rig)
+
+
+def _launch(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, ckpt: dict[str, Any] | None,
+            split_file: str | Path | None, max_steps: int | None, progress: bool, allow_data_change: bool,
+            rig: D.RigInfo | None) -> RunSummary:
+    """Check the run folder and the config, set the process's threads, run (DDP under torchrun)."""
+    if ckpt is not None:
+        if TrainConfig.from_dict(ckpt["config"]) != cfg:
+            raise CheckpointError(f"{out}/last.pt was trained with another config; resume without changing settings")
+        split_file = out / "split.json"
+        if not split_file.is_file():
+            raise CheckpointError(f"{split_file}: missing; the run cannot resume with the same scenes")
+    elif (out / "last.pt").exists():
+        raise TrainError(f"{out} already holds a run (last.pt); resume it with --resume {out} or choose another --out")
+    multiple = cfg.model.input_multiple
+    if not ImageSize(cfg.data.height, cfg.data.width).divisible_by(multiple):
+        raise TrainError(f"training size {cfg.data.height}x{cfg.data.width} (HxW): both sides must be divisible by "
+                         f"{multiple} for the {cfg.model.encoder} encoder, e.g. --size 256x512")
+
+    threads_before, cudnn_benchmark_before = torch.get_num_threads(), torch.backends.cudnn.benchmark
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        with distributed_context(cfg.device) as info:
+            return _run(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change, rig)
+    finally:  # the Python API leaves the caller's process settings as it found them
+        torch.set_num_threads(threads_before)
+        torch.backends.cudnn.benchmark = cudnn_benchmark_before
+
+
+def _open_run(out: Path, cfg: TrainConfig, run: RunData, info: DistInfo, ckpt: dict[str, Any] | None,
+              allow_data_change: bool) -> None:
+    """Refuse other data on a resume; a new run's folder gets split.json and train_config.json."""
+    if ckpt is not None and ckpt.get("data", {}).get("fingerprint") != run.data_meta["fingerprint"] \
+            and not allow_data_change:
+        raise CheckpointError(f"{out}: the data differ from those the run was trained on (fingerprint); "
+                              "give the same --data, or --allow-data-change")
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        if ckpt is None:
+            for stale in ("log.csv", "val.csv"):  # from a start killed before its first checkpoint
+                (out / stale).unlink(missing_ok=True)
+            D.write_split(out / "split.json", run.split)
+            atomic_write_json(out / "train_config.json", cfg.to_dict())
+    barrier(info)
+
+
+def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: DistInfo,
+         ckpt: dict[str, Any] | None, split_file: str | Path | None, max_steps: int | None,
+         progress: bool, allow_data_change: bool, rig: D.RigInfo | None) -> RunSummary:
+    t_start = time.perf_counter()
+    device = info.device
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input size: let cuDNN pick the fastest kernels
+    if cfg.amp and device.type != "cuda":
+        log.warning("--amp needs CUDA; training in float32 on %s", device)
+    run = prepare_run(cfg, data_dirs, info, split_file=split_file, rig=rig)
+    _open_run(out, cfg, run, info, ckpt, allow_data_change)
+    state = new_state(cfg, run.total_steps, device)
+    if ckpt is not None:
+        load_state(state, ckpt)
+        if info.is_main:
+            for name in ("log.csv", "val.csv"):
+                truncate_csv_after_step(out / name, state.step)
+        log.info("resuming %s at epoch %d, step %d of %d", out, state.epoch + 1, state.step, run.total_steps)
+    net: torch.nn.Module = state.model
+    if info.distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            state.model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    logs = RunLogs(out, cfg, info.is_main)
+    status = "stopped" if max_steps is not None and state.step >= max_steps else "finished"
+    with _stop_on_signals() as stop_flag, contextlib.ExitStack() as stack:
+        if logs.tb is not None:
+            stack.enter_context(logs.tb)
+        while state.epoch < cfg.optim.epochs and status == "finished":
+            status = train_epoch(net, state, run, cfg, info, out=out, logs=logs, stop=stop_flag,
+                                 max_steps=max_steps, progress=progress)
+            if status == "finished":
+                _end_epoch(net, state, run, cfg, info, out, logs)
+
+    model_path = None
+    if status == "finished" and info.is_main:
+        model_path = out / "model.pt"
+        save_checkpoint(model_path, checkpoint_payload(cfg, state, run.rig_meta, run.data_meta, kind="model"))
+    images_per_s, data_share = logs.rates()
+    summary = RunSummary(out, status, state.epoch, state.step, run.total_steps, state.images_seen, state.last_loss,
+                         state.val_loss, out / "last.pt", model_path, time.perf_counter() - t_start, images_per_s,
+                         data_share, run.rig_meta)
+    if info.is_main:
+        atomic_write_json(out / "summary.json", summary.to_dict())
+    barrier(info)
+    return summary

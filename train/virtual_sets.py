@@ -9,7 +9,8 @@ Two makers write the same session layout as ``mbrig rectify`` (see :mod:`mbrig.t
   rectangles nearer the camera) shifted by their exact disparities ``f * B / Z`` with sub-pixel
   interpolation and correct occlusion. It is fast and self-contained (used by the trainer's tests).
 
-Both write ``SESSION/rig.json`` (``baselines_mm``, ``K_rect``, ``rect_size``, ``"synthetic": true``)
+Both write ``SESSION/rig.json`` through :func:`mbrig.formats.rigfile.save_rig` (``baselines_mm``,
+``K_rect``, ``rect_size``, ``size``; ``quality`` says ``"synthetic": true``; no raw camera)
 and ``SESSION/session.json`` (``positions_mm``); each scene folder appears whole (written under a
 temporary name, then renamed), so an interrupted maker resumes where it stopped.
 """
@@ -19,17 +20,18 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from mbrig.fileio import atomic_write_image, atomic_write_json, fsync_dir
+from mbrig.formats.rigfile import Rig, save_rig
+from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm
+from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import TrainError
 
-__all__ = ["write_virtual_set", "write_layered_set", "depth_to_png_mm"]
+__all__ = ["write_virtual_set", "write_layered_set"]
 
 log = logging.getLogger(__name__)
 
@@ -37,50 +39,28 @@ _TEXTURES = ("brick", "grass", "gravel", "astronaut", "coffee", "chelsea", "rock
              "moon", "horse", "immunohistochemistry", "hubble_deep_field", "cell")
 
 
-def depth_to_png_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Metres (float) to uint16 millimetres, 0 where not finite or <= 0, clipped at 65.535 m."""
-    d = np.asarray(depth_m, dtype=np.float64)
-    ok = np.isfinite(d) & (d > 0)
-    mm = np.where(ok, np.clip(np.round(d * 1000.0), 1, 65535), 0)
-    return mm.astype(np.uint16)
-
-
-def _write_scene(rect_dir: Path, scene_id: str, views_rgb: Sequence[np.ndarray], depth_m: np.ndarray) -> None:
-    """Write one scene folder whole: into ``.NNNN.tmp``, then rename to ``NNNN``."""
-    final = rect_dir / scene_id
-    tmp = rect_dir / f".{scene_id}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    for name, img in zip(("L", "R1", "R2"), views_rgb):
-        atomic_write_image(tmp / f"{name}.png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    atomic_write_image(tmp / "depth.png", depth_to_png_mm(depth_m))
-    os.replace(tmp, final)
-    fsync_dir(rect_dir)
+def _write_scene(rect: RectifiedSet, scene: int, views_rgb: Sequence[np.ndarray], depth_m: np.ndarray) -> None:
+    """Write one scene folder whole (the depth saturating at the format's 65.535 m)."""
+    views = {name: cv2.cvtColor(img, cv2.COLOR_RGB2BGR) for name, img in zip(VIEW_NAMES, views_rgb)}
+    rect.write_scene_whole(scene, views, encode_depth_mm(depth_m, saturate=True))
 
 
 def _write_session_files(out: Path, positions_mm: Sequence[float], K: np.ndarray, size: tuple[int, int],
                          kind: str, extra: dict) -> None:
     b = [abs(float(positions_mm[1]) - float(positions_mm[0])), abs(float(positions_mm[2]) - float(positions_mm[0]))]
-    atomic_write_json(out / "rig.json", {
-        "version": 1,
-        "synthetic": True,
-        "note": f"written by mbrig.train.virtual_sets ({kind}); views rectified by construction",
-        "baselines_mm": b,
-        "K_rect": np.asarray(K, dtype=float).tolist(),
-        "rect_size": list(size),
-        "size": list(size),
-        "mirrored": False,
-    })
-    atomic_write_json(out / "session.json", {"rig": "synthetic", "generator": kind,
-                                             "positions_mm": [float(p) for p in positions_mm], **extra})
+    folder = SessionFolder(out)
+    save_rig(Rig(size=tuple(size), K_rect=np.asarray(K, dtype=float).tolist(), rect_size=tuple(size), baselines_mm=b,
+                 mirrored=False, quality={"synthetic": True,
+                                          "note": f"written by mbrig.train.virtual_sets ({kind}); views rectified by construction"}),
+             folder.rig_path)
+    folder.write_session_info({"rig": "synthetic", "generator": kind, **folder.positions_entry(positions_mm), **extra})
 
 
 def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], tuple[list[np.ndarray], np.ndarray]],
                  progress: bool) -> None:
-    rect = out / "rectified"
-    rect.mkdir(parents=True, exist_ok=True)
-    todo = [i for i in range(start, start + n_scenes) if not (rect / f"{i:04d}").is_dir()]
+    rect = RectifiedSet(out)
+    rect.path.mkdir(parents=True, exist_ok=True)
+    todo = [i for i in range(start, start + n_scenes) if not rect.scene_dir(i).is_dir()]
     it = todo
     if progress:
         from tqdm import tqdm
@@ -88,7 +68,7 @@ def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], tup
         it = tqdm(todo, desc=f"writing {out.name}", unit="scene")
     for i in it:
         views, depth = make(i)
-        _write_scene(rect, f"{i:04d}", views, depth)
+        _write_scene(rect, i, views, depth)
 
 
 # ----------------------------------------------------------------------------------- virtual rig

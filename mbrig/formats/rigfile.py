@@ -12,12 +12,20 @@
   (3x3, of the images written; with ``mirrored`` the images are flipped left-right and
   ``K_rect`` is that of the flipped images), ``rect_size`` [w, h], ``mirrored``;
 * ``quality``: the figures of the intrinsics and stage calibrations.
+
+This module is the one reader (:func:`load_rig`, :func:`rig_from_dict`) and the one writer
+(:func:`save_rig`) of ``rig.json``. A file without ``"format"`` (what the previous mbrig wrote for
+virtual-rig and layered training sets, a hand-written rig dict, a checkpoint's ``rig`` entry) is
+version 0: :func:`migrate_rig_dict` turns it into the current fields, once, with its documented
+tolerance of other key spellings; the :class:`Rig` it gives has ``version`` 0.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -25,21 +33,30 @@ from typing import Any
 import numpy as np
 
 from mbrig.formats.errors import RigFileError
+from mbrig.formats.rectified import RECTIFIED_DIR
 from mbrig.fileio import atomic_write_json, atomic_write_text
 
-__all__ = ["RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
+__all__ = ["RIG_FILE", "RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "migrate_rig_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
 
+RIG_FILE = "rig.json"
+"""The rig file's name in a session folder (and in ``mbrig calibrate intrinsics --out``)."""
 RIG_FORMAT = "mbrig-rig"
 RIG_VERSION = 1
 
 
 @dataclass(frozen=True)
 class Rig:
-    """Everything a session's calibration produced (see the module docstring for units)."""
+    """Everything a session's calibration produced (see the module docstring for units).
 
-    size: tuple[int, int]
-    K: list
-    dist: list
+    ``size``, ``K`` and ``dist`` are None only in a rig read with ``require_camera=False`` (a
+    training set's rig.json, rectified by construction). ``focal_px``: the rectified focal length
+    (px at ``rect_size``) of a migrated dict that has no ``K_rect`` (a checkpoint's ``rig``);
+    ``version``: the version of the file read (0: migrated from a file without ``"format"``).
+    """
+
+    size: tuple[int, int] | None = None
+    K: list | None = None
+    dist: list | None = None
     model: str = "standard"
     stage_axis: list | None = None
     stage_scale: float | None = None
@@ -56,6 +73,7 @@ class Rig:
     mirrored: bool = False
     alpha: float | None = None
     quality: dict = field(default_factory=dict)
+    focal_px: float | None = None
     version: int = RIG_VERSION
 
     @property
@@ -78,14 +96,19 @@ class Rig:
         return replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
+        """The current format's dict (what :func:`save_rig` writes; always version RIG_VERSION)."""
         d = asdict(self)
         d = {"format": RIG_FORMAT, **d}
-        d["size"] = list(self.size)
+        d["version"] = RIG_VERSION
+        if self.focal_px is None:
+            del d["focal_px"]
+        if self.size is not None:
+            d["size"] = list(self.size)
         if self.rect_size is not None:
             d["rect_size"] = list(self.rect_size)
         return _jsonable(d)
 
-    def check_size(self, size: tuple[int, int], source: str, rig_path: str = "rig.json") -> None:
+    def check_size(self, size: tuple[int, int], source: str, rig_path: str = RIG_FILE) -> None:
         """Raise when an image of ``size`` (w, h) does not match the calibrated resolution."""
         if tuple(size) != tuple(self.size):
             raise RigFileError(
@@ -108,7 +131,7 @@ def _jsonable(o: Any) -> Any:
 
 def _no_rig_message(path: Path) -> str:
     """What to run when a rig file is missing, naming the real folder."""
-    if path.name == "rig.json":
+    if path.name == RIG_FILE:
         s = path.parent
         return (f"{path}: no rig file; run `mbrig calibrate intrinsics {s}` (it writes {path}), "
                 f"then `mbrig calibrate stage {s}`")
@@ -120,8 +143,8 @@ def save_rig(rig: Rig, path: str | os.PathLike[str]) -> Path:
     return atomic_write_json(path, rig.to_dict())
 
 
-def load_rig(path: str | os.PathLike[str]) -> Rig:
-    """Read and check a ``rig.json``; errors name the file."""
+def load_rig(path: str | os.PathLike[str], require_camera: bool = True) -> Rig:
+    """Read and check a ``rig.json`` (:func:`rig_from_dict`); errors name the file."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -129,29 +152,173 @@ def load_rig(path: str | os.PathLike[str]) -> Rig:
         raise RigFileError(_no_rig_message(path)) from exc
     except (OSError, ValueError) as exc:
         raise RigFileError(f"{path}: not a readable rig.json ({exc}); recalibrate to rewrite it") from exc
-    return rig_from_dict(data, path)
+    return rig_from_dict(data, path, require_camera=require_camera)
 
 
-def rig_from_dict(data: Any, path: str | os.PathLike[str] = "rig.json") -> Rig:
-    """Check the parsed contents of a rig.json and build its :class:`Rig`; errors name ``path``."""
-    if not isinstance(data, dict) or data.get("format") != RIG_FORMAT:
+def rig_from_dict(data: Any, path: str | os.PathLike[str] = RIG_FILE, require_camera: bool = True) -> Rig:
+    """Check the parsed contents of a rig.json and build its :class:`Rig`; errors name ``path``.
+
+    A dict with ``"format": "mbrig-rig"`` is read strictly (version up to RIG_VERSION, K with
+    positive focal lengths, K_rect 3x3 when present). A dict without ``"format"`` is migrated
+    first (:func:`migrate_rig_dict`). ``require_camera``: the raw camera (``size``, ``K``,
+    ``dist``) must be present (calibration, rectification); training reads rectified-only rigs
+    with False.
+    """
+    if isinstance(data, Mapping) and "format" not in data:
+        data = migrate_rig_dict(data)
+    if not isinstance(data, Mapping) or data.get("format") != RIG_FORMAT:
         raise RigFileError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\")")
     version = data.get("version")
     if not isinstance(version, int) or version > RIG_VERSION:
         raise RigFileError(f"{path}: rig file version {version!r}; this mbrig reads up to version {RIG_VERSION}: upgrade mbrig")
     known = set(Rig.__dataclass_fields__)  # "format" and unknown keys dropped
     data = {k: v for k, v in data.items() if k in known}
+    missing = [k for k in ("size", "K", "dist") if data.get(k) is None]
+    if require_camera and missing:
+        if version == 0:
+            raise RigFileError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\", and no {', '.join(missing)})")
+        raise RigFileError(f"{path}: malformed rig file (no {', '.join(missing)}); recalibrate to rewrite it")
     try:
         rig = Rig(**data)
-        K = rig.K_array
-        rig.dist_array
+        K = rig.K_array if rig.K is not None else None
+        if rig.dist is not None:
+            rig.dist_array
+        K_rect = np.asarray(rig.K_rect, dtype=np.float64).reshape(3, 3) if rig.K_rect is not None else None
+        size = tuple(int(v) for v in rig.size) if rig.size is not None else None
+        rect_size = tuple(int(v) for v in rig.rect_size) if rig.rect_size is not None else None
+        if rig.baselines_mm is not None:
+            [float(b) for b in rig.baselines_mm]
     except (TypeError, ValueError) as exc:
         raise RigFileError(f"{path}: malformed rig file ({exc}); recalibrate to rewrite it") from exc
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
+    if K is not None and not (K[0, 0] > 0 and K[1, 1] > 0):
         raise RigFileError(f"{path}: K has non-positive focal lengths; recalibrate")
-    size = tuple(int(v) for v in rig.size)
-    rect_size = tuple(int(v) for v in rig.rect_size) if rig.rect_size is not None else None
+    if K_rect is not None and not (np.isfinite(K_rect).all() and K_rect[0, 0] > 0):
+        raise RigFileError(f"{path}: K_rect is not finite with a positive focal length; recalibrate")
     return replace(rig, size=size, rect_size=rect_size)
+
+
+# ------------------------------------------------------------------ migration (files without "format")
+
+#: Spellings accepted in version-0 dicts, first found wins: the rectified intrinsics, the
+#: rectified image size, the per-view rotations.
+_K_KEYS = ("K_rect", "K_new", "P_rect")
+_SIZE_KEYS = ("rect_size", "size_rect", "size")
+_ROTATION_KEYS = ("view_rotations", "R_views", "rotations")
+#: The key of a nested dict of rectified intrinsics in a version-0 dict (spelled like the
+#: rectified folder, whose constant it borrows so the name is written once).
+_NESTED_KEY = RECTIFIED_DIR
+#: Names of the two views in a dict of baselines, in (R1, R2) order.
+_PAIR_KEYS = (("R1", "R2"), ("small", "wide"), ("1", "2"))
+
+
+def _number(v: Any) -> float | None:
+    """A finite number, or the "value" (also "mm", "mean", "baseline_mm", "value_mm") of a dict; else None."""
+    if isinstance(v, Mapping):
+        for key in ("value", "mm", "mean", "baseline_mm", "value_mm"):
+            if key in v:
+                return _number(v[key])
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def _migrate_baselines(v: Any) -> list[float] | None:
+    """Per-view baselines (mm, R1, R2, ... from L, > 0) from a version-0 ``baselines_mm``, or None.
+
+    Accepts [b1, b2, ...] (a leading 0 for L is dropped), entries as numbers or
+    {"value": mm, "sigma": ...}, {"values": [...]}, or a dict with R1/R2, small/wide or "1"/"2".
+    Signs are dropped (a stage moving towards negative positions). None when R1 or R2 is missing,
+    zero or not a number.
+    """
+    if isinstance(v, Mapping):
+        pair = next(((v[a], v[b]) for a, b in _PAIR_KEYS if a in v and b in v), None)
+        if pair is None:
+            inner = v.get("values", v.get("value"))
+            return _migrate_baselines(inner) if isinstance(inner, (list, tuple)) else None
+        items: list[Any] = list(pair)
+    elif isinstance(v, (list, tuple)):
+        items = list(v)
+    else:
+        return None
+    nums = [_number(x) for x in items]
+    if nums and nums[0] == 0.0:
+        nums = nums[1:]  # the reference view L
+    if len(nums) < 2 or any(n is None or n == 0.0 for n in nums[:2]):
+        return None
+    return [abs(n) for n in nums if n is not None]
+
+
+def _migrate_k(raw: Any) -> list[list[float]] | None:
+    """A 3x3 K_rect from 3x3, flat 9, 3x4 (``P_rect`` = [K | t]) or flat 12; None when unusable."""
+    try:
+        arr = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if arr.shape in ((9,), (12,)):
+        arr = arr.reshape(3, -1)
+    if arr.shape not in ((3, 3), (3, 4)):
+        return None
+    arr = arr[:, :3]
+    if not (np.isfinite(arr).all() and arr[0, 0] > 0):
+        return None
+    return arr.tolist()
+
+
+def _migrate_size(d: Mapping[str, Any], keys: tuple[str, ...]) -> list[int] | None:
+    """[w, h] px from the first of ``keys`` present (it alone decides), or None when unusable."""
+    for key in keys:
+        s = d.get(key)
+        if s is None:
+            continue
+        if (isinstance(s, (list, tuple)) and len(s) == 2
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in s)):
+            return [int(s[0]), int(s[1])]
+        return None
+    return None
+
+
+def migrate_rig_dict(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A version-0 rig dict (no ``"format"``) as a current-format dict with ``"version": 0``.
+
+    The one place that knows the older and foreign spellings:
+
+    * rectified intrinsics ``K_rect`` (also ``K_new``, ``P_rect`` 3x4; 3x3 or flat), looked for in a
+      nested ``"rectified"`` dict when the top level has neither it nor ``focal_px``; unusable
+      (not finite, fx <= 0) is dropped; ``focal_px`` (px at the rectified width) kept only
+      without a K_rect;
+    * rectified size ``rect_size`` [w, h] (also ``size_rect``, else ``size``; the first present decides);
+    * ``baselines_mm`` in any of the forms of :func:`_migrate_baselines`; unusable is dropped;
+    * per-view rotations ``view_rotations`` (also ``R_views``, ``rotations``);
+    * ``size``, ``K``, ``dist``, ``R_rect``, ``mirrored`` and the other current keys as they are.
+
+    Unknown keys (``note``, ``synthetic``, a checkpoint's ``train_size``) are dropped.
+    """
+    out: dict[str, Any] = {k: v for k, v in data.items() if k in Rig.__dataclass_fields__}
+    intr: Mapping[str, Any] = data
+    nested = data.get(_NESTED_KEY)
+    if (next((data[k] for k in _K_KEYS if data.get(k) is not None), None) is None
+            and data.get("focal_px") is None and isinstance(nested, Mapping)):
+        intr = nested
+    raw_k = next((intr[k] for k in _K_KEYS if intr.get(k) is not None), None)
+    out["K_rect"] = _migrate_k(raw_k) if raw_k is not None else None
+    fx = _number(intr.get("focal_px")) if out["K_rect"] is None else None
+    out["focal_px"] = fx if fx is not None and fx > 0 else None
+    out["rect_size"] = _migrate_size(intr, _SIZE_KEYS)
+    out["size"] = _migrate_size(data, ("size",))
+    out["baselines_mm"] = _migrate_baselines(data.get("baselines_mm"))
+    out["view_rotations"] = next((data[k] for k in _ROTATION_KEYS if data.get(k)), None)
+    for key in ("K", "dist"):
+        try:
+            ok = out.get(key) is not None and np.isfinite(np.asarray(out[key], dtype=np.float64)).all()
+        except (TypeError, ValueError):
+            ok = False
+        out[key] = out.get(key) if ok else None
+    out["mirrored"] = bool(out.get("mirrored", False))
+    out.setdefault("quality", {})
+    out["format"], out["version"] = RIG_FORMAT, 0
+    return out
 
 
 def _mat_yaml(name: str, m: np.ndarray) -> str:

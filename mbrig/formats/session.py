@@ -33,10 +33,16 @@ from pathlib import Path
 from typing import Any
 
 from mbrig.formats.errors import SessionFormatError
+from mbrig.formats.rectified import RECTIFIED_DIR, RectifiedSet
+from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session_check import CheckReport, Problem, aside_name, check_session
 from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir
 
 __all__ = [
+    "SESSION_FILE",
+    "JOURNAL_FILE",
+    "META_FILE",
+    "POSITIONS_KEY",
     "SessionFolder",
     "CheckReport",
     "Problem",
@@ -47,6 +53,14 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 KINDS: tuple[str, ...] = ("scene", "intrinsics", "stage")
+#: the session's description: rig, plan, camera read-back, stage identity, runs
+SESSION_FILE = "session.json"
+#: one fsynced line per completed capture
+JOURNAL_FILE = "journal.jsonl"
+#: each capture folder's record of its views
+META_FILE = "meta.json"
+#: session.json's entry for the scene plan's stage positions (mm, view k at positions_mm[k])
+POSITIONS_KEY = "positions_mm"
 _ID_WIDTH = 4
 
 
@@ -74,11 +88,29 @@ class SessionFolder:
     # -- paths -----------------------------------------------------------------------------
     @property
     def session_json(self) -> Path:
-        return self.path / "session.json"
+        return self.path / SESSION_FILE
 
     @property
     def journal_path(self) -> Path:
-        return self.path / "journal.jsonl"
+        return self.path / JOURNAL_FILE
+
+    @property
+    def rig_path(self) -> Path:
+        """``SESSION/rig.json``, where calibration writes the rig by default."""
+        return self.path / RIG_FILE
+
+    @property
+    def rectified_dir(self) -> Path:
+        return self.path / RECTIFIED_DIR
+
+    def rectified(self) -> RectifiedSet:
+        """The session's rectified set (``SESSION/rectified/``)."""
+        return RectifiedSet(self.path)
+
+    @staticmethod
+    def meta_path(directory: Path) -> Path:
+        """A capture folder's ``meta.json``."""
+        return Path(directory) / META_FILE
 
     @property
     def aside_dir(self) -> Path:
@@ -104,6 +136,10 @@ class SessionFolder:
     def exists(self) -> bool:
         return self.session_json.is_file()
 
+    def is_journaled(self) -> bool:
+        """Both session.json and journal.jsonl are there (a folder written by a capture)."""
+        return self.journal_path.is_file() and self.session_json.is_file()
+
     @property
     def session_info(self) -> dict[str, Any]:
         """session.json as a dict; :class:`SessionFormatError` if it is missing or unreadable."""
@@ -117,10 +153,34 @@ class SessionFolder:
     @property
     def positions_mm(self) -> tuple[float, ...]:
         """The scene plan's stage positions, mm (view k was taken at positions_mm[k])."""
-        info = self.session_info
-        if "positions_mm" not in info:
-            raise SessionFormatError(f"{self.session_json}: has no positions_mm (no scenes were planned in this session)")
-        return tuple(float(v) for v in info["positions_mm"])
+        positions = self.plan_positions(self.session_info)
+        if positions is None:
+            raise SessionFormatError(f"{self.session_json}: has no {POSITIONS_KEY} (no scenes were planned in this session)")
+        return positions
+
+    @staticmethod
+    def plan_positions(info: Any) -> tuple[float, ...] | None:
+        """The one reader of the scene plan's positions in a session.json dict: its top-level
+        ``positions_mm``, else the ``plan``'s (folders written before the top-level entry);
+        None when neither is there or empty, or not a list of numbers."""
+        if not isinstance(info, dict):
+            return None
+        positions = info.get(POSITIONS_KEY)
+        plan = info.get("plan")
+        if not positions and isinstance(plan, dict):
+            positions = plan.get(POSITIONS_KEY)
+        if not positions or not isinstance(positions, (list, tuple)):
+            return None
+        try:
+            return tuple(float(v) for v in positions)
+        except (TypeError, ValueError):
+            return None
+
+    @staticmethod
+    def positions_entry(positions_mm: Any) -> dict[str, list[float]]:
+        """The one writer of the scene plan's positions: the session.json entry
+        ``{"positions_mm": [...]}`` to merge into the session info."""
+        return {POSITIONS_KEY: [float(p) for p in positions_mm]}
 
     def write_session_info(self, info: dict[str, Any]) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
@@ -242,7 +302,7 @@ class SessionFolder:
 
     def scene_meta(self, scene: int) -> dict[str, Any]:
         self._entry("scene", scene)
-        return json.loads((self.scene_dir(scene) / "meta.json").read_text())
+        return json.loads(self.meta_path(self.scene_dir(scene)).read_text())
 
     def intrinsics_images(self) -> list[Path]:
         return [self.path / e["files"][0]["path"] for e in self.completed_entries("intrinsics").values()]
@@ -255,7 +315,7 @@ class SessionFolder:
 
     def stage_meta(self, capture: int) -> dict[str, Any]:
         self._entry("stage", capture)
-        return json.loads((self.stage_dir(capture) / "meta.json").read_text())
+        return json.loads(self.meta_path(self.stage_dir(capture)).read_text())
 
     # -- recovery --------------------------------------------------------------------------
     @contextlib.contextmanager

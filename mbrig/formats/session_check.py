@@ -219,13 +219,13 @@ def check_session(folder: "SessionFolder", decode: bool = True,
     import cv2
     import numpy as np
 
-    from mbrig.formats.session import KINDS
+    from mbrig.formats.session import JOURNAL_FILE, KINDS
 
     info = folder.session_info  # raises a clear error for a non-session folder
     report = CheckReport(session=folder.path)
     entries, bad_lines, last_line = folder.journal_lines()
     for n in bad_lines:
-        report.problems.append(Problem("journal", None, f"journal.jsonl line {n}", "torn", "ignored"))
+        report.problems.append(Problem("journal", None, f"{JOURNAL_FILE} line {n}", "torn", "ignored"))
     seen: dict[tuple[str, int], int] = {}
     discards: dict[tuple[str, int], int] = {}
     for e in entries:
@@ -238,7 +238,7 @@ def check_session(folder: "SessionFolder", decode: bool = True,
             discards[key] = discards.get(key, 0) + 1
     for (kind, i), n in seen.items():
         if n > 1:
-            report.problems.append(Problem(kind, i, "journal.jsonl", "duplicate", f"{n} lines; the last counts"))
+            report.problems.append(Problem(kind, i, JOURNAL_FILE, "duplicate", f"{n} lines; the last counts"))
     done_by_kind = {kind: folder.completed_entries(kind) for kind in KINDS}
     total = sum(len(e.get("files", [])) for done in done_by_kind.values() for e in done.values())
     for kind, done in done_by_kind.items():

@@ -21,6 +21,7 @@ import argparse
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -80,15 +81,16 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=None, help="session folder to write (default: a temporary one)")
 
 
+Rows = list[tuple[float, float]]  # (measured s, physical minimum s) per scene
+MinFn = Callable[[float, list[float], float], float]
+
+
 def run(args: argparse.Namespace) -> int:
-    from mbrig.capture.camera import CameraSettings, grab_average
-    from mbrig.capture.engine import CaptureEngine
-    from mbrig.capture.session_run import open_scene_session
+    from mbrig.capture.camera import CameraSettings
     from mbrig.capture.plan import CapturePlan
-    from mbrig.sim.rig import SimRigConfig, open_sim_rig
-    from mbrig.formats.session import SessionFolder
-    from mbrig.sim.zaber.motion import move_time_s
     from mbrig.errors import UsageError
+    from mbrig.sim.rig import SimRigConfig, open_sim_rig
+    from mbrig.sim.zaber.motion import move_time_s
 
     if args.scenes < 1:
         raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
@@ -106,49 +108,74 @@ def run(args: argparse.Namespace) -> int:
             vmax, amax = stage.maxspeed_mm_s(), stage.accel_mm_s2()
             camera = _TimedCamera(rig.camera)
             n_flush = plan.flush_count(camera.buffer_size)
-            frames_per_view = n_flush + plan.average_frames
 
             def physical_min(start_mm: float, order: list[float], camera_s: float) -> float:
                 motion = sum(move_time_s(b - a, vmax, amax) for a, b in zip([start_mm] + order[:-1], order)) / args.time_scale
                 return motion + len(order) * plan.settle_s + camera_s
 
-            # -- baseline: the bare loop ---------------------------------------------------
-            bare: list[tuple[float, float]] = []
-            for i in range(args.scenes):
-                if rig.before_scene is not None:
-                    rig.before_scene(10_000 + i)
-                start = stage.position_mm()
-                order = [ev.position_mm for ev in plan.views(i, start)]
-                cam0 = camera.seconds
-                t = time.perf_counter()
-                for pos in order:
-                    stage.move_to(pos, wait=True)
-                    time.sleep(plan.settle_s)
-                    camera.flush(n_flush)
-                    grab_average(camera, plan.average_frames)
-                bare.append((time.perf_counter() - t, physical_min(start, order, camera.seconds - cam0)))
-
-            # -- the engine ------------------------------------------------------------------
-            folder = SessionFolder(out)
-            first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                                       resume=folder.exists())
-            eng: list[tuple[float, float]] = []
-            with CaptureEngine(stage, camera, folder, plan, depth_source=rig.depth_source, camera_meta=rig.camera_meta,
-                               frame_size=rig.frame_size) as engine:
-                for i in range(first, first + args.scenes):
-                    extra = rig.before_scene(i) if rig.before_scene else {}
-                    start = stage.position_mm()
-                    order = [ev.position_mm for ev in plan.views(i, start)]
-                    cam0 = camera.seconds
-                    t = time.perf_counter()
-                    engine.capture_scene(i, extra)
-                    eng.append((time.perf_counter() - t, physical_min(start, order, camera.seconds - cam0)))
-            check = folder.check()
+            bare = _bare_loop(rig, camera, plan, args.scenes, physical_min)
+            eng, check = _engine_loop(rig, camera, plan, out, args.scenes, physical_min)
     finally:
         if tmp is not None:
             tmp.cleanup()
+    _report(args, plan, camera, n_flush, (vmax, amax), bare, eng, check)
+    return 0
 
-    def over(rows: list[tuple[float, float]]) -> float:
+
+def _bare_loop(rig: Any, camera: _TimedCamera, plan: Any, scenes: int, physical_min: MinFn) -> Rows:
+    """The baseline: move and wait, settle, flush, grab; nothing written."""
+    from mbrig.capture.camera import grab_average
+
+    stage, n_flush = rig.stage, plan.flush_count(camera.buffer_size)
+    bare: Rows = []
+    for i in range(scenes):
+        if rig.before_scene is not None:
+            rig.before_scene(10_000 + i)
+        start = stage.position_mm()
+        order = [ev.position_mm for ev in plan.views(i, start)]
+        cam0 = camera.seconds
+        t = time.perf_counter()
+        for pos in order:
+            stage.move_to(pos, wait=True)
+            time.sleep(plan.settle_s)
+            camera.flush(n_flush)
+            grab_average(camera, plan.average_frames)
+        bare.append((time.perf_counter() - t, physical_min(start, order, camera.seconds - cam0)))
+    return bare
+
+
+def _engine_loop(rig: Any, camera: _TimedCamera, plan: Any, out: Path, scenes: int, physical_min: MinFn) -> tuple[Rows, Any]:
+    """The capture engine into session ``out`` (continued if it exists); returns the rows and the
+    session check after the run."""
+    from mbrig.capture.engine import CaptureEngine
+    from mbrig.capture.session_run import open_scene_session
+    from mbrig.formats.session import SessionFolder
+
+    stage = rig.stage
+    folder = SessionFolder(out)
+    first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
+                               resume=folder.exists())
+    eng: Rows = []
+    with CaptureEngine(stage, camera, folder, plan, depth_source=rig.depth_source, camera_meta=rig.camera_meta,
+                       frame_size=rig.frame_size) as engine:
+        for i in range(first, first + scenes):
+            extra = rig.before_scene(i) if rig.before_scene else {}
+            start = stage.position_mm()
+            order = [ev.position_mm for ev in plan.views(i, start)]
+            cam0 = camera.seconds
+            t = time.perf_counter()
+            engine.capture_scene(i, extra)
+            eng.append((time.perf_counter() - t, physical_min(start, order, camera.seconds - cam0)))
+    return eng, folder.check()
+
+
+def _report(args: argparse.Namespace, plan: Any, camera: _TimedCamera, n_flush: int, motion: tuple[float, float],
+            bare: Rows, eng: Rows, check: Any) -> None:
+    """Print the per-scene table and the SUMMARY line."""
+    vmax, amax = motion
+    frames_per_view = n_flush + plan.average_frames
+
+    def over(rows: Rows) -> float:
         return statistics.median((m - p) / p for m, p in rows)
 
     print(f"virtual rig, time scale {args.time_scale:g}, {args.width}x{args.height}, stage {vmax:.1f} mm/s, {amax:.0f} mm/s^2")
@@ -164,4 +191,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"session check after the run: {'OK' if check.ok else 'NOT OK'} ({check.files_checked} files)")
     print(f"SUMMARY capture: engine {over(eng) * 100:.1f}% above the physical minimum per scene (target <= 10%); "
           f"bare loop {over(bare) * 100:.1f}%; engine/bare {ratio:.3f}")
-    return 0

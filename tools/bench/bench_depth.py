@@ -33,7 +33,8 @@ from pathlib import Path
 from typing import Any
 
 from mbrig.errors import UsageError
-from mbrig.tools.cmd_eval import parse_size
+from mbrig.imagesize import ImageSize
+from mbrig.tools.args import parse_size
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "BUDGETS", "PRESET_POSITIONS_MM", "PRESET_NEAR_M"]
 
@@ -116,7 +117,7 @@ def _settings(args: argparse.Namespace) -> tuple[str, int, int, Any, list[Any]]:
     if budget.epochs < 1 or budget.batch < 1:
         raise UsageError("--epochs and --batch must be >= 1")
     multiple = input_multiple(budget.encoder)
-    if budget.height % multiple or budget.width % multiple:
+    if not ImageSize(budget.height, budget.width).divisible_by(multiple):
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides "
                          f"divisible by {multiple}")
     by_name = {m.name: m for m in MODELS_ALL}
@@ -158,7 +159,8 @@ def _range_value(result: Any, model_prefix: str, which: str, pp: bool = False) -
 
 def run(args: argparse.Namespace) -> int:
     from mbrig.fileio import atomic_write_json, atomic_write_text
-    from mbrig.tools.depth_experiment import evaluate_runs, full_range_comparison, train_models, write_split_file
+    from mbrig.formats.rectified import RectifiedSet
+    from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison, train_models, write_split_file
     from mbrig.train.virtual_sets import write_virtual_set
 
     name, n_scenes, n_test, budget, models = _settings(args)
@@ -177,7 +179,7 @@ def run(args: argparse.Namespace) -> int:
     write_virtual_set(data, n_scenes, preset=args.preset, size=(budget.width, budget.height), seed=args.seed,
                       positions_mm=positions, progress=progress)
     t_render = time.perf_counter() - t0
-    ids = sorted(p.name for p in (data / "rectified").iterdir() if p.is_dir() and p.name.isdigit())[:n_scenes]
+    ids = RectifiedSet(data).scene_names(digits_only=True)[:n_scenes]
     split = out / "split.json"
     train_ids, test_ids = write_split_file(split, ids, n_test)
     print(f"  rendered / reused {len(ids)} scenes in {t_render:.1f} s: {data}")
@@ -185,7 +187,7 @@ def run(args: argparse.Namespace) -> int:
     runs = train_models(models, budget, [data], split, out / "runs", progress=progress)
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
-    outcome = evaluate_runs(runs, [data], split, out / "eval", ranges=args.preset, pp=True, figure_scenes=2,
+    outcome = evaluate_test_split(runs, [data], split, out / "eval", ranges=args.preset, pp=True, figure_scenes=2,
                             device=budget.device, title=f"bench depth ({args.preset}, budget {name})",
                             progress=progress)
     t_eval = time.perf_counter() - t2

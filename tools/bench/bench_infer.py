@@ -37,6 +37,7 @@ from pathlib import Path
 import torch
 
 from mbrig.errors import UsageError
+from mbrig.imagesize import ImageSize
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "conv3x3_probe", "count_gflop"]
 
@@ -71,12 +72,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
 
 
-def _parse_hw(text: str, flag: str) -> tuple[int, int]:
+def _parse_hw(text: str, flag: str) -> ImageSize:
     try:
-        h, w = (int(v) for v in text.lower().split("x"))
+        return ImageSize.parse(text)
     except ValueError:
         raise UsageError(f"{flag} {text!r}: give HxW, e.g. 256x512") from None
-    return h, w
 
 
 def _sync(device: torch.device) -> None:

@@ -65,6 +65,7 @@ def _bare_loop(jobs, maps, out_root: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mbrig.calibrate.rectify_session import Rectifier, rectify_session, scene_jobs
+    from mbrig.formats.rectified import RectifiedSet
     from mbrig.errors import UsageError
 
     if min(args.scenes, args.workers, args.repeats) < 1 or min(args.width, args.height) < 16:
@@ -78,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         times = {"bare": [], "mbrig-1": [], f"mbrig-{args.workers}": []}
         for _ in range(args.repeats):
             for key in times:
-                shutil.rmtree(root / "S" / "rectified", ignore_errors=True)
+                shutil.rmtree(RectifiedSet(root / "S").path, ignore_errors=True)
                 shutil.rmtree(root / "bare", ignore_errors=True)
                 t0 = time.perf_counter()
                 if key == "bare":

@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 
 from mbrig.errors import UsageError
+from mbrig.imagesize import ImageSize
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -43,12 +44,11 @@ examples:
 DATA_SHARE_TARGET = 0.10
 
 
-def _hw(text: str) -> tuple[int, int]:
+def _hw(text: str) -> ImageSize:
     try:
-        h, w = (int(v) for v in text.lower().split("x"))
+        return ImageSize.parse(text)
     except ValueError:
         raise UsageError(f"size {text!r}: give HxW, e.g. 256x512") from None
-    return h, w
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -78,7 +78,9 @@ def _load() -> str:
 
 def _replicate(session: Path, distinct: int, needed: int) -> None:
     """Hard-link (copy where links fail) the distinct scene folders until ``needed`` exist."""
-    rect = session / "rectified"
+    from mbrig.formats.rectified import RectifiedSet
+
+    rect = RectifiedSet(session).path
     for j in range(distinct, needed):
         dst = rect / f"{j:04d}"
         if dst.exists():

@@ -1,9 +1,9 @@
 """What the sessions' rigs tell a training run: the baseline ratio and head ranges of the model
 config, and the ``rig`` entry the checkpoints store.
 
-The rig files are read by :func:`mbrig.train.data.read_rig_info` (through
-:func:`mbrig.train.geometry.parse_rig`, the one reader of the format). These functions are
-re-exported by :mod:`mbrig.train.trainer`.
+(Not :mod:`mbrig.capture.rig_config`, the stage's rig.toml.) The rig files are read by
+:func:`mbrig.train.data.read_rig_info` (through :mod:`mbrig.formats.rigfile`, the one reader of
+the format). These functions are re-exported by :mod:`mbrig.train.trainer`.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mbrig.imagesize import ImageSize
 from mbrig.train import data as D
 from mbrig.train.config import ConfigError
 from mbrig.train.errors import DatasetError
@@ -31,36 +32,41 @@ def head_ranges_for_rig(rig: D.RigInfo, near_m: float, margin: float = 2.0) -> t
     baselines; on a 2 mm / 10 mm rig the true disparities are a few per cent of that, and
     heads that start at half their range saturate early in training (docs/training.md, Known
     behaviour). Here each range is ``margin`` times the disparity of a point at ``near_m``:
-    ``margin * (fx / width) * baseline / near_m``, capped at the official values.
+    ``margin * (fx / width) * baseline / near_m``, capped at the official values
+    (:meth:`mbrig.train.geometry.RigGeometry.head_ranges`).
     """
     if not near_m > 0:
-        raise ConfigError(f"--near-m {near_m}: the nearest depth must be > 0 m")
-    if rig.baselines_mm is None or rig.focal_px is None or rig.rect_size is None:
+        raise ConfigError(f"near_m {near_m}: the nearest depth must be > 0 m", field="near_m")
+    geometry = rig.geometry()
+    if geometry is None:
         raise DatasetError("--near-m needs the rig's baselines and rectified focal length (rig.json with "
                            "baselines_mm, K_rect and rect_size); calibrate the session first or give --max-disp")
-    f_frac = rig.focal_px / rig.rect_size[0]
-    small, wide = (margin * f_frac * b / 1000.0 / near_m for b in rig.baselines_mm)
-    return min(small, 0.08), min(wide, 0.3)
+    return geometry.head_ranges(near_m, margin)
 
 
 def rig_meta_for_checkpoint(rig: D.RigInfo, cfg: TrainConfig) -> dict[str, Any]:
     """The checkpoint's ``rig`` entry: :meth:`RigInfo.to_dict` plus ``train_size`` [w, h] and
     ``focal_px_train`` (fx at the training width). :func:`mbrig.train.geometry.parse_rig` reads it."""
     meta = rig.to_dict()
-    meta["train_size"] = [cfg.data.width, cfg.data.height]
-    meta["focal_px_train"] = (rig.focal_px * cfg.data.width / rig.rect_size[0]
+    train = ImageSize(cfg.data.height, cfg.data.width)
+    meta["train_size"] = list(train.wh)  # on disk [w, h]
+    meta["focal_px_train"] = (rig.focal_px * train.width / rig.rect_size[0]
                               if rig.focal_px is not None and rig.rect_size else None)
     return meta
 
 
-def config_for_data(cfg: TrainConfig, data_dirs: Sequence[str | Path], near_m: float | None = None) -> TrainConfig:
+def config_for_data(cfg: TrainConfig, data_dirs: Sequence[str | Path], near_m: float | None = None, *,
+                    rig: D.RigInfo | None = None) -> TrainConfig:
     """``cfg`` with the model's baseline ratio (wide / small) taken from the sessions' rig files
     (rig.json, else the capture plan); unchanged when the sessions do not say. With ``near_m``
-    the disparity heads are also sized to the rig (:func:`head_ranges_for_rig`)."""
+    the disparity heads are also sized to the rig (:func:`head_ranges_for_rig`). ``rig``: the
+    sessions' combined rig when the caller has read it (``mbrig train`` hands it on to the
+    trainer, so the rig files are read once), else it is read here."""
     for d in data_dirs:
         if not Path(d).is_dir():
             raise DatasetError(f"{d}: no such session folder (give SESSION folders holding rectified/)")
-    rig = D.combine_rig_info([D.read_rig_info(d) for d in data_dirs])
+    if rig is None:
+        rig = D.combine_rig_info([D.read_rig_info(d) for d in data_dirs])
     model = cfg.model
     if near_m is not None:
         small, wide = head_ranges_for_rig(rig, near_m)

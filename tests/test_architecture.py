@@ -1,0 +1,128 @@
+"""The architecture as docs/architecture.md states it, checked on the source:
+
+* the layers import one way only (function-local imports included):
+  ``mbrig`` base (errors, fileio, imagesize, formats) < calibrate < capture < sim < train < tools;
+* each on-disk name is a string constant of exactly one product module (its format's owner);
+* no product file over 500 lines, no function over 80 lines.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: top-level package -> (folder, layer); a package may import only its own layer and those below
+LAYERS: dict[str, tuple[str, int]] = {
+    "base": ("mbrig", 0),
+    "calibrate": ("calibrate", 1),
+    "capture": ("capture", 2),
+    "sim": ("sim", 3),
+    "train": ("train", 4),
+    "tools": ("tools", 5),
+}
+#: the entry point ``python -m mbrig`` is the command line's, not the base layer's
+ENTRY_POINTS = {ROOT / "mbrig" / "__main__.py"}
+
+ON_DISK_NAMES = ("rig.json", "session.json", "journal.jsonl", "meta.json", "rectified")
+
+
+def _product_files() -> list[Path]:
+    files: list[Path] = []
+    for folder, _ in LAYERS.values():
+        files.extend(p for p in sorted((ROOT / folder).rglob("*.py")) if "__pycache__" not in p.parts)
+    return files
+
+
+def _layer_of_module(name: str) -> int | None:
+    """The layer of an absolute module name ``mbrig.X...`` (None: not mbrig's)."""
+    parts = name.split(".")
+    if parts[0] != "mbrig":
+        return None
+    if len(parts) > 1 and parts[1] in LAYERS and parts[1] != "base":
+        return LAYERS[parts[1]][1]
+    return 0
+
+
+def _layer_of_file(path: Path) -> int:
+    top = path.relative_to(ROOT).parts[0]
+    return next(layer for folder, layer in LAYERS.values() if folder == top)
+
+
+def _imports(tree: ast.AST) -> list[tuple[int, str]]:
+    """Every ``import mbrig...`` and ``from mbrig... import`` in the tree, nested ones included
+    (relative imports stay inside their package, so they cannot cross a layer)."""
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.extend((node.lineno, a.name) for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.append((node.lineno, node.module))
+            if node.module == "mbrig":  # from mbrig import calibrate
+                found.extend((node.lineno, f"mbrig.{a.name}") for a in node.names)
+    return found
+
+
+def test_the_source_tree_is_found():
+    files = _product_files()
+    assert len(files) > 50 and all(f.exists() for f in files)
+
+
+def test_imports_go_one_way_only():
+    violations = []
+    for path in _product_files():
+        if path in ENTRY_POINTS:
+            continue
+        own = _layer_of_file(path)
+        for lineno, name in _imports(ast.parse(path.read_text(), str(path))):
+            layer = _layer_of_module(name)
+            if layer is not None and layer > own:
+                violations.append(f"{path.relative_to(ROOT)}:{lineno} imports {name}")
+    assert not violations, "imports against the layer order:\n" + "\n".join(violations)
+
+
+def test_the_layer_check_sees_a_function_local_import(tmp_path):
+    bad = "def f():\n    from mbrig.tools.cli import main\n    return main\n"
+    names = [n for _, n in _imports(ast.parse(bad))]
+    assert names == ["mbrig.tools.cli"] and _layer_of_module(names[0]) == 5 > LAYERS["calibrate"][1]
+
+
+def _docstring_nodes(tree: ast.AST) -> set[int]:
+    ids: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = getattr(node, "body", [])
+            if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant):
+                ids.add(id(body[0].value))
+    return ids
+
+
+@pytest.mark.parametrize("name", ON_DISK_NAMES)
+def test_each_on_disk_name_is_spelled_in_one_module(name):
+    owners = []
+    for path in _product_files():
+        tree = ast.parse(path.read_text(), str(path))
+        docs = _docstring_nodes(tree)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+                if node.value == name:
+                    owners.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    modules = {o.split(":")[0] for o in owners}
+    assert len(modules) == 1, f"{name!r} is spelled as a string in {len(modules)} modules: {sorted(owners)}"
+
+
+def test_files_and_functions_are_short():
+    long_files, long_functions = [], []
+    for path in _product_files():
+        text = path.read_text()
+        if text.count("\n") > 500:
+            long_files.append(f"{path.relative_to(ROOT)}: {text.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(text, str(path))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 80:
+                    long_functions.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
+    assert not long_files and not long_functions, "\n".join(long_files + long_functions)

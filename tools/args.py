@@ -1,0 +1,168 @@
+"""Command-line options shared by several ``mbrig`` subcommands, and their parsers.
+
+One place for the flags that mean the same in ``mbrig stage``, ``mbrig capture``,
+``mbrig calibrate`` and ``mbrig rectify`` (the stage port, soft limits, microstep and rig
+config; the camera settings; the board spec; worker threads; stage positions; HxW image sizes), so that their
+help, their defaults and the messages about a bad value read the same everywhere.
+
+``add_*`` add the options to a parser or argument group; the other functions turn the parsed
+values into what the packages take, raising :class:`~mbrig.errors.UsageError` for a bad one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from typing import TYPE_CHECKING, Any
+
+from mbrig.errors import UsageError
+
+from mbrig.imagesize import ImageSize
+
+if TYPE_CHECKING:
+    from mbrig.capture.camera import CameraSettings
+    from mbrig.capture.rig_config import RigConfig
+
+__all__ = [
+    "add_port",
+    "add_stage_config",
+    "add_camera_options",
+    "add_board",
+    "add_workers",
+    "rig_config",
+    "soft_limits",
+    "microstep_mm",
+    "camera_settings",
+    "check_workers",
+    "require_positive",
+    "parse_positions_list",
+    "image_size_arg",
+    "parse_size",
+]
+
+log = logging.getLogger(__name__)
+
+PORT_HELP = "serial device, pty path or socket://HOST:PORT"
+SOFT_LIMITS_HELP = "the rig's soft limits in mm, e.g. 0,20"
+
+
+def add_port(p: Any, *, required: bool = False, help: str = PORT_HELP) -> None:
+    """``--port``: where the Zaber stage is."""
+    p.add_argument("--port", required=required, help=help)
+
+
+def add_stage_config(p: Any, *, soft_limits_help: str = SOFT_LIMITS_HELP,
+                     microstep_help: str = "override the profile's microstep size (mm)",
+                     rig_config_help: str = "rig config (TOML/JSON) with [stage] microstep_mm and soft_limits_mm; "
+                                            "the flags override it") -> None:
+    """``--soft-limits LO,HI``, ``--microstep-mm`` and ``--rig-config FILE`` (see :func:`soft_limits`
+    and :func:`microstep_mm`)."""
+    p.add_argument("--soft-limits", metavar="LO,HI", help=soft_limits_help)
+    p.add_argument("--microstep-mm", type=float, help=microstep_help)
+    p.add_argument("--rig-config", metavar="FILE", help=rig_config_help)
+
+
+def add_camera_options(p: Any) -> None:
+    """The webcam settings of a capture (read by :func:`camera_settings`)."""
+    p.add_argument("--width", type=int, default=None, help="frame width (default 1280 real, 640 sim)")
+    p.add_argument("--height", type=int, default=None, help="frame height (default 720 real, 480 sim)")
+    p.add_argument("--fourcc", default=None, help="pixel format: MJPG (720p and above) or YUYV")
+    p.add_argument("--fps", type=float, default=30.0)
+    p.add_argument("--exposure", type=float, default=156.0, help="V4L2 exposure (100 us units); LifeCam values are snapped")
+    p.add_argument("--auto-exposure", action="store_true", help="leave auto exposure on (not recommended)")
+    p.add_argument("--white-balance", type=int, default=4500, metavar="K", help="fixed white balance temperature")
+    p.add_argument("--focus", type=int, default=0, help="fixed focus (autofocus off)")
+    p.add_argument("--strict", action="store_true", help="a camera setting that does not read back as asked is an error")
+    p.add_argument("--any-exposure", action="store_true",
+                   help="the camera takes any exposure (not a LifeCam): do not snap to 5, 10, 20, 39, ... 20000")
+
+
+def add_board(p: Any, help: str = "board spec (.toml/.json); default SESSION/board.toml") -> None:
+    """``--board FILE``: the ChArUco board spec."""
+    p.add_argument("--board", help=help)
+
+
+def add_workers(p: Any, help: str = "threads (default: all cores)") -> None:
+    """``--workers N`` (checked by :func:`check_workers`)."""
+    p.add_argument("--workers", type=int, default=None, help=help)
+
+
+def rig_config(args: argparse.Namespace) -> "RigConfig":
+    """The ``--rig-config`` file's settings (empty without the flag)."""
+    from mbrig.capture.rig_config import RigConfig, load_rig_config
+
+    path = getattr(args, "rig_config", None)
+    return load_rig_config(path) if path else RigConfig()
+
+
+def soft_limits(args: argparse.Namespace, cfg: "RigConfig") -> tuple[float, float] | None:
+    """``--soft-limits``, else the rig config's, else none."""
+    from mbrig.capture.rig_config import parse_soft_limits
+
+    return parse_soft_limits(getattr(args, "soft_limits", None)) or cfg.soft_limits_mm
+
+
+def microstep_mm(args: argparse.Namespace, cfg: "RigConfig") -> float | None:
+    """``--microstep-mm``, else the rig config's, else None (the profile's); it must be > 0."""
+    value = args.microstep_mm if args.microstep_mm is not None else cfg.microstep_mm
+    if value is not None and not value > 0:
+        raise UsageError(f"--microstep-mm must be > 0, got {value}")
+    return value
+
+
+def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
+    """The options of :func:`add_camera_options` as settings; the default size is 640x480 on
+    the virtual rig (``sim``) and 1280x720 on the real one."""
+    from mbrig.capture.camera import CameraSettings
+    from mbrig.capture.opencv_camera import default_fourcc
+
+    width = args.width or (640 if sim else 1280)
+    height = args.height or (480 if sim else 720)
+    return CameraSettings(
+        width=width, height=height, fourcc=args.fourcc or default_fourcc(width, height), fps=args.fps,
+        auto_exposure=args.auto_exposure, exposure=None if args.auto_exposure else args.exposure,
+        white_balance_k=args.white_balance, focus=args.focus,
+    )
+
+
+def check_workers(args: argparse.Namespace) -> None:
+    """``--workers`` is None (all cores) or >= 1."""
+    n = getattr(args, "workers", None)
+    if n is not None and n < 1:
+        raise UsageError(f"--workers must be >= 1, got {n}")
+
+
+def require_positive(flag: str, value: float) -> None:
+    """``flag``'s ``value`` must be > 0."""
+    if not value > 0:
+        raise UsageError(f"{flag} must be > 0, got {value:g}")
+
+
+def parse_positions_list(text: str | None, flag: str = "--positions") -> list[float] | None:
+    """``"0,2,10"`` -> [0.0, 2.0, 10.0] mm (None: not given)."""
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: give millimetres separated by commas, e.g. 0,2,10") from None
+
+
+def image_size_arg(text: str) -> ImageSize:
+    """``type=`` for an ``HxW`` option (``--size 256x512``): :meth:`ImageSize.parse`, its mistake
+    an argparse error (one line naming the option)."""
+    try:
+        return ImageSize.parse(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r} must be HxW in px, e.g. 256x512") from None
+
+
+def parse_size(text: str | None, flag: str = "--size") -> ImageSize | None:
+    """An ``HxW`` option's value after parsing (None: not given); a mistake is a UsageError
+    naming ``flag``."""
+    if text is None:
+        return None
+    try:
+        return ImageSize.parse(text)
+    except ValueError:
+        raise UsageError(f"{flag} {text!r}: give HxW in px, both sides > 0, e.g. {flag} 256x512") from None
