@@ -2,13 +2,20 @@
 
 All writers here leave either the old file or the complete new one, even after power loss
 (the folder is fsynced after the rename where the OS allows it).
+
+Every temporary file mbrig writes has a recognisable name, ``.NAME.mbrig-XXXXXXXX.tmp`` next to
+``NAME`` (:func:`temp_name_pattern`). A ``kill -9`` mid-write leaves one behind: capture
+``--resume``, a rectify rerun and a training resume or restart remove the stale ones
+(:func:`remove_stale_temps`), and ``mbrig session check`` reports them (:func:`find_stale_temps`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -21,6 +28,12 @@ _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 _FILE_MODE = 0o666 & ~_UMASK
 
+log = logging.getLogger(__name__)
+
+#: the mark in every temporary file's name: ``.NAME.mbrig-XXXXXXXX.tmp``
+TEMP_MARK = ".mbrig-"
+_TEMP_RE = re.compile(r"^\..+\.mbrig-[A-Za-z0-9_]+\.tmp$")
+
 __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
@@ -29,6 +42,10 @@ __all__ = [
     "atomic_write_npy",
     "append_line_fsync",
     "fsync_dir",
+    "TEMP_MARK",
+    "is_temp_name",
+    "find_stale_temps",
+    "remove_stale_temps",
     "sha256_bytes",
     "sha256_file",
     "parse_toml_or_json",
@@ -53,7 +70,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     """Write ``data`` to ``path`` through a temporary file, fsync and rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}{TEMP_MARK}", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), _FILE_MODE)
@@ -137,6 +154,49 @@ def append_line_fsync(path: str | os.PathLike[str], line: str) -> None:
         os.fsync(f.fileno())
     if not existed:
         fsync_dir(path.parent)
+
+
+def is_temp_name(name: str) -> bool:
+    """True for the name of a temporary file an atomic writer of mbrig's made."""
+    return _TEMP_RE.match(name) is not None
+
+
+def find_stale_temps(root: str | os.PathLike[str]) -> list[Path]:
+    """mbrig's temporary files anywhere below ``root`` (what a kill mid-write leaves), sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    found: list[Path] = []
+    for dirpath, _dirs, files in os.walk(root):
+        found += [Path(dirpath) / f for f in files if is_temp_name(f)]
+    return sorted(found)
+
+
+def remove_stale_temps(root: str | os.PathLike[str], what: str = "") -> list[Path]:
+    """Delete mbrig's stale temporary files below ``root`` (call only while no other mbrig
+    process writes there: a resume or rerun holding the folder) and say so in one log line
+    (WARNING) when there were any. ``what``: the folder's role in that line (e.g. "session")."""
+    removed: list[Path] = []
+    size = 0
+    for p in find_stale_temps(root):
+        try:
+            size += p.stat().st_size
+            p.unlink()
+            removed.append(p)
+        except OSError as exc:  # gone already, or not ours to delete: leave it
+            log.debug("could not remove %s: %s", p, exc)
+    if removed:
+        log.warning("%s: removed %d stale temporary file(s) (%s) left by an interrupted run",
+                    f"{what} {root}".strip(), len(removed), _human(size))
+    return removed
+
+
+def _human(n: int) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    return f"{n} B"
 
 
 def sha256_bytes(data: bytes) -> str:

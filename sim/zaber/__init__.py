@@ -1,0 +1,2 @@
+"""The simulated Zaber device: motion, the command interpreter, the pty/TCP transports and
+``ZaberSimulator``."""
