@@ -3,8 +3,10 @@
 ``rectify_session`` writes the rectified set (:mod:`mbrig.formats.rectified`:
 ``SESSION/rectified/NNNN/{L,R1,R2}.png``, and ``depth.png``, uint16 mm of L, 0 = invalid, from the virtual rig's ground truth, remapped by nearest neighbour and
 converted to the rectified camera's z-depth). It runs scenes in parallel threads with a
-progress bar and is resumable: a scene whose outputs all exist is skipped, unless the rig file
-changed since (``rectified/rectify.json`` records its SHA-256), which redoes every scene.
+progress bar and is resumable: a scene whose outputs all exist and decode whole at the rectified
+size is skipped (a corrupt one is redone), unless the rig file changed since
+(``rectified/rectify.json`` records its SHA-256), which redoes every scene. Stale temporary files
+a killed run left in ``rectified/`` are removed first.
 
 ``check_views`` measures the vertical disparity dy of board corners (calibration views) or
 matched features (scene views) after rectification: RMS and max |dy| in px (Middlebury's
@@ -24,13 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.formats.board import BoardSpec
-from mbrig.formats.rectified import VIEW_NAMES as RECTIFIED_VIEWS, RectifiedSet, encode_depth_mm
+from mbrig.formats.rectified import VIEW_NAMES as RECTIFIED_VIEWS, RectifiedSet, encode_depth_mm, png_decodes
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session import SessionFolder
 from mbrig.calibrate.detect import Detection, detect_images
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.rectify import VIEW_NAMES, Rectification, depth_factor_map, float_maps, rectify_points, view_maps
-from mbrig.fileio import sha256_file
+from mbrig.fileio import remove_stale_temps, sha256_file
 
 __all__ = ["SceneJob", "scene_jobs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
 
@@ -137,6 +139,30 @@ def _outputs(job: SceneJob, out: RectifiedSet, names: Sequence[str]) -> list[Pat
     return out.scene_files(job.name, tuple(names), depth=job.depth is not None)
 
 
+def _scenes_to_do(jobs: Sequence[SceneJob], out: RectifiedSet, names: Sequence[str], size: tuple[int, int],
+                  workers: int) -> list[SceneJob]:
+    """The scenes to (re)write: an output missing, or one that does not decode whole at the
+    rectified size (a corrupt file from an earlier run is redone, with one warning)."""
+    def needed(j: SceneJob) -> bool:
+        files = _outputs(j, out, names)
+        return not all(p.is_file() for p in files) or not all(png_decodes(p, size) for p in files)
+
+    def corrupt(j: SceneJob) -> bool:
+        return all(p.is_file() for p in _outputs(j, out, names))
+
+    if workers > 1 and len(jobs) > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            flags = list(pool.map(needed, jobs))
+    else:
+        flags = [needed(j) for j in jobs]
+    todo = [j for j, f in zip(jobs, flags) if f]
+    bad = [j.name for j in todo if corrupt(j)]
+    if bad:
+        log.warning("%s: %d rectified scene(s) with a corrupt file, redone: %s", out.path, len(bad),
+                    ", ".join(bad[:8]) + (" ..." if len(bad) > 8 else ""))
+    return todo
+
+
 def rectify_session(
     session: str | os.PathLike[str],
     rect: Rectification,
@@ -149,6 +175,7 @@ def rectify_session(
     session = Path(session)
     out = RectifiedSet(session)
     jobs = scene_jobs(session, len(rect.view_rotations))
+    remove_stale_temps(out.path, "rectified set")  # what a killed run left mid-write
     stamp = {"rig_sha256": sha256_file(rig_path) if rig_path and Path(rig_path).is_file() else None, "rect_size": list(rect.rect_size), "mirrored": rect.mirrored}
     previous = out.read_stamp()
     redo_all = force or previous is None or previous.get("rig_sha256") != stamp["rig_sha256"]
@@ -159,8 +186,9 @@ def rectify_session(
             out.view_path(j.name, RECTIFIED_VIEWS[0]).unlink(missing_ok=True)
     out.write_stamp(stamp)
     rectifier = Rectifier(rect)
-    todo = [j for j in jobs if not all(p.is_file() for p in _outputs(j, out, rectifier.names))]
-    workers = max(1, min(workers or (os.cpu_count() or 1), len(todo) or 1))
+    workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
+    todo = _scenes_to_do(jobs, out, rectifier.names, tuple(rect.rect_size), workers)
+    workers = max(1, min(workers, len(todo) or 1))
     bar = None
     if progress:
         from tqdm import tqdm

@@ -144,7 +144,7 @@ class CaptureEngine:
             raise CaptureError(f"{self.folder.path}: scene {self.folder.id_name(scene)} is already complete")
         events = self.plan.views(scene, self._position_or_none())
         return self.capture_events("scene", scene, self.folder.scene_dir(scene), events,
-                                   {"positions_mm": list(self.plan.positions_mm), **(extra_meta or {})})
+                                   {"positions_mm": list(self.plan.positions_mm), **_approach(self.stage), **(extra_meta or {})})
 
     def capture_events(
         self, kind: str, capture_id: int, directory: Path, events: tuple[ViewEvent, ...], meta: dict[str, Any]
@@ -351,6 +351,12 @@ class CaptureEngine:
         if isinstance(exc, OSError):
             return CaptureAborted(f"writing to {self.folder.path} failed ({exc}); {where}; free space or fix permissions, then {self.resume_hint}")
         return exc
+
+
+def _approach(stage: Stage) -> dict[str, Any]:
+    """How the stage approaches each position (one-sided against backlash), when it says."""
+    approach = getattr(stage, "approach", None)
+    return {"approach": dict(approach)} if isinstance(approach, dict) else {}
 
 
 def _record_json(r: ViewRecord) -> dict[str, Any]:

@@ -11,6 +11,9 @@ __all__ = [
     "StageRejected",
     "StageFault",
     "StageNotHomed",
+    "StageReferenceLost",
+    "StageIdentityMismatch",
+    "StagePortBusy",
     "OutOfRange",
     "StageConnectionError",
     "CameraError",
@@ -35,7 +38,7 @@ class StageRejected(StageError):
 
 
 class StageFault(StageError):
-    """A fault or warning flag (FS, FQ, FE, FD, FO, FF, WL, NI, ...) ended the operation."""
+    """A fault flag (any ``F*``: FS, FV, FD, ...) or WL/NI ended the operation; ``flag`` names it."""
 
     def __init__(self, message: str, flag: str = "") -> None:
         super().__init__(message)
@@ -46,12 +49,30 @@ class StageNotHomed(StageError):
     """A move was asked for before the stage was homed (WR: no reference)."""
 
 
+class StageReferenceLost(StageNotHomed):
+    """The stage had a reference and lost it (a power cycle, or WR came back): the position
+    counter means nothing now. Home it, then resume the capture (``--resume``)."""
+
+
+class StageIdentityMismatch(StageError):
+    """The device ID is not one the stage profile expects (a wrong profile would move the
+    camera by the wrong distance); name the profile or the microstep size to override."""
+
+    def __init__(self, message: str, device_id: int = 0) -> None:
+        super().__init__(message)
+        self.device_id = device_id
+
+
 class OutOfRange(StageError):
     """A target outside the device limits or the rig's soft limits; nothing was sent."""
 
 
 class StageConnectionError(StageError):
     """The port could not be opened or the line went away."""
+
+
+class StagePortBusy(StageConnectionError):
+    """The port is held by another program (Zaber Launcher, another mbrig)."""
 
 
 class CameraError(MbrigError):

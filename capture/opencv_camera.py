@@ -4,8 +4,10 @@ image sequences through one ``cv2.VideoCapture``.
 On Linux a camera index or ``/dev/videoN`` opens with ``cv2.CAP_V4L2`` (configurable). The
 settings are applied in the order UVC drivers need: FOURCC before width and height (MJPG for
 720p and above, YUYV as an option), then frame rate and buffer size, then the locks: auto
-exposure off (V4L2 values as OpenCV passes them: 1 manual, 3 auto) with a fixed exposure
-(snapped to the values a LifeCam honours, and said so), auto white balance off with a fixed
+exposure off with a fixed exposure in the values the backend takes (V4L2: 1 manual, 3 auto,
+100 us units; MSMF/DirectShow: 0/1, log2 seconds; another backend is refused: see
+:mod:`mbrig.capture.camera_backends`), snapped to the values a LifeCam honours only when the
+control reports the LifeCam's range (and said so), auto white balance off with a fixed
 temperature, autofocus off with a fixed focus. Every value is read back with ``get()`` after
 ``set()`` and recorded; a setting that did not take is a warning in the returned record, and
 a :class:`CameraError` in strict mode.
@@ -26,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from mbrig.capture import camera_backends as cb
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CameraError
 
@@ -127,6 +130,7 @@ class OpenCVCamera:
         loop: bool = False,
         read_retries: int = 3,
         capture_factory: Callable[[int | str, int], Any] | None = None,
+        control_ranges: Callable[[], dict[str, tuple[float, float]]] | None = None,
     ) -> None:
         if backend not in BACKENDS:
             raise CameraError(f"unknown camera backend {backend!r}: use one of {', '.join(BACKENDS)}")
@@ -141,6 +145,7 @@ class OpenCVCamera:
         self.loop = loop
         self.read_retries = read_retries
         self._factory = capture_factory
+        self._ranges_fn = control_ranges
         self._cap: Any = None
         self._settings: CameraSettings | None = None
         self._applied: dict[str, Any] = {}
@@ -339,19 +344,7 @@ class OpenCVCamera:
             take("fps", cv2.CAP_PROP_FPS, s.fps, tol=0.51)
         if s.buffer_size:
             take("buffer_size", cv2.CAP_PROP_BUFFERSIZE, s.buffer_size)
-        if s.auto_exposure:
-            take("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_AUTO_EXPOSURE_AUTO)
-        else:
-            take("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, V4L2_AUTO_EXPOSURE_MANUAL)
-            if s.exposure is not None:
-                exposure = s.exposure
-                if self.exposure_steps:
-                    exposure = snap_exposure(s.exposure, self.exposure_steps)
-                    if exposure != s.exposure:
-                        note = f"exposure {s.exposure:g} snapped to {exposure:g} (the camera honours only {', '.join(f'{v:g}' for v in self.exposure_steps)})"
-                        notes.append(note)
-                        log.info("%s: %s", self.name, note)
-                take("exposure", cv2.CAP_PROP_EXPOSURE, exposure)
+        self._apply_exposure(s, take, notes)
         if s.gain is not None:
             take("gain", cv2.CAP_PROP_GAIN, s.gain)
         if s.white_balance_k is not None:
@@ -362,6 +355,47 @@ class OpenCVCamera:
             take("focus", cv2.CAP_PROP_FOCUS, s.focus)
         return {"source": str(self.source), "kind": self.kind, "backend": self._backend_name(),
                 "requested": requested, "readback": self._read_back(), "warnings": warnings, "notes": notes}
+
+    def _apply_exposure(self, s: CameraSettings, take: Callable[..., None], notes: list[str]) -> None:
+        """Auto exposure and exposure in the values this backend takes (see camera_backends);
+        the LifeCam ladder only where the exposure control reports the LifeCam's range."""
+        import cv2
+
+        kind = cb.backend_kind(self._backend_name())
+        auto = cb.auto_exposure_value(kind, s.auto_exposure)
+        if auto is None:
+            if s.auto_exposure or s.exposure is None:
+                return
+            raise CameraError(f"{self.name}: backend {self._backend_name()} takes exposure values mbrig does not "
+                              "know: use --backend v4l2, msmf or dshow, or turn auto exposure on")
+        take("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, auto)
+        if s.auto_exposure or s.exposure is None:
+            return
+        exposure = s.exposure
+        ranges = self._control_ranges(kind)
+        rng = ranges.get("exposure")
+        ladder = bool(self.exposure_steps) and rng == (min(self.exposure_steps), max(self.exposure_steps))
+        if ladder:
+            exposure = snap_exposure(s.exposure, self.exposure_steps)
+            if exposure != s.exposure:
+                note = f"exposure {s.exposure:g} snapped to {exposure:g} (the camera honours only {', '.join(f'{v:g}' for v in self.exposure_steps)})"
+                notes.append(note)
+                log.info("%s: %s", self.name, note)
+        elif self.exposure_steps and kind == "v4l2":
+            notes.append("exposure range " + ("not reported" if rng is None else f"{rng[0]:g}..{rng[1]:g}")
+                         + ": not a LifeCam's, exposure sent as asked (no ladder)")
+        value = cb.exposure_value(kind, exposure)
+        assert value is not None
+        if kind != "v4l2":
+            notes.append(f"exposure {exposure:g} x 100 us sent as {value:g} (log2 seconds, {self._backend_name()})")
+        take("exposure", cv2.CAP_PROP_EXPOSURE, value)
+
+    def _control_ranges(self, kind: str) -> dict[str, tuple[float, float]]:
+        if self._ranges_fn is not None:
+            return dict(self._ranges_fn())
+        if kind == "v4l2" and self._factory is None:
+            return cb.v4l2_ranges(self.source)
+        return {}
 
     def _read_back(self) -> dict[str, Any]:
         import cv2

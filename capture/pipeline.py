@@ -27,7 +27,7 @@ from mbrig.capture.engine import CaptureEngine, SceneResult
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan
 from mbrig.capture.rig import OpenedRig
-from mbrig.capture.session_run import open_scene_session, run_scenes
+from mbrig.capture.session_run import check_reachable, open_scene_session, run_scenes
 from mbrig.formats.board import BoardSpec
 from mbrig.formats.session import SessionFolder
 
@@ -104,7 +104,8 @@ def capture_scenes(rig: OpenedRig, folder: SessionFolder, plan: CapturePlan, *, 
     ``total`` scenes, pausing ``plan.pause_s`` between them; ``on_start(first, left)`` is called
     once before the first scene. ``total`` None: ``interactive(engine, first)`` captures."""
     first = open_scene_session(folder, plan, rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
-                               resume=resume, command=command)
+                               resume=resume, command=command,
+                               limits=rig.stage.limits if rig.stage is not None else None)
     t0 = time.perf_counter()
     with _engine(rig, folder, plan, resume_hint, depth=True) as engine:
         if total is None:
@@ -154,6 +155,7 @@ def capture_stage(rig: OpenedRig, folder: SessionFolder, board: BoardSpec, plan:
     """Open (or continue) the stage-calibration session and capture board poses, each at every
     position of ``plan``, until it holds ``total``. The virtual rig places the board itself
     (``rig.before_calib``); on the real rig ``between_poses(i)`` waits for the user to move it."""
+    check_reachable(plan.positions_mm, rig.stage.limits if rig.stage is not None else None)  # before anything is written
     open_calib_session(folder, kind="stage", rig=rig.info, camera=rig.camera_record, stage=rig.stage_record,
                        board=board, resume=resume, command=command, positions_mm=plan.positions_mm)
     outcome = StageOutcome(have=len(folder.completed("stage")), total=total)

@@ -93,7 +93,8 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
     from mbrig.capture.opencv_camera import LIFECAM_EXPOSURES, OpenCVCamera
     from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 
-    profile = A_LSQ600D if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
+    # no --microstep-mm: the profile comes from the device ID (an unknown device is refused)
+    profile = None if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
     with contextlib.ExitStack() as stack:
         stage = stack.enter_context(ZaberStage(port, profile=profile, soft_limits_mm=soft_limits_mm)) if port else None
         if stage is not None:
@@ -108,6 +109,7 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
         stack.enter_context(closing_camera(camera))
         record = camera.configure(settings)
         camera.flush(camera.buffer_size + 2)  # frames exposed before the configuration
-        info = {"kind": "real", "port": port, "camera_source": str(camera_source), "backend": backend}
+        info = {"kind": "real", "port": port, "camera_source": str(camera_source), "backend": backend,
+                "camera_backend": record.get("backend", "")}
         yield OpenedRig(stage=stage, camera=camera, info=info, camera_record=record,
                   camera_meta=lambda: {"exposure": camera.read_settings().get("exposure")})

@@ -4,17 +4,18 @@ fixed number of scenes through a :class:`~mbrig.capture.engine.CaptureEngine`.""
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.errors import CaptureError
-from mbrig.capture.plan import CapturePlan
+from mbrig.capture.plan import CapturePlan, format_positions
+from mbrig.capture.stage import StageLimits
 from mbrig.formats.session import SessionFolder, utc_now
 
-__all__ = ["open_scene_session", "run_scenes", "software_versions", "check_same_camera"]
+__all__ = ["open_scene_session", "run_scenes", "software_versions", "check_same_camera", "check_reachable"]
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +45,20 @@ def check_same_camera(folder: SessionFolder, info: dict[str, Any], camera: dict[
         )
 
 
+def check_reachable(positions_mm: Sequence[float], limits: StageLimits | None) -> None:
+    """Refuse a plan with a position outside the stage's travel (device limits intersected with
+    the soft limits) before anything is written or moved (a refused start leaves nothing)."""
+    if limits is None:
+        return
+    bad = [float(p) for p in positions_mm if not limits.min_mm - 1e-9 <= float(p) <= limits.max_mm + 1e-9]
+    if bad:
+        raise CaptureError(
+            f"positions_mm {format_positions(bad)} mm: outside the stage's travel {limits.min_mm:g}..{limits.max_mm:g} mm "
+            "(device and soft limits); nothing was moved or written: choose positions inside it",
+            field="positions_mm",
+        )
+
+
 def open_scene_session(
     folder: SessionFolder,
     plan: CapturePlan,
@@ -53,13 +68,16 @@ def open_scene_session(
     stage: dict[str, Any],
     resume: bool,
     command: str = "",
+    limits: StageLimits | None = None,
 ) -> int:
     """Create or continue a session for scene capture and return the first scene id to capture.
 
     Without ``resume`` a folder that already holds scenes is refused; with it the plan's
     positions must match session.json, unfinished captures are moved aside and capture goes on
     after the last journaled scene. A folder holding only calibration captures gets the plan.
+    ``limits``: the stage's travel; a plan outside it is refused before anything is written.
     """
+    check_reachable(plan.positions_mm, limits)
     existing = folder.session_info if folder.exists() else None  # read once: recover() leaves it as it is
     done = folder.completed_scenes() if existing is not None else []
     if resume:

@@ -8,9 +8,14 @@
 
 Safety: every target is checked against the device limits and the rig's soft limits before
 anything is sent (:class:`OutOfRange`); moves are refused until the stage is homed unless
-``allow_unhomed``; Ctrl-C or any exception while waiting for a move sends ``stop``; fault
-flags and warnings raise :class:`StageFault` naming the flag and what to do. A reply timeout
-retries idempotent queries (``get``, the empty status command, ``warnings``) and never a move.
+``allow_unhomed``; before every move the flags are read (``warnings clear``: its answer is
+logged and checked), a lost reference (WR after homing: a power cycle) is a
+:class:`StageReferenceLost`, a fault that stays is a :class:`StageFault`; Ctrl-C or any
+exception while waiting for a move sends ``stop``; any ``F*`` flag (known or not), WL or NI
+at the end of a move raises :class:`StageFault` naming the flag and what to do. A reply
+timeout retries idempotent queries (``get``, the empty status command, ``warnings``) and never
+a move. Every position is approached from above (overshoot, then back down) so that
+backlash does not depend on where the carriage came from.
 
 The line itself (message IDs, reply matching, alerts, continuations, retries, a dropped line)
 is :class:`mbrig.capture.zaber_link.ZaberLink`; the stage profiles (units) are in
@@ -19,26 +24,34 @@ is :class:`mbrig.capture.zaber_link.ZaberLink`; the stage profiles (units) are i
 
 from __future__ import annotations
 
-import collections
 import logging
 import math
 import time
 from dataclasses import dataclass
 from types import TracebackType
 
+from mbrig.capture import zaber_flags as zf
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.errors import OutOfRange, StageError, StageFault, StageNotHomed, StageRejected, StageTimeout
+from mbrig.capture.errors import (OutOfRange, StageError, StageFault, StageNotHomed, StageReferenceLost, StageRejected,
+                                  StageTimeout)
 from mbrig.capture.stage import StageIdentity, StageLimits
+from mbrig.capture.zaber_identify import AXIS_SETTINGS, DEVICE_SETTINGS, get_settings, resolve_profile
+from mbrig.capture.zaber_base import ZaberAxisBase, fmt_mm
 from mbrig.capture.zaber_link import ZaberLink
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 from mbrig.errors import UsageError
 
-__all__ = ["ZaberStage", "ZaberLink", "StageProfile", "A_LSQ600D", "STOPPING_FLAGS"]
+__all__ = ["ZaberStage", "ZaberLink", "StageProfile", "A_LSQ600D", "STOPPING_FLAGS", "is_stopping", "fmt_mm"]
 
 log = logging.getLogger(__name__)
 
-# Flags that end a move with an error (faults, unexpected limit, interrupted).
+# Flags that end a move with an error besides every F* flag: unexpected limit, interrupted.
 STOPPING_FLAGS = frozenset(zp.FAULT_FLAGS | {"WL", "NI"})
+
+
+def is_stopping(flag: str) -> bool:
+    """A flag that ends a move with :class:`StageFault`: any ``F*`` flag, WL or NI."""
+    return zf.is_fault(flag) or flag in STOPPING_FLAGS
 
 
 @dataclass
@@ -47,28 +60,38 @@ class _PendingMove:
     target_steps: int | None
     timeout_s: float
     homing: bool = False
+    start_steps: int | None = None
+    then_steps: int | None = None  # the one-sided approach: after this leg, move here
 
 
-class ZaberStage:
-    """One axis of a Zaber ASCII device; implements :class:`mbrig.capture.stage.Stage`."""
+class ZaberStage(ZaberAxisBase):
+    """One axis of a Zaber ASCII device; implements :class:`mbrig.capture.stage.Stage`.
 
-    def __init__(self, url: str, profile: StageProfile = A_LSQ600D, soft_limits_mm: tuple[float, float] | None = None,
+    ``profile``: None (default) picks the profile from the device ID and refuses an unknown
+    one; a profile given here is used whatever the device ID says. ``approach_mm``: the
+    one-sided approach's overshoot (None: the profile's; 0: move straight to each target).
+    ``knob_off``: disable the knob while the port is open (restored on close)."""
+
+    def __init__(self, url: str, profile: StageProfile | None = None, soft_limits_mm: tuple[float, float] | None = None,
                  allow_unhomed: bool = False, device: int = 1, axis: int = 1, reply_timeout_s: float = 0.5,
                  time_scale: float = 1.0, retries: int = 2, baudrate: int = 115200, reply_checksums: bool = True,
-                 poll_interval_s: float = 0.01) -> None:
+                 poll_interval_s: float = 0.01, approach_mm: float | None = None, knob_off: bool = True) -> None:
         if not 1 <= device <= 99:
             raise UsageError(f"stage device address {device} must be 1-99")
         if not 1 <= axis <= 9:
             raise UsageError(f"stage axis {axis} must be 1-9")
         if not reply_timeout_s > 0 or not time_scale > 0 or retries < 0:
             raise UsageError("reply_timeout_s and time_scale must be > 0, retries >= 0")
+        if approach_mm is not None and not (math.isfinite(approach_mm) and 0 <= approach_mm <= 50):
+            raise UsageError(f"approach overshoot {approach_mm!r} mm must be 0..50 mm")
         if soft_limits_mm is not None:
             lo, hi = (float(v) for v in soft_limits_mm)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                 raise UsageError(f"soft limits {soft_limits_mm!r} must be two finite numbers, low < high (mm)")
             soft_limits_mm = (lo, hi)
         self.url = url
-        self.profile = profile
+        self.profile_explicit = profile is not None
+        self.profile = profile or A_LSQ600D
         self.soft_limits_mm = soft_limits_mm
         self.allow_unhomed = allow_unhomed
         self.device = device
@@ -77,18 +100,27 @@ class ZaberStage:
         self.baudrate = baudrate
         self.reply_checksums = reply_checksums
         self.poll_interval_s = poll_interval_s
+        self.knob_off = knob_off
+        self._approach_mm = approach_mm
         self._link = ZaberLink(url, device=device, reply_timeout_s=reply_timeout_s, retries=retries, baudrate=baudrate)
         self._identity: StageIdentity | None = None
+        self._set_units(self.profile)
+        self._approach_steps_s: float | None = None  # limit.approach.maxspeed, microsteps/s
+        self._homed = False
+        self._pending: _PendingMove | None = None
+        self._last_dir = 0  # direction of the last completed motion: -1 toward home, +1 away, 0 unknown
+        self._restore: list[tuple[str, str, int]] = []  # (setting, value, axis) to put back on close
+
+    def _set_units(self, profile: StageProfile) -> None:
         self._ustep_mm = profile.microstep_mm
         self._dev_limits_steps = (0, profile.travel_microsteps())
         self._vmax_steps = profile.default_maxspeed_mm_s / profile.microstep_mm
         self._amax_steps = profile.default_accel_mm_s2 / profile.microstep_mm
-        self._homed = False
-        self._pending: _PendingMove | None = None
 
     # ----- open / close -----------------------------------------------------------------------
     def open(self) -> "ZaberStage":
-        """Open the port, flush stale input, enable reply checksums and identify the device."""
+        """Open the port (exclusively where supported), enable reply checksums, identify the
+        device, check its ID against the profile and turn its knob off."""
         if self._link.is_open:
             return self
         self._link.open()
@@ -100,7 +132,16 @@ class ZaberStage:
         return self
 
     def close(self) -> None:
-        """Release the port (a move in progress goes on; use stop() first to halt it)."""
+        """Put back what open() changed (knob, ``comm.checksum``) and release the port (a move
+        in progress goes on; use stop() first to halt it)."""
+        restore, self._restore = self._restore, []
+        if self._link.is_open and not self._link.broken:
+            for name, value, axis in reversed(restore):
+                try:
+                    self.command(f"set {name} {value}", axis=axis)
+                except StageError as exc:
+                    log.warning("could not restore %s %s on the stage on %s: %s", name, value, self.url, exc)
+                    break
         self._link.close()
 
     def __enter__(self) -> "ZaberStage":
@@ -109,34 +150,6 @@ class ZaberStage:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
-
-    # ----- the line (settings of the link, kept here for callers of the stage) -----------------------
-    @property
-    def reply_timeout_s(self) -> float:
-        """Seconds to wait for each reply."""
-        return self._link.reply_timeout_s
-
-    @reply_timeout_s.setter
-    def reply_timeout_s(self, value: float) -> None:
-        if not value > 0:
-            raise UsageError(f"reply_timeout_s {value} must be > 0")
-        self._link.reply_timeout_s = float(value)
-
-    @property
-    def retries(self) -> int:
-        """Times an idempotent query is sent again after a reply timeout."""
-        return self._link.retries
-
-    @retries.setter
-    def retries(self, value: int) -> None:
-        if value < 0:
-            raise UsageError(f"retries {value} must be >= 0")
-        self._link.retries = int(value)
-
-    @property
-    def alerts(self) -> collections.deque[zp.Alert]:
-        """The ``!`` alerts received so far (the last 100)."""
-        return self._link.alerts
 
     # ----- what the device is -----------------------------------------------------------------
     @property
@@ -159,14 +172,28 @@ class ZaberStage:
         return self._ustep_mm
 
     @property
+    def approach_mm(self) -> float:
+        """The one-sided approach's overshoot, mm (0: straight to each target)."""
+        return self.profile.approach_overshoot_mm if self._approach_mm is None else self._approach_mm
+
+    @property
+    def approach(self) -> dict[str, object]:
+        """How targets are approached, as meta.json records it."""
+        if self.approach_mm <= 0:
+            return {"side": "direct", "overshoot_mm": 0.0}
+        return {"side": "from above (the last motion is toward home)", "overshoot_mm": self.approach_mm}
+
+    @property
     def homed(self) -> bool:
         """True once the device has a reference position (no WR flag when last asked)."""
         return self._homed
 
     def check_homed(self) -> bool:
         """Ask the device now whether it has a reference position (warning flag WR absent) and
-        return that; capture sessions call it before their first scene."""
-        self._homed = "WR" not in self.warnings()
+        return that; a reference lost since homing raises :class:`StageReferenceLost`."""
+        flags = self.warnings()
+        self._check_reference(flags, strict=False)
+        self._homed = "WR" not in flags
         return self._homed
 
     def home_sensor_triggered(self) -> bool | None:
@@ -180,144 +207,157 @@ class ZaberStage:
 
     def _identify(self) -> None:
         if self.reply_checksums:
-            try:
-                self.command("set comm.checksum 1", axis=0)
-            except StageRejected:
-                log.info("device on %s does not take comm.checksum; replies unchecked", self.url)
-        dev = self._get_many(["deviceid", "system.serial", "version", "version.build"], axis=0)
-        ax = self._get_many(["resolution", "peripheralid", "peripheral.serial", "limit.min", "limit.max",
-                             "maxspeed", "accel"], axis=self.axis)
+            self._set_and_remember("comm.checksum", "1", axis=0)
+        names: dict[str, str] = {}
+        dev = get_settings(self._cmd, DEVICE_SETTINGS, 0, self.url, names)
+        ax = get_settings(self._cmd, AXIS_SETTINGS, self.axis, self.url, names)
+        firmware = f"{dev['version']}" + (f" build {dev['version.build']}" if dev.get("version.build") else "")
+        device_id = int(dev["device.id"] or 0)
+        self.profile, name = resolve_profile(device_id, self.profile, self.profile_explicit, self.url, firmware)
         resolution = int(ax.get("resolution") or self.profile.default_resolution)
         self._ustep_mm = self.profile.microstep_mm_at(resolution)
-        self._dev_limits_steps = (int(ax["limit.min"]), int(ax["limit.max"]))
-        self._vmax_steps = zp.data_to_speed(int(ax["maxspeed"]))
-        self._amax_steps = zp.data_to_accel(int(ax["accel"]))
+        self._dev_limits_steps = (int(ax["limit.min"] or 0), int(ax["limit.max"] or 0))
+        self._vmax_steps = zp.data_to_speed(int(ax["maxspeed"] or 1))
+        self._amax_steps = zp.data_to_accel(int(ax["accel"] or 1))
+        approach = ax.get("limit.approach.maxspeed")
+        self._approach_steps_s = zp.data_to_speed(int(approach)) if approach and int(approach) > 0 else None
         travel = self._dev_limits_steps[1] * self._ustep_mm
         if abs(travel - self.profile.travel_mm) > 0.01 * self.profile.travel_mm:
             log.warning("stage on %s reports %.1f mm of travel, profile %s says %.1f mm: check the profile",
                         self.url, travel, self.profile.name, self.profile.travel_mm)
+        if self.knob_off and ax.get("knob.enable") not in (None, "0"):
+            self._set_and_remember("knob.enable", "0", axis=self.axis, old=ax["knob.enable"])
         extra = {k: v for k, v in {**dev, **ax}.items() if v is not None}
-        extra["url"] = self.url
+        extra.update(url=self.url, id_setting=names.get("device.id", ""), profile=self.profile.name)
         self._identity = StageIdentity(
-            device_id=int(dev["deviceid"]), serial=int(dev.get("system.serial") or 0),
-            firmware=f"{dev['version']}" + (f" build {dev['version.build']}" if dev.get("version.build") else ""),
-            peripheral_id=int(ax.get("peripheralid") or 0), peripheral_serial=int(ax.get("peripheral.serial") or 0),
-            name=self.profile.name, microstep_mm=self._ustep_mm, extra=extra)
-        self._homed = "WR" not in self.warnings()
-        log.info("stage on %s: device %s serial %s firmware %s, %s", self.url, self._identity.device_id,
-                 self._identity.serial, self._identity.firmware, "homed" if self._homed else "not homed")
+            device_id=device_id, serial=int(dev.get("system.serial") or 0), firmware=firmware,
+            peripheral_id=int(ax.get("peripheral.id") or 0), peripheral_serial=int(ax.get("peripheral.serial") or 0),
+            name=name, microstep_mm=self._ustep_mm, extra=extra)
+        flags = self.warnings()
+        self._homed = "WR" not in flags
+        self._log_flags(flags, "at open", quiet_all=True)  # a move logs (or raises on) them
+        log.info("stage on %s: %s, device %s serial %s firmware %s, %s", self.url, name, device_id,
+                 self._identity.serial, firmware, "homed" if self._homed else "not homed")
 
-    def _get_many(self, names: list[str], axis: int) -> dict[str, str | None]:
-        """Several settings in one ``get`` (one at a time if the device refuses the list)."""
+    def _set_and_remember(self, name: str, value: str, axis: int, old: str | None = None) -> None:
+        """Set ``name`` and remember its old value for close(); a device without it is logged."""
         try:
-            values = self.command("get " + " ".join(names), axis=axis).data.split()
-            if len(values) == len(names):
-                return dict(zip(names, values))
+            if old is None:
+                old = self.command(f"get {name}", axis=axis).data
+            if old != value:
+                self.command(f"set {name} {value}", axis=axis)
+                self._restore.append((name, old, axis))
         except StageRejected:
-            pass
-        out: dict[str, str | None] = {}
-        for name in names:
-            try:
-                out[name] = self.command(f"get {name}", axis=axis).data
-            except StageRejected:
-                out[name] = None
-        for required in ("deviceid", "version", "limit.min", "limit.max", "maxspeed", "accel"):
-            if required in out and out[required] is None:
-                raise StageError(f"device on {self.url} does not report `{required}`: is it a Zaber ASCII device?")
-        return out
+            log.info("device on %s does not take %s; left as it is", self.url, name)
 
-    # ----- settings -----------------------------------------------------------------------------
-    def get_setting(self, name: str, axis: int | None = None) -> str:
-        return self.command(f"get {name}", axis=axis).data
+    def _cmd(self, text: str, axis: int) -> zp.Reply:
+        return self.command(text, axis=axis)
 
-    def set_setting(self, name: str, value: int | str, axis: int | None = None) -> None:
-        self.command(f"set {name} {value}", axis=axis)
+    # ----- flags and the reference ---------------------------------------------------------------
+    def _check_reference(self, flags: frozenset[str], strict: bool = True) -> None:
+        """WR after homing: the reference is lost (a power cycle). Before homing: not homed
+        (``strict``: raise unless ``allow_unhomed``)."""
+        if "WR" in flags and self._homed:
+            self._homed = False
+            if not self.allow_unhomed:
+                raise StageReferenceLost(
+                    f"stage on {self.url} lost its reference position (WR came back: a power cycle?), so its "
+                    f"position no longer says where the carriage is; nothing was moved: home it "
+                    f"(`mbrig stage home --port {self.url}`), then run the capture again with --resume")
+        if "WR" in flags and strict and not self.allow_unhomed:
+            raise StageNotHomed(f"stage on {self.url} has no reference position (WR: not homed since power-on, or "
+                                f"it lost power): run `mbrig stage home --port {self.url}` first")
+        if "WR" not in flags:
+            self._homed = True
 
-    def maxspeed_mm_s(self) -> float:
-        return zp.data_to_speed(int(self.get_setting("maxspeed"))) * self._ustep_mm
-
-    def accel_mm_s2(self) -> float:
-        return zp.data_to_accel(int(self.get_setting("accel"))) * self._ustep_mm
-
-    def set_maxspeed_mm_s(self, speed_mm_s: float) -> None:
-        if not (math.isfinite(speed_mm_s) and 0 < speed_mm_s <= self.profile.max_speed_mm_s):
-            raise OutOfRange(f"speed {speed_mm_s} mm/s is outside 0..{self.profile.max_speed_mm_s} mm/s "
-                             f"for {self.profile.name}")
-        data = max(1, zp.speed_to_data(speed_mm_s / self._ustep_mm))
-        self.set_setting("maxspeed", data)
-        self._vmax_steps = zp.data_to_speed(data)
-
-    def set_accel_mm_s2(self, accel_mm_s2: float) -> None:
-        if not (math.isfinite(accel_mm_s2) and accel_mm_s2 > 0):
-            raise OutOfRange(f"acceleration {accel_mm_s2} mm/s^2 must be > 0")
-        data = max(1, zp.accel_to_data(accel_mm_s2 / self._ustep_mm))
-        self.set_setting("accel", data)
-        self._amax_steps = zp.data_to_accel(data)
-
-    def warnings(self) -> frozenset[str]:
-        """All warning flags now (``warnings`` command)."""
-        return frozenset(self.command("warnings").data.split()[1:])
-
-    def clear_warnings(self) -> frozenset[str]:
-        """Clear the clearable flags; returns the flags as they were."""
-        return frozenset(self.command("warnings clear").data.split()[1:])
-
-    def help(self) -> list[str]:
-        """The device's ``help`` text (its ``#`` info lines)."""
-        _, info = self._link.exchange("help", axis=0, idempotent=True, collect_info=True)
-        return info
+    def _preflight(self, homing: bool = False) -> None:
+        """Before any motion: ``warnings clear`` (what it returns is logged and checked), the
+        reference (WR/WH) and faults that stay after the clear (e.g. FV: the driver is off)."""
+        flags = self.clear_warnings()
+        if not homing:
+            self._check_reference(flags)
+        faults = [f for f in flags if zf.is_fault(f)]
+        if faults:
+            still = sorted((f for f in self.warnings() if zf.is_fault(f)), key=zf.flag_priority)
+            if not still:
+                log.warning("stage on %s: fault %s raised earlier is cleared now", self.url, zf.format_flags(frozenset(faults)))
+            else:
+                flag = still[0]
+                raise StageFault(f"stage on {self.url}: {zf.describe(flag)} ({flag}) stays set, so it cannot move; "
+                                 f"{zf.advice(flag)}", flag=flag)
 
     # ----- motion -------------------------------------------------------------------------------
     def position_mm(self) -> float:
-        return int(self.get_setting("pos")) * self._ustep_mm
+        reply = self.command("get pos")
+        if reply.flag == "WR" and self._homed:
+            self._check_reference(frozenset({"WR"}), strict=False)
+        return int(reply.data) * self._ustep_mm
 
     def home(self, timeout_s: float | None = None) -> None:
         """Find the home sensor (position 0) and wait until IDLE there."""
         self.identity  # noqa: B018
-        travel = (self._dev_limits_steps[1] - self._dev_limits_steps[0])
-        timeout = timeout_s if timeout_s is not None else self._move_timeout(travel) + 2.0
+        self._preflight(homing=True)
+        timeout = timeout_s if timeout_s is not None else self._home_timeout()
         self._start_motion("home", _PendingMove("home", None, timeout, homing=True))
         self.wait_idle(timeout)
 
     def move_to(self, position_mm: float, wait: bool = True) -> None:
+        """Move to ``position_mm``, by default from above: a target below the carriage is
+        approached directly, one above it via ``target + approach_mm`` (see :attr:`approach`).
+        With ``wait=False`` the first leg starts and :meth:`wait_idle` runs the second one: call
+        it (as the capture engine does), or the carriage stays at the overshoot point."""
         steps = self._check_target(position_mm)
-        self._require_homed()
-        distance = abs(steps - int(self.get_setting("pos")))
-        pending = _PendingMove(f"move to {position_mm:.3f} mm", steps, self._move_timeout(distance))
-        self._start_motion(f"move abs {steps}", pending)
+        self._preflight()
+        current = int(self.get_setting("pos"))
+        via = self._approach_via(current, steps)
+        first = steps if via is None else via
+        pending = _PendingMove(f"move to {fmt_mm(position_mm)} mm", first, self._move_timeout(abs(first - current)),
+                               start_steps=current, then_steps=None if via is None else steps)
+        self._start_motion(f"move abs {first}", pending)
         if wait:
             self.wait_idle()
 
     def move_by(self, delta_mm: float, wait: bool = True) -> None:
-        if not isinstance(delta_mm, (int, float)) or not math.isfinite(delta_mm):
+        if isinstance(delta_mm, bool) or not isinstance(delta_mm, (int, float)) or not math.isfinite(delta_mm):
             raise OutOfRange(f"relative move {delta_mm!r} mm is not a finite number")
-        self._require_homed()
+        if not self._homed and not self.allow_unhomed:
+            self._check_reference(self.warnings())
         self.move_to(self.position_mm() + float(delta_mm), wait=wait)
 
     def wait_idle(self, timeout_s: float | None = None) -> None:
-        """Poll until IDLE; then raise on fault flags (and if a move stopped short of its target).
-        Any exception (Ctrl-C included) while waiting sends ``stop`` first."""
-        pending = self._pending
-        timeout = timeout_s if timeout_s is not None else (pending.timeout_s if pending else 10.0 / self.time_scale + 1)
-        deadline = time.monotonic() + timeout
+        """Poll until IDLE; then raise on fault flags (and if a move stopped short of its target);
+        a one-sided approach's second leg starts here. Any exception (Ctrl-C included) while
+        waiting sends ``stop`` first."""
         try:
             while True:
-                reply = self.command("")
-                if reply.flag in zp.FAULT_FLAGS or not reply.busy:
-                    break
-                if time.monotonic() > deadline:
-                    what = pending.what if pending else "the current move"
-                    raise StageTimeout(f"stage on {self.url} still BUSY {timeout:.1f} s into {what}: "
-                                       "stopped it; check for an obstruction or raise the timeout")
-                time.sleep(self.poll_interval_s)
-            self._finish(pending)
+                pending = self._pending
+                self._poll_idle(pending, timeout_s)
+                following = self._finish(pending)
+                if following is None:
+                    return
+                timeout_s = None
+                self._start_motion(f"move abs {following.target_steps}", following)
         except BaseException:
             self._stop_quietly()
             raise
 
+    def _poll_idle(self, pending: _PendingMove | None, timeout_s: float | None) -> None:
+        timeout = timeout_s if timeout_s is not None else (pending.timeout_s if pending else 10.0 / self.time_scale + 1)
+        deadline = time.monotonic() + timeout
+        while True:
+            reply = self.command("")
+            if zf.is_fault(reply.flag) or not reply.busy:
+                return
+            if time.monotonic() > deadline:
+                what = pending.what if pending else "the current move"
+                raise StageTimeout(f"stage on {self.url} still BUSY {timeout:.1f} s into {what}: "
+                                   "stopped it; check for an obstruction or raise the timeout")
+            time.sleep(self.poll_interval_s)
+
     def stop(self) -> None:
         """Decelerate to a stop and wait until IDLE."""
         self._pending = None
+        self._last_dir = 0
         self.command("stop", idempotent=True)
         deadline = time.monotonic() + self._move_timeout(self._vmax_steps ** 2 / (2 * self._amax_steps)) + 1.0
         while self.command("").busy:
@@ -328,6 +368,7 @@ class ZaberStage:
     def estop(self) -> None:
         """Stop at once, ignoring the deceleration (use sparingly)."""
         self._pending = None
+        self._last_dir = 0
         self.command("estop", idempotent=True)
 
     # ----- motion helpers ------------------------------------------------------------------------
@@ -338,29 +379,41 @@ class ZaberStage:
         eps = 1e-9
         if not lim.min_mm - eps <= position_mm <= lim.max_mm + eps:
             source = "soft limits" if self.soft_limits_mm else "device limits"
-            raise OutOfRange(f"target {position_mm:.3f} mm is outside the {source} {lim.min_mm:.3f}..{lim.max_mm:.3f} mm "
-                             f"of the stage on {self.url}; nothing was sent")
+            raise OutOfRange(f"target {fmt_mm(position_mm)} mm is outside the {source} {lim.min_mm:.3f}..{lim.max_mm:.3f} "
+                             f"mm of the stage on {self.url}; nothing was sent")
         steps = int(round(position_mm / self._ustep_mm))
         lo, hi = self._dev_limits_steps
         return min(max(steps, lo), hi)
 
-    def _require_homed(self) -> None:
-        if self._homed or self.allow_unhomed:
-            return
-        if "WR" in self.warnings():
-            raise StageNotHomed(f"stage on {self.url} is not homed (WR: no reference position): run "
-                                f"`mbrig stage home --port {self.url}` first")
-        self._homed = True
+    def _approach_via(self, current: int, target: int) -> int | None:
+        """Where to go first so that the carriage arrives at ``target`` moving toward home
+        (None: straight there). Clamped to the limits: a target at the upper limit is direct."""
+        over = int(round(self.approach_mm / self._ustep_mm))
+        if over <= 0 or (current > target and (self._last_dir < 0 or current - target >= over)):
+            return None
+        if current == target and self._last_dir < 0:
+            return None
+        hi = min(self._dev_limits_steps[1], int(math.floor(self.limits.max_mm / self._ustep_mm + 1e-9)))
+        via = min(target + over, hi)
+        if via <= target:
+            log.info("stage on %s: %s mm is at the upper limit: approached directly", self.url, fmt_mm(target * self._ustep_mm))
+            return None
+        return via
 
-    def _move_timeout(self, distance_steps: float) -> float:
-        t = zp.move_time_s(distance_steps, self._vmax_steps, self._amax_steps)
+    def _move_timeout(self, distance_steps: float, vmax: float | None = None) -> float:
+        t = zp.move_time_s(distance_steps, vmax or self._vmax_steps, self._amax_steps)
         return (1.5 * t + 0.5) / self.time_scale + 4 * self.reply_timeout_s + 1.0
+
+    def _home_timeout(self) -> float:
+        """Homing from the far end at ``limit.approach.maxspeed`` (where the device reports it)."""
+        travel = self._dev_limits_steps[1] - self._dev_limits_steps[0]
+        vmax = min(self._vmax_steps, self._approach_steps_s or self._vmax_steps)
+        return self._move_timeout(travel, vmax) + 2.0
 
     def _start_motion(self, text: str, pending: _PendingMove) -> None:
         if self._pending is not None and self.command("").busy:
             self.stop()  # an unwaited move is still going: end it before starting another
         self._pending = None
-        self.clear_warnings()
         try:
             self.command(text, idempotent=False)
         except StageRejected:
@@ -370,26 +423,39 @@ class ZaberStage:
             raise
         self._pending = pending
 
-    def _finish(self, pending: _PendingMove | None) -> None:
+    def _finish(self, pending: _PendingMove | None) -> _PendingMove | None:
+        """Check how a leg ended (flags, the reference, the position); return the second leg
+        of a one-sided approach, if any."""
         self._pending = None
         flags = self.warnings()
-        bad = sorted(flags & STOPPING_FLAGS, key=zp.flag_priority)
+        bad = sorted((f for f in flags if is_stopping(f)), key=zf.flag_priority)
         what = pending.what if pending else "the move"
         if bad:
             flag = bad[0]
-            desc, advice = zp.FLAG_INFO[flag]
-            at = self.position_mm()
-            raise StageFault(f"stage on {self.url}: {desc} ({flag}) during {what}, stopped at {at:.3f} mm; {advice}",
-                             flag=flag)
+            self._last_dir = 0
+            at = self.position_mm() if "WR" not in flags else float("nan")
+            where = f"stopped at {fmt_mm(at)} mm" if math.isfinite(at) else "stopped"
+            raise StageFault(f"stage on {self.url}: {zf.describe(flag)} ({flag}) during {what}, {where}; "
+                             f"{zf.advice(flag)}", flag=flag)
+        self._log_flags(frozenset(f for f in flags if f != "WR"), f"after {what}")
         if pending is not None and pending.homing:
             if "WR" in flags:
                 raise StageNotHomed(f"stage on {self.url} finished homing without a reference (WR): home it again")
-            self._homed = True
-        if pending is not None and pending.target_steps is not None:
-            steps = int(self.get_setting("pos"))
-            if abs(steps - pending.target_steps) > 1:
-                raise StageFault(f"stage on {self.url} stopped at {steps * self._ustep_mm:.3f} mm, not at the target "
-                                 f"of {what}, with no fault flag: check the load, then home it again", flag="")
+            self._homed, self._last_dir = True, -1
+            return None
+        self._check_reference(flags, strict=not self.allow_unhomed)
+        if pending is None or pending.target_steps is None:
+            return None
+        steps = int(self.get_setting("pos"))
+        if abs(steps - pending.target_steps) > 1:
+            raise StageFault(f"stage on {self.url} stopped at {fmt_mm(steps * self._ustep_mm)} mm, not at the target "
+                             f"of {what}, with no fault flag: check the load, then home it again", flag="")
+        if pending.start_steps is not None and pending.target_steps != pending.start_steps:
+            self._last_dir = 1 if pending.target_steps > pending.start_steps else -1
+        if pending.then_steps is None:
+            return None
+        return _PendingMove(pending.what, pending.then_steps, self._move_timeout(abs(pending.then_steps - steps)),
+                            start_steps=steps)
 
     def _stop_quietly(self) -> None:
         """Send ``stop`` while another error is on its way; after a dropped line, reopen the port
@@ -401,10 +467,4 @@ class ZaberStage:
             else:
                 self.stop()
         except BaseException as exc:  # noqa: BLE001 - already handling another error
-            log.warning("could not stop the stage on %s: %s", self.url, exc)
-
-    # ----- the wire -----------------------------------------------------------------------------------
-    def command(self, text: str, axis: int | None = None, idempotent: bool | None = None) -> zp.Reply:
-        """Send one command (to this stage's axis unless ``axis``), return its (joined) reply;
-        ``RJ`` raises :class:`StageRejected`. See :class:`mbrig.capture.zaber_link.ZaberLink`."""
-        return self._link.command(text, axis=self.axis if axis is None else axis, idempotent=idempotent)
+            log.info("could not stop the stage on %s: %s", self.url, exc)

@@ -7,7 +7,7 @@
     link.close()
 
 The port is opened with ``serial.serial_for_url`` at 115200 8N1. Each command gets the next
-message ID (00-99); its reply is the ``@`` line with this device's address, the command's axis
+message ID (00-99; replies may carry 1- or 2-digit IDs); its reply is the ``@`` line with this device's address, the command's axis
 and that ID. ``!`` alerts are collected in :attr:`ZaberLink.alerts` and ``#`` info lines are
 never taken for a reply; a reply whose data ends in ``\\`` is joined with its ``#.. cont``
 lines; line noise is skipped (parsing starts again at the next ``@``, ``#`` or ``!``). A reply
@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import logging
+import os
 import time
 from collections.abc import Iterator
 
 import serial
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.errors import StageConnectionError, StageError, StageRejected, StageTimeout
+from mbrig.capture.errors import StageConnectionError, StageError, StagePortBusy, StageRejected, StageTimeout
 
 __all__ = ["ZaberLink", "IDEMPOTENT_PREFIXES", "parse_resync"]
 
@@ -74,6 +76,9 @@ class ZaberLink:
             self._port = self._open_port()
         except (serial.SerialException, OSError, ValueError) as exc:
             self._port = None
+            if _in_use(exc):
+                raise StagePortBusy(f"stage port {self.url} is in use by another program (Zaber Launcher, another "
+                                    "mbrig?): close it, then retry") from exc
             raise StageConnectionError(f"cannot open stage port {self.url}: {exc}; check --port and the cable") from exc
 
     @contextlib.contextmanager
@@ -100,8 +105,11 @@ class ZaberLink:
             _close_quietly(port)
 
     def _open_port(self) -> serial.SerialBase:
+        # A device path is opened exclusively where pyserial supports it (POSIX: flock), so that
+        # Zaber Launcher or a second mbrig cannot share the line; URLs (socket://) are left as they are.
+        extra = {"exclusive": True} if os.name == "posix" and "://" not in self.url else {}
         port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1,
-                                     timeout=_PORT_TIMEOUT_S, write_timeout=2.0)
+                                     timeout=_PORT_TIMEOUT_S, write_timeout=2.0, **extra)
         port.reset_input_buffer()
         return port
 
@@ -134,7 +142,8 @@ class ZaberLink:
                 info = self._collect_info(axis, msg_id) if collect_info else []
                 return reply, info
             if attempt + 1 < attempts:
-                log.warning("no valid reply to %r from %s in %.2f s; retrying", text, self.url, self.reply_timeout_s)
+                # one line in the end (the StageTimeout below) is what a user sees; the retries are detail
+                log.info("no valid reply to %r from %s in %.2f s; retrying", text, self.url, self.reply_timeout_s)
         raise StageTimeout(f"no valid reply from the stage on {self.url} (device {self.device}) to "
                            f"`{text or '(status)'}` within {self.reply_timeout_s:.2f} s"
                            + (f" after {attempts} tries" if attempts > 1 else "")
@@ -236,6 +245,13 @@ def parse_resync(line: str) -> zp.Message | None:
             except zp.ParseError:
                 continue
     return None
+
+
+def _in_use(exc: BaseException) -> bool:
+    """The open failed because another process holds the port (flock, or EBUSY)."""
+    text = str(exc).lower()
+    err = getattr(exc, "errno", None)
+    return "exclusively lock" in text or "resource busy" in text or err in (errno.EBUSY, errno.EAGAIN)
 
 
 def _close_quietly(port: serial.SerialBase) -> None:

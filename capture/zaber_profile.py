@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["StageProfile", "A_LSQ600D"]
+__all__ = ["StageProfile", "A_LSQ600D", "PROFILES", "profile_by_name", "profile_for_device_id"]
 
 
 @dataclass(frozen=True)
@@ -29,10 +29,16 @@ class StageProfile:
     default_maxspeed_mm_s: float = 50.0
     default_accel_mm_s2: float = 300.0
     max_speed_mm_s: float = 100.0
+    #: ``device.id`` (firmware 7) / ``deviceid`` (firmware 6) values this model reports.
+    device_ids: tuple[int, ...] = ()
+    #: One-sided approach: overshoot past the target by this much, then come back (mm).
+    approach_overshoot_mm: float = 0.5
 
     def __post_init__(self) -> None:
         if not self.travel_mm > 0 or not self.microstep_mm > 0 or self.default_resolution <= 0:
             raise ValueError(f"stage profile {self.name!r}: travel, microstep and resolution must be > 0")
+        if not self.approach_overshoot_mm >= 0:
+            raise ValueError(f"stage profile {self.name!r}: approach_overshoot_mm must be >= 0")
 
     def microstep_mm_at(self, resolution: int) -> float:
         """Microstep size, mm, when the device's ``resolution`` setting is ``resolution``."""
@@ -59,4 +65,25 @@ A_LSQ600D = StageProfile(
     default_maxspeed_mm_s=50.0,
     default_accel_mm_s2=300.0,
     max_speed_mm_s=100.0,
+    device_ids=(20053,),  # one open-source device table's value, UNVERIFIED: check `mbrig stage info`
+    approach_overshoot_mm=0.5,  # mbrig's choice, larger than a lead screw's backlash (unverified spec)
 )
+
+#: The profiles mbrig knows, by name (``--profile NAME``).
+PROFILES: dict[str, StageProfile] = {A_LSQ600D.name: A_LSQ600D}
+
+
+def profile_by_name(name: str) -> StageProfile:
+    """The profile called ``name`` (case-insensitive); ``KeyError`` naming the known ones."""
+    for key, profile in PROFILES.items():
+        if key.lower() == name.lower():
+            return profile
+    raise KeyError(f"unknown stage profile {name!r}: known are {', '.join(PROFILES)}")
+
+
+def profile_for_device_id(device_id: int) -> StageProfile | None:
+    """The known profile whose model reports ``device_id``, or None."""
+    for profile in PROFILES.values():
+        if device_id in profile.device_ids:
+            return profile
+    return None

@@ -2,7 +2,7 @@
 
 Messages (one line each, ``\\n`` or ``\\r\\n`` terminated)::
 
-    /1 1 07 move abs 20160:CC          command: device, axis, message ID (00-99), text
+    /1 1 07 move abs 20160:CC          command: device, axis, message ID (0-99, 1-2 digits), text
     @01 1 07 OK BUSY -- 0:CC           reply: address, axis, ID, OK|RJ, BUSY|IDLE, flag, data
     #01 1 07 cont more data:CC         info line (help text, or the continuation of a reply)
     !01 1 IDLE --:CC                   alert (``comm.alert 1``: sent when a move ends)
@@ -24,6 +24,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from mbrig.capture.zaber_flags import FAULT_FLAGS, FLAG_INFO, flag_priority, highest_flag, is_fault
+
 __all__ = [
     "ParseError",
     "Reply",
@@ -42,6 +44,7 @@ __all__ = [
     "split_data",
     "FLAG_INFO",
     "FAULT_FLAGS",
+    "is_fault",
     "flag_priority",
     "highest_flag",
     "REJECT_ADVICE",
@@ -56,32 +59,6 @@ __all__ = [
 
 SPEED_UNIT = 1.6384  # maxspeed data per (microstep/s)
 ACCEL_UNIT = 1.6384 / 10000.0  # accel data per (microstep/s^2)
-
-# flag -> (what it means, what a lab user should do). Order inside each class = priority.
-FLAG_INFO: dict[str, tuple[str, str]] = {
-    "FF": ("critical system error", "power-cycle the stage and contact Zaber support if it repeats"),
-    "FD": ("driver disabled", "check the power supply and motor cable, then power-cycle the stage"),
-    "FO": ("driver disabled (overcurrent/overheat)", "let it cool, check the load and cabling, then power-cycle"),
-    "FQ": ("encoder error", "check the encoder cable, then home the stage again"),
-    "FS": ("stalled and stopped", "remove the obstruction or lighten the load, then home the stage again"),
-    "FT": ("excessive twist", "check the load and mounting, then home the stage again"),
-    "FE": ("limit error", "check the limit sensors and travel range, then home the stage again"),
-    "FB": ("stream bounds error", "check the stream limits, then clear warnings"),
-    "FP": ("interpolated path deviation", "reduce speed/acceleration, then clear warnings"),
-    "WH": ("device overheating", "let the stage cool and reduce its duty cycle"),
-    "WL": ("unexpected limit trigger", "check for an obstruction or a wrong limit setting, then home the stage again"),
-    "WV": ("supply voltage out of range", "check the power supply"),
-    "WT": ("system temperature high", "improve cooling"),
-    "WM": ("displaced when stationary", "check that nothing pushed the carriage, then home the stage again"),
-    "WR": ("no reference position", "home the stage (`mbrig stage home --port ...`)"),
-    "NC": ("manual control in use", "release the knob/joystick"),
-    "NI": ("movement interrupted", "another command or the knob interrupted the move; repeat the move"),
-    "ND": ("stream discontinuity", "repeat the stream"),
-    "NU": ("setting update pending", "wait until the stage is idle"),
-    "NJ": ("joystick calibrating", "finish the joystick calibration"),
-}
-FAULT_FLAGS = frozenset(f for f in FLAG_INFO if f.startswith("F"))
-_PRIORITY = {flag: i for i, flag in enumerate(FLAG_INFO)}
 
 REJECT_ADVICE: dict[str, str] = {
     "BADDATA": "a value is out of range or malformed (check the target against the stage limits)",
@@ -206,7 +183,7 @@ def parse_message(line: str) -> Message:
         device, axis = int(tokens[0]), int(tokens[1])
         rest = tokens[2:]
         msg_id = None
-        if kind in "@#" and rest and rest[0].isdigit() and len(rest[0]) == 2:
+        if kind in "@#" and rest and rest[0].isdigit() and len(rest[0]) <= 2:  # ids 0-99, 1 or 2 digits
             msg_id = int(rest[0])
             rest = rest[1:]
         if kind == "@":
@@ -295,16 +272,6 @@ def split_data(data: str, limit: int) -> list[str]:
             current = candidate
     packets.append(current)
     return packets
-
-
-def flag_priority(flag: str) -> int:
-    """Lower is more important; unknown flags come last."""
-    return _PRIORITY.get(flag, len(_PRIORITY))
-
-
-def highest_flag(flags: set[str] | frozenset[str]) -> str:
-    """The flag a reply shows: the most important one, or ``--``."""
-    return min(flags, key=flag_priority) if flags else "--"
 
 
 def speed_to_data(microsteps_per_s: float) -> int:

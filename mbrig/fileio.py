@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -167,8 +168,10 @@ def find_stale_temps(root: str | os.PathLike[str]) -> list[Path]:
     if not root.is_dir():
         return []
     found: list[Path] = []
-    for dirpath, _dirs, files in os.walk(root):
+    for dirpath, dirs, files in os.walk(root):
         found += [Path(dirpath) / f for f in files if is_temp_name(f)]
+        found += [Path(dirpath) / d for d in dirs if is_temp_name(d)]  # a folder being written whole
+        dirs[:] = [d for d in dirs if not is_temp_name(d)]
     return sorted(found)
 
 
@@ -180,8 +183,12 @@ def remove_stale_temps(root: str | os.PathLike[str], what: str = "") -> list[Pat
     size = 0
     for p in find_stale_temps(root):
         try:
-            size += p.stat().st_size
-            p.unlink()
+            if p.is_dir() and not p.is_symlink():
+                size += sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+                shutil.rmtree(p)
+            else:
+                size += p.stat().st_size
+                p.unlink()
             removed.append(p)
         except OSError as exc:  # gone already, or not ours to delete: leave it
             log.debug("could not remove %s: %s", p, exc)

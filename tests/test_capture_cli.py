@@ -358,7 +358,7 @@ def test_an_unhomed_real_stage_is_refused_before_the_first_scene(tmp_path, capsy
         assert main(["capture", "scenes", "--port", port, *cam, "--count", "2", "--resume", "--out", str(out)]) == 2
         assert f"mbrig stage home --port {port}" in capsys.readouterr().err
         assert {p.name: p.read_bytes() for p in (out / "session.json", out / "journal.jsonl")} == before
-        assert sorted(p.name for p in out.iterdir()) == [".lock", "journal.jsonl", "scenes", "session.json"]
+        assert sorted(p.name for p in out.iterdir()) == ["journal.jsonl", "scenes", "session.json"]  # no stray .lock
 
 
 @pytest.mark.timeout(60)

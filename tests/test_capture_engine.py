@@ -157,7 +157,9 @@ def test_serpentine_keeps_roles(tmp_path, frames_dir):
         moves = [c for c in sim.commands if "move abs" in c]
     orders = [folder.scene_meta(i)["order"] for i in range(3)]
     assert orders == [[0, 1, 2], [2, 1, 0], [0, 1, 2]]
-    assert len(moves) == 9
+    finals = {str(round(p / stage.microstep_mm)) for p in plan.positions_mm}
+    assert len([m for m in moves if m.split()[-1].split(":")[0] in finals]) == 9  # + the one-sided approach's overshoots
+    assert folder.scene_meta(0)["approach"]["overshoot_mm"] == 0.5  # recorded in meta.json
     for i in range(3):
         views = folder.scene_meta(i)["views"]
         assert [v["file"] for v in views] == ["pos0.png", "pos1.png", "pos2.png"]

@@ -225,7 +225,7 @@ def _lifecam(**kw):
 
 def test_lifecam_locks_and_reads_back_in_uvc_order():
     factory, made = _lifecam()
-    cam = OpenCVCamera(0, capture_factory=factory)
+    cam = OpenCVCamera(0, capture_factory=factory, control_ranges=lambda: {"exposure": (5.0, 20000.0)})  # as v4l2-ctl says
     with cam:
         rec = cam.configure(CameraSettings(width=1280, height=720, fourcc="MJPG", exposure=150, white_balance_k=4500, focus=0))
         dev = made[0]
@@ -272,3 +272,59 @@ def test_camera_that_delivers_no_frames_raises_clear_error():
         cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV"))
         with pytest.raises(CameraError, match=r"camera 0: delivered no frame \(2 reads failed\)"):
             cam.flush(cam.buffer_size + 2)
+
+
+class EmulatedMsmfCam(EmulatedLifeCam):
+    """The same camera through Media Foundation: auto exposure 0/1, exposure in log2 seconds."""
+
+    def getBackendName(self):
+        return "MSMF"
+
+    def set(self, prop, value):
+        if prop == cv2.CAP_PROP_EXPOSURE:
+            self.calls.append((prop, value))
+            self.props[prop] = float(round(value))
+            return True
+        return super().set(prop, value)
+
+
+def test_controls_are_backend_aware_on_msmf():
+    made = []
+
+    def factory(source, api):
+        made.append(EmulatedMsmfCam(source, api))
+        return made[-1]
+
+    with OpenCVCamera(0, capture_factory=factory) as cam:
+        rec = cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV", exposure=156))
+    calls = dict(made[0].calls)
+    assert calls[cv2.CAP_PROP_AUTO_EXPOSURE] == 0  # manual on MSMF (any non-zero value is auto there)
+    assert calls[cv2.CAP_PROP_EXPOSURE] == -6  # 15.6 ms = 2^-6 s
+    assert rec["backend"] == "MSMF" and any("log2 seconds" in n for n in rec["notes"]), rec["notes"]
+    assert rec["warnings"] == [], rec["warnings"]
+
+
+def test_lifecam_ladder_only_where_the_range_matches():
+    factory, made = _lifecam()
+    with OpenCVCamera(0, capture_factory=factory, control_ranges=lambda: {"exposure": (3.0, 2047.0)}) as cam:
+        rec = cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV", exposure=150))
+    assert dict(made[0].calls)[cv2.CAP_PROP_EXPOSURE] == 150  # not snapped to a ladder this camera lacks
+    assert any("3..2047" in n and "no ladder" in n for n in rec["notes"]), rec["notes"]
+
+
+def test_unknown_backend_refuses_a_manual_exposure_in_one_line():
+    class OtherCam(EmulatedLifeCam):
+        def getBackendName(self):
+            return "AVFOUNDATION"
+
+    with OpenCVCamera(0, capture_factory=lambda s, a: OtherCam(s, a)) as cam:
+        with pytest.raises(CameraError, match="AVFOUNDATION.*mbrig does not know"):
+            cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV", exposure=150))
+
+
+def test_v4l2_ctl_ranges_parse():
+    from mbrig.capture.camera_backends import parse_v4l2_ctrls
+
+    text = ("                 exposure_absolute 0x009a0902 (int)    : min=5 max=20000 step=1 default=156 value=156\n"
+            "         white_balance_temperature 0x0098091a (int)    : min=2800 max=10000 step=1 default=4500\n")
+    assert parse_v4l2_ctrls(text) == {"exposure": (5.0, 20000.0), "white_balance_k": (2800.0, 10000.0)}

@@ -141,7 +141,8 @@ def test_tilted_plane_depth_matches_opencv_rays():
     n_c = R_cw @ R[:, 2]
     c_c = R_cw @ np.array(plane.center_m) + t_cw
     depth = (n_c @ c_c) / (d @ n_c)
-    assert np.max(np.abs(r.depth.ravel() / depth - 1.0)) < 1e-5
+    # the renderer's actual precision is 1.55e-7 (float32 depth): 3e-7 catches a camera placed 0.01 mm off
+    assert np.max(np.abs(r.depth.ravel() / depth - 1.0)) < 3e-7
 
 
 def test_rays_reproject_through_opencv_distortion():

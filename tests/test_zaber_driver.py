@@ -61,7 +61,7 @@ def test_identify_home_and_moves_to_the_three_baselines(transport):
         with ZaberStage(url, time_scale=TS, reply_timeout_s=RT) as stage:
             assert isinstance(stage, Stage) and isinstance(sim, TruePositionSource)
             ident = stage.identity
-            assert ident.device_id == 50999 and ident.serial == 123456 and ident.firmware.startswith("7.38")
+            assert ident.device_id == 20053 and ident.serial == 123456 and ident.firmware.startswith("7.38")
             assert ident.microstep_mm == pytest.approx(USTEP)
             assert stage.limits.min_mm == 0.0 and stage.limits.max_mm == pytest.approx(600.0, abs=USTEP)
             assert not stage.homed
@@ -246,7 +246,7 @@ def test_disconnect_over_pty_raises_connection_error():
 
 def test_rejections_carry_the_reason(homed_stage):
     for text, axis, reason in [("move abs 999999999", 1, "BADDATA"), ("frobnicate", 1, "BADCOMMAND"),
-                               ("get deviceid", 1, "DEVICEONLY"), ("get pos", 2, "BADAXIS"),
+                               ("get device.id", 1, "DEVICEONLY"), ("get pos", 2, "BADAXIS"),
                                ("get no.such.setting", 0, "BADCOMMAND")]:
         with pytest.raises(StageRejected) as exc:
             homed_stage.command(text, axis=axis)
@@ -257,17 +257,18 @@ def test_alerts_info_lines_and_continuations_are_never_taken_for_replies(homed_s
     homed_stage.set_setting("comm.alert", 1, axis=0)
     for target in (1.0, 2.0, 3.0):
         homed_stage.move_to(target, wait=False)
-        time.sleep(0.1)  # the alert for the end of the move is queued before our next reply
+        time.sleep(0.1)  # the alert for the end of the first leg is queued before our next reply
+        homed_stage.wait_idle()  # the one-sided approach's second leg (one more alert)
         assert abs(homed_stage.position_mm() - target) <= USTEP
     assert len(homed_stage.alerts) >= 3 and all(not a.busy for a in homed_stage.alerts)
     help_lines = homed_stage.help()
     assert help_lines and help_lines[0].startswith("COMMANDS")
-    names = ("deviceid system.serial version version.build device.hw.modified system.axiscount "
+    names = ("device.id system.serial version version.build device.hw.modified system.axiscount "
              "comm.packet.size.max comm.command.packets.max comm.word.size.max get.settings.max "
              "comm.alert comm.checksum").split()
     reply = homed_stage.command("get " + " ".join(names), axis=0)  # longer than one 80-byte packet
     values = reply.data.split()
-    assert len(values) == len(names) and values[0] == "50999" and values[-1] == "1"
+    assert len(values) == len(names) and values[0] == "20053" and values[-1] == "1"
 
 
 def test_speed_and_accel_settings_round_trip(homed_stage):

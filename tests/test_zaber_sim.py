@@ -60,11 +60,13 @@ def test_checksums_verified_and_bad_commands_dropped(line):
 
 def test_addresses_and_rejections(line):
     _, port = line
-    (r,) = _ask(port, b"/0 0 01 get deviceid\n")
+    (r,) = _ask(port, b"/0 0 01 get device.id\n")  # firmware 7 (the default) names it device.id
     assert r.startswith(b"@01 0 01 OK")
-    port.write(b"/2 0 02 get deviceid\n")  # another device: no answer
-    (r,) = _ask(port, b"/1 0 03 get deviceid system.serial version\n")
-    assert zp.parse_message(r.decode()).msg_id == 3 and r.split()[-3:] == [b"50999", b"123456", b"7.38"]
+    port.write(b"/2 0 02 get device.id\n")  # another device: no answer
+    (r,) = _ask(port, b"/1 0 03 get device.id system.serial version\n")
+    assert zp.parse_message(r.decode()).msg_id == 3 and r.split()[-3:] == [b"20053", b"123456", b"7.38"]
+    (r,) = _ask(port, b"/1 0 06 get deviceid\n")  # the firmware-6 name: rejected like on a real fw-7 device
+    assert b"RJ IDLE WR BADCOMMAND" in r
     (r,) = _ask(port, b"/1 1 04 fly\n")
     assert b"RJ IDLE WR BADCOMMAND" in r
     (r,) = _ask(port, b"/1 1 05 move abs 99999999\n")
@@ -93,7 +95,8 @@ def test_warnings_home_alerts_and_interrupt(line):
 
 def test_reference_flags_as_the_manual_describes(line):
     """From power-on: WR and limit.home.triggered 0; `warnings clear` keeps WR; `home` sets
-    limit.home.triggered 1 and clears WR. (`set pos` clears WR without the sensor.)"""
+    limit.home.triggered 1 and clears WR. (`set pos` clears WR without the sensor, and sets WH:
+    zaber-motion's "device not homed", a position set without homing; `home` clears it.)"""
     sim, port = line
 
     def ask(text: str) -> zp.Reply:
@@ -103,7 +106,7 @@ def test_reference_flags_as_the_manual_describes(line):
     assert ask("10 get limit.home.triggered").data == "0" and ask("11").flag == "WR"
     assert ask("12 warnings clear").data.split() == ["01", "WR"] and ask("13 warnings").data.split() == ["01", "WR"]
     assert not ask("14 set limit.home.triggered 1").ok  # read-only here
-    assert ask("15 set pos 1000").ok and ask("16 warnings").data == "00"
+    assert ask("15 set pos 1000").ok and ask("16 warnings").data.split() == ["01", "WH"]
     assert ask("17 get limit.home.triggered").data == "0"  # a declared reference, not a found one
     assert ask("18 home").busy
     while ask("19").busy:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 
 from mbrig.errors import UsageError
@@ -25,7 +26,9 @@ DESCRIPTION = (
     "With --calib rig.json the input is undistorted and rectified as the training views were\n"
     "(give raw camera images then), and the rig's focal length and baselines convert disparity to\n"
     "depth; without it, the geometry stored in the checkpoint is used (the images must then be\n"
-    "rectified already, at the rectified size)."
+    "rectified already, at the rectified size: an image far from the training size is warned about).\n"
+    "On a folder, an unreadable image is skipped with a warning; the run ends with the count of\n"
+    "failures and exits 1 if there were any."
 )
 EPILOG = """\
 example:
@@ -77,10 +80,15 @@ def run(args: argparse.Namespace) -> int:
         from tqdm import tqdm
 
         images = list_images(args.input)
+        failures: list[str] | None = [] if Path(args.input).is_dir() else None  # a folder goes on past a bad image
         results = predict_images(loaded, images, out, rectifier=rectifier, geometry=geometry, pp=args.pp, size=size,
                                  progress=(lambda it: tqdm(it, total=len(images), desc="predict", unit="img", leave=False))
-                                 if len(images) > 1 else None)
+                                 if len(images) > 1 else None, failures=failures)
     print(f"{loaded.label} ({loaded.description}): {len(results)} image(s) -> {out}/"
           + (f"  [depth with f = {geometry.fx_px:.1f} px at width {geometry.width_px}, "
              f"baseline {loaded.baseline_mm(geometry):g} mm]" if geometry is not None else ""))
+    if args.camera is None and failures:
+        print(f"mbrig: error: {len(failures)} of {len(images)} image(s) could not be read, the others were "
+              f"predicted; the first: {failures[0]}", file=sys.stderr)
+        return 1
     return 0

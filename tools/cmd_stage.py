@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import signal
 import sys
 import threading
@@ -12,6 +13,8 @@ from mbrig.errors import UsageError
 from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
+    from mbrig.capture.zaber import ZaberStage
+    from mbrig.capture.zaber_profile import StageProfile
     from mbrig.sim.zaber.simulator import ZaberSimulator
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
@@ -35,6 +38,13 @@ examples:
 """
 
 _ACTIONS = ("info", "home", "move", "pos", "stop", "estop", "warnings")
+# `--soft-limits -5,700` (and `move -2`) must read as values, not as options: argparse takes
+# only plain negative numbers for values unless told otherwise.
+_NEGATIVE_VALUES = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*,[-\d.eE+]*$")
+
+
+def _accept_negative_values(p: argparse.ArgumentParser) -> None:
+    p._negative_number_matcher = _NEGATIVE_VALUES  # type: ignore[attr-defined]  # argparse's own hook
 
 
 def _add_port_args(p: argparse.ArgumentParser) -> None:
@@ -44,6 +54,10 @@ def _add_port_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-unhomed", action="store_true", help="allow moves before homing (careful)")
     args_mod.add_stage_config(p, rig_config_help="rig config (TOML/JSON) with [stage] microstep_mm and "
                                                  "soft_limits_mm; the flags above override it")
+    p.add_argument("--profile", help="stage profile (A-LSQ600D): use it even if the device ID does not match")
+    p.add_argument("--approach-mm", type=float, default=None,
+                   help="one-sided approach: overshoot by this much, then come back down (default: the profile's; "
+                        "0: straight to the target)")
     p.add_argument("--reply-timeout", type=float, default=0.5, help="seconds to wait for a reply (default 0.5)")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="the simulator's time scale, to shorten move timeouts (default 1)")
@@ -61,14 +75,19 @@ def register(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--tcp", metavar="HOST:PORT", help="serve on a TCP port (PORT 0: any free one)")
     sim.add_argument("--faults", default="", help="comma-separated faults armed at start: stall, limit, encoder, "
-                                                  "drop_reply, delay_reply, bad_checksum, garbage, disconnect")
+                                                  "voltage (FV), driver (FD), drop_reply, delay_reply, bad_checksum, "
+                                                  "garbage, disconnect")
     sim.add_argument("--persistent", action="store_true", help="faults fire every time, not once")
     sim.add_argument("--time-scale", type=float, default=1.0, help="run motion X times faster than real time")
     sim.add_argument("--homed", action="store_true", help="start homed (default: needs `home`, like a real stage)")
     sim.add_argument("--start-mm", type=float, default=12.5, help="where the carriage is at power-on (mm)")
     sim.add_argument("--delay-s", type=float, default=1.0, help="delay_reply: seconds (default 1)")
+    sim.add_argument("--firmware", type=int, choices=(6, 7), default=7,
+                     help="answer firmware 7's setting names (device.id, ...) or firmware 6's (deviceid, ...)")
+    sim.add_argument("--backlash-mm", type=float, default=0.0, help="model this much backlash (default 0)")
     sim.add_argument("--stdin-faults", action="store_true",
-                     help="arm faults at run time: type fault names (or `clear`) on stdin, one line each")
+                     help="arm faults at run time: type fault names, `power_cycle`, a persistent flag (FV, FD, WV, WT) "
+                          "or `clear` on stdin, one line each")
     sim.set_defaults(_stage_run=_simulate)
 
     helps = {"info": "identify the device and show limits, speed and flags", "home": "home the stage",
@@ -82,12 +101,14 @@ def register(parser: argparse.ArgumentParser) -> None:
         if name == "move":
             p.add_argument("mm", type=float, help="target position in mm")
             p.add_argument("--by", action="store_true", help="relative move")
-            p.add_argument("--no-wait", action="store_true", help="return once the move has started")
+            p.add_argument("--no-wait", action="store_true",
+                           help="return once the move has started (then it goes straight, no one-sided approach)")
         if name == "home":
             p.add_argument("--timeout", type=float, help="seconds to wait (default: from travel and speed)")
         if name == "warnings":
             p.add_argument("--clear", action="store_true", help="clear the clearable flags")
         _add_port_args(p)
+        _accept_negative_values(p)
         p.set_defaults(_stage_run=_drive)
 
 
@@ -99,59 +120,93 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _drive(args: argparse.Namespace) -> int:
-    from mbrig.capture import zaber_protocol as zp
-    from mbrig.capture.zaber import A_LSQ600D, ZaberStage
+    from mbrig.capture.zaber import ZaberStage
 
-    cfg = args_mod.rig_config(args)
-    microstep_mm = args_mod.microstep_mm(args, cfg)
-    profile = A_LSQ600D if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
-    soft_limits = args_mod.soft_limits(args, cfg)
+    stage = ZaberStage(args.port, profile=_profile(args), soft_limits_mm=args_mod.soft_limits(args, args_mod.rig_config(args)),
+                       allow_unhomed=args.allow_unhomed, device=args.device, axis=args.axis,
+                       reply_timeout_s=args.reply_timeout, time_scale=args.time_scale,
+                       approach_mm=0.0 if getattr(args, "no_wait", False) else args.approach_mm)
+    with stage:
+        _act(stage, args)
+    return 0
+
+
+def _profile(args: argparse.Namespace) -> "StageProfile | None":
+    """The profile named by --profile and/or --microstep-mm (None: from the device ID)."""
+    from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
+
     for flag, value in (("--reply-timeout", args.reply_timeout), ("--time-scale", args.time_scale)):
         args_mod.require_positive(flag, value)
-    stage = ZaberStage(args.port, profile=profile, soft_limits_mm=soft_limits,
-                       allow_unhomed=args.allow_unhomed, device=args.device, axis=args.axis,
-                       reply_timeout_s=args.reply_timeout, time_scale=args.time_scale)
+    if args.approach_mm is not None and not 0 <= args.approach_mm <= 50:
+        raise UsageError(f"--approach-mm {args.approach_mm:g}: give 0..50 mm (0: straight to the target)")
+    microstep_mm = args_mod.microstep_mm(args, args_mod.rig_config(args))
+    try:
+        profile = profile_by_name(args.profile) if args.profile else None
+    except KeyError as exc:
+        raise UsageError(f"--profile: {exc.args[0]}") from exc
+    if microstep_mm is not None:
+        profile = (profile or A_LSQ600D).with_microstep(microstep_mm)
+    return profile
+
+
+def _act(stage: "ZaberStage", args: argparse.Namespace) -> None:
+    from mbrig.capture import zaber_flags as zf
+    from mbrig.capture.zaber import fmt_mm
+
     action = args.stage_action
-    with stage:
-        if action == "info":
-            ident, lim = stage.identity, stage.limits
-            print(f"port        {args.port}")
-            print(f"device id   {ident.device_id}   serial {ident.serial}   firmware {ident.firmware}")
-            print(f"profile     {ident.name}, microstep {ident.microstep_mm * 1e3:.6f} um")
-            print(f"limits      {lim.min_mm:.3f} .. {lim.max_mm:.3f} mm")
-            print(f"speed       {stage.maxspeed_mm_s():.3f} mm/s, accel {stage.accel_mm_s2():.1f} mm/s^2")
-            print(f"position    {stage.position_mm():.3f} mm ({'homed' if stage.homed else 'NOT homed'})")
-            triggered = stage.home_sensor_triggered()
-            sensor = "" if triggered is None else f"; limit.home.triggered {int(triggered)}"
-            print("reference   " + ("yes (no WR flag)" if stage.check_homed() else
-                                    f"NONE (WR): home it with `mbrig stage home --port {args.port}`") + sensor)
-            flags = sorted(stage.warnings(), key=zp.flag_priority)
-            print("flags       " + (", ".join(f"{f} ({zp.FLAG_INFO.get(f, ('?',))[0]})" for f in flags) or "none"))
-        elif action == "home":
-            stage.home(timeout_s=args.timeout)
-            print(f"homed: {stage.position_mm():.3f} mm")
-        elif action == "move":
-            if args.by:
-                stage.move_by(args.mm, wait=not args.no_wait)
-            else:
-                stage.move_to(args.mm, wait=not args.no_wait)
-            print(f"{stage.position_mm():.3f} mm")
-        elif action == "pos":
-            print(f"{stage.position_mm():.3f} mm")
-        elif action == "stop":
-            stage.stop()
-            print(f"stopped at {stage.position_mm():.3f} mm")
-        elif action == "estop":
-            stage.estop()
-            print(f"emergency stop at {stage.position_mm():.3f} mm")
-        elif action == "warnings":
-            flags = stage.clear_warnings() if args.clear else stage.warnings()
-            for f in sorted(flags, key=zp.flag_priority):
-                desc, advice = zp.FLAG_INFO.get(f, ("unknown flag", "see the Zaber manual"))
-                print(f"{f}  {desc}: {advice}")
-            if not flags:
-                print("no warning flags")
-    return 0
+    if action == "info":
+        _info(stage, args)
+    elif action == "home":
+        stage.home(timeout_s=args.timeout)
+        print(f"homed: {stage.position_mm():.3f} mm")
+    elif action == "move":
+        if args.by:
+            stage.move_by(args.mm, wait=not args.no_wait)
+        else:
+            stage.move_to(args.mm, wait=not args.no_wait)
+        print(f"{fmt_mm(stage.position_mm())} mm")
+    elif action == "pos":
+        print(f"{stage.position_mm():.3f} mm")
+        if not stage.homed:
+            print(f"mbrig: note: the stage has no reference (WR): this position means nothing until "
+                  f"`mbrig stage home --port {args.port}`", file=sys.stderr)
+    elif action == "stop":
+        stage.stop()
+        print(f"stopped at {stage.position_mm():.3f} mm")
+    elif action == "estop":
+        stage.estop()
+        print(f"emergency stop at {stage.position_mm():.3f} mm")
+    elif action == "warnings":
+        flags = stage.clear_warnings() if args.clear else stage.warnings()
+        for f in sorted(flags, key=zf.flag_priority):
+            print(f"{f}  {zf.describe(f)}: {zf.advice(f)}")
+        if not flags:
+            print("no warning flags")
+
+
+def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
+    from mbrig.capture import zaber_flags as zf
+
+    ident, lim = stage.identity, stage.limits
+    print(f"port        {args.port}")
+    print(f"device      {ident.name}: device id {ident.device_id} (`{ident.extra.get('id_setting', '?')}`)   "
+          f"serial {ident.serial}   firmware {ident.firmware}")
+    print(f"profile     {stage.profile.name}, microstep {ident.microstep_mm * 1e3:.6f} um")
+    print(f"limits      {lim.min_mm:.3f} .. {lim.max_mm:.3f} mm")
+    approach = stage.approach_speed_mm_s()
+    print(f"speed       {stage.maxspeed_mm_s():.3f} mm/s, accel {stage.accel_mm_s2():.1f} mm/s^2, homing "
+          + ("?" if approach is None else f"{approach:.3f} mm/s (limit.approach.maxspeed)"))
+    side = stage.approach
+    print(f"approach    {side['side']}" + (f", overshoot {side['overshoot_mm']:g} mm" if side["overshoot_mm"] else ""))
+    knob = ident.extra.get("knob.enable")
+    print("knob        " + ("not reported" if knob is None else
+                            f"{'on' if knob != '0' else 'off'} at open; off while mbrig holds the port"))
+    print(f"position    {stage.position_mm():.3f} mm ({'homed' if stage.homed else 'NOT homed'})")
+    triggered = stage.home_sensor_triggered()
+    sensor = "" if triggered is None else f"; limit.home.triggered {int(triggered)}"
+    print("reference   " + ("yes (no WR flag)" if stage.check_homed() else
+                            f"NONE (WR): home it with `mbrig stage home --port {args.port}`") + sensor)
+    print("flags       " + zf.format_flags(stage.warnings()))
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -160,7 +215,8 @@ def _simulate(args: argparse.Namespace) -> int:
     try:
         faults = FaultConfig.parse(args.faults, persistent=args.persistent, delay_s=args.delay_s)
         sim = ZaberSimulator(time_scale=args.time_scale, faults=faults, homed=args.homed,
-                             initial_position_mm=args.start_mm)
+                             initial_position_mm=args.start_mm, firmware=args.firmware,
+                             backlash_mm=args.backlash_mm)
     except ValueError as exc:
         raise UsageError(f"stage simulate: {exc}") from exc
     done = threading.Event()
@@ -183,11 +239,13 @@ def _simulate(args: argparse.Namespace) -> int:
                 except OSError as exc:
                     raise UsageError(f"--tcp {args.tcp}: cannot listen there ({exc.strerror}); pick another port") from exc
                 print(f"TCP {bound[0]}:{bound[1]}", flush=True)
-            print(f"simulated {sim.profile.name} (time scale {args.time_scale:g}, faults: {args.faults or 'none'}); "
+            print(f"simulated {sim.profile.name}, firmware {args.firmware} (time scale {args.time_scale:g}, "
+                  f"faults: {args.faults or 'none'}); "
                   "Ctrl-C ends it", file=sys.stderr, flush=True)
             if args.stdin_faults:
-                print("type a fault name and Enter to arm it (stall, limit, encoder, drop_reply, delay_reply, "
-                      "bad_checksum, garbage, disconnect; `clear` disarms all)", file=sys.stderr, flush=True)
+                print("type a fault name and Enter to arm it (stall, limit, encoder, voltage, driver, drop_reply, "
+                      "delay_reply, bad_checksum, garbage, disconnect), `power_cycle`, a flag that stays (FV, FD, WV, "
+                      "WT), or `clear` (disarms all, clears the flags)", file=sys.stderr, flush=True)
                 threading.Thread(target=_read_faults, args=(sim, args.persistent), name="stage-sim-faults",
                                  daemon=True).start()
             while not done.wait(0.5):
@@ -205,6 +263,14 @@ def _read_faults(sim: "ZaberSimulator", persistent: bool) -> None:
             if name == "clear":
                 sim.clear_faults()
                 print("faults cleared", file=sys.stderr, flush=True)
+                continue
+            if name == "power_cycle":
+                sim.power_cycle()
+                print("power cycled: position lost, WR set", file=sys.stderr, flush=True)
+                continue
+            if name in ("FV", "FD", "WV", "WT"):
+                sim.set_condition(name)
+                print(f"{name} set (stays until `clear`)", file=sys.stderr, flush=True)
                 continue
             try:
                 sim.inject(name, persistent=persistent)

@@ -100,6 +100,9 @@ def discover_scenes(session: str | Path) -> list[SceneRef]:
         if missing:
             log.warning("%s: skipping scene, missing %s", sc.path, ", ".join(f"{m}.png" for m in missing))
             continue
+        problem = sc.file_problem()  # upfront, cheap (header and end of each PNG): not when the loader reaches it
+        if problem is not None:
+            raise DatasetError(f"{problem}; re-run `mbrig rectify {session}` (it redoes corrupt scenes)")
         scenes.append(SceneRef(session, sc.name, sc.views["L"], sc.views["R1"], sc.views["R2"], sc.depth))
     if not scenes:
         raise DatasetError(f"{rect}: no complete scene (NNNN/L.png, R1.png, R2.png); run `mbrig rectify {session}`")

@@ -52,6 +52,7 @@ __all__ = [
     "list_images",
     "predict_images",
     "predict_camera",
+    "size_warning",
     "IMAGE_SUFFIXES",
 ]
 
@@ -88,7 +89,7 @@ class LoadedModel:
     @property
     def description(self) -> str:
         """``multi`` or ``single(small)`` etc., with a non-default encoder named."""
-        name = "multi" if self.kind == "multi" else f"single({self.pair})"
+        name = {"multi": "multi", "supervised": "oracle"}.get(self.kind, f"single({self.pair})")
         return name if self.encoder == "vgg" else f"{name}, {self.encoder}"
 
     def baseline_mm(self, geometry: RigGeometry) -> float:
@@ -335,15 +336,57 @@ def _predict_one(loaded: LoadedModel, image_rgb: np.ndarray, out_dir: Path, stem
 def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: str | Path,
                    rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
                    pp: bool = False, size: tuple[int, int] | None = None,
-                   progress: Callable[[Iterator[Any]], Iterator[Any]] | None = None) -> list[PredictionFiles]:
-    """Predict each image file into ``out_dir`` (stems keep the input names)."""
+                   progress: Callable[[Iterator[Any]], Iterator[Any]] | None = None,
+                   failures: list[str] | None = None) -> list[PredictionFiles]:
+    """Predict each image file into ``out_dir`` (stems keep the input names).
+
+    ``failures``: when given, an unreadable image is skipped (one WARNING line) and its
+    ``"PATH: why"`` appended there, so a folder goes on past it; else it raises. Without a
+    ``rectifier``, an image whose size is far from the training size is warned about once per size
+    (:func:`size_warning`)."""
     out_dir = Path(out_dir)
     results = []
+    warned: set[tuple[int, int]] = set()
     it: Any = images if progress is None else progress(iter(images))
     for p in it:
         p = Path(p)
-        results.append(_predict_one(loaded, read_rgb(p), out_dir, p.stem, rectifier, geometry, pp, size))
+        try:
+            image = read_rgb(p)
+        except DatasetError as exc:
+            if failures is None:
+                raise
+            failures.append(str(exc))
+            log.warning("skipped %s", exc)
+            continue
+        if rectifier is None and image.shape[:2] not in warned:
+            warned.add(image.shape[:2])
+            message = size_warning(image.shape[:2], loaded, geometry)
+            if message:
+                log.warning("%s: %s", p, message)
+        results.append(_predict_one(loaded, image, out_dir, p.stem, rectifier, geometry, pp, size))
     return results
+
+
+def size_warning(image_hw: tuple[int, int], loaded: LoadedModel, geometry: RigGeometry | None = None,
+                 factor: float = 1.5, aspect_tol: float = 0.1) -> str | None:
+    """Why an already-rectified input of ``image_hw`` (H, W) is suspect, or None: a side more than
+    ``factor`` times larger or smaller than the training size (or the rig's rectified width), or
+    an aspect ratio off by more than ``aspect_tol`` (relative). Depth from such an image is not
+    metric: give raw images with --calib rig.json, or views rectified at the training size."""
+    h, w = int(image_hw[0]), int(image_hw[1])
+    ref = loaded.input_size
+    if ref is None and geometry is not None and getattr(geometry, "width_px", None):
+        ref = (h * geometry.width_px / max(w, 1), geometry.width_px)
+    if ref is None or h <= 0 or w <= 0:
+        return None
+    rh, rw = float(ref[0]), float(ref[1])
+    far = max(w / rw, rw / w, h / rh, rh / h) > factor
+    aspect = abs((w / h) / (rw / rh) - 1.0) > aspect_tol
+    if not (far or aspect):
+        return None
+    return (f"image is {w}x{h} px, the model was trained at {rw:.0f}x{rh:.0f}: without --calib the input must be "
+            "rectified at that size, so disparity and depth from it are not to be trusted (give raw images with "
+            "--calib rig.json)")
 
 
 def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames: int = 1,

@@ -11,10 +11,16 @@ Example ``board.toml``::
 
 Board coordinates are in metres in the board frame (x along the columns, y along the rows,
 z into the board), origin at the outer chessboard corner, as OpenCV's ``getObjPoints``.
+
+Every spec is checked when it is made (:func:`check_board_fields`): whole square counts of at
+least 3, finite positive sizes with the marker smaller than the square, a predefined ArUco
+dictionary (``cv2.aruco.DICT_*``) with a marker for each white square, ``legacy`` true or false.
+A failure is one line naming the field (and the file, from :func:`load_board_spec`).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,7 +31,11 @@ import numpy as np
 from mbrig.formats.errors import BoardSpecError
 from mbrig.fileio import parse_toml_or_json
 
-__all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD"]
+__all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD", "MIN_SQUARES",
+           "check_board_fields", "predefined_dictionaries"]
+
+#: the fewest squares along either side of a board
+MIN_SQUARES = 3
 
 
 @dataclass(frozen=True)
@@ -40,20 +50,7 @@ class BoardSpec:
     legacy: bool = False
 
     def __post_init__(self) -> None:
-        if self.squares_x < 3 or self.squares_y < 3:
-            raise BoardSpecError(f"board needs at least 3x3 squares, got {self.squares_x}x{self.squares_y}")
-        if not (0 < self.marker_mm < self.square_mm):
-            raise BoardSpecError(
-                f"marker_mm ({self.marker_mm}) must be positive and smaller than square_mm ({self.square_mm})"
-            )
-        import cv2
-
-        if not hasattr(cv2.aruco, self.dictionary):
-            raise BoardSpecError(f"unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_5X5_1000, DICT_4X4_1000)")
-        n_markers = (self.squares_x * self.squares_y) // 2
-        size = int(self.dictionary.rsplit("_", 1)[-1]) if self.dictionary.rsplit("_", 1)[-1].isdigit() else None
-        if size is not None and n_markers > size:
-            raise BoardSpecError(f"a {self.squares_x}x{self.squares_y} board needs {n_markers} markers; {self.dictionary} has {size}")
+        check_board_fields(self.squares_x, self.squares_y, self.square_mm, self.marker_mm, self.dictionary, self.legacy)
 
     @property
     def square_m(self) -> float:
@@ -95,6 +92,54 @@ class BoardSpec:
         return asdict(self)
 
 
+def predefined_dictionaries() -> dict[str, int]:
+    """The predefined ArUco dictionaries of this OpenCV: name -> number of markers."""
+    import cv2
+
+    out: dict[str, int] = {}
+    for name in dir(cv2.aruco):
+        if name.startswith("DICT_") and isinstance(getattr(cv2.aruco, name), int):
+            try:
+                out[name] = int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
+            except cv2.error:
+                continue
+    return out
+
+
+def _check_count(name: str, v: Any) -> None:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise BoardSpecError(f"{name}: expected a whole number of squares, got {v!r}")
+    if v < MIN_SQUARES:
+        raise BoardSpecError(f"{name}: a board needs at least {MIN_SQUARES} squares along each side, got {v}")
+
+
+def _check_length(name: str, v: Any) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise BoardSpecError(f"{name}: expected a finite positive length in mm, got {v!r}")
+
+
+def check_board_fields(squares_x: Any, squares_y: Any, square_mm: Any, marker_mm: Any, dictionary: Any, legacy: Any) -> None:
+    """The board spec's rules (one :class:`BoardSpecError` line naming the field): whole square
+    counts >= :data:`MIN_SQUARES`, finite positive sizes with the marker smaller than the square,
+    a predefined ArUco dictionary with a marker for every white square, and a bool ``legacy``."""
+    _check_count("squares_x", squares_x)
+    _check_count("squares_y", squares_y)
+    _check_length("square_mm", square_mm)
+    _check_length("marker_mm", marker_mm)
+    if not marker_mm < square_mm:
+        raise BoardSpecError(f"marker_mm: {marker_mm} must be smaller than square_mm ({square_mm})")
+    if not isinstance(legacy, bool):
+        raise BoardSpecError(f"legacy: expected true or false, got {legacy!r}")
+    known = predefined_dictionaries()
+    if not isinstance(dictionary, str) or dictionary not in known:
+        raise BoardSpecError(f"dictionary: {dictionary!r} is not a predefined ArUco dictionary "
+                             "(e.g. DICT_5X5_1000, DICT_4X4_1000, DICT_ARUCO_ORIGINAL)")
+    n_markers = (squares_x * squares_y) // 2
+    if n_markers > known[dictionary]:
+        raise BoardSpecError(f"dictionary: a {squares_x}x{squares_y} board needs {n_markers} markers; "
+                             f"{dictionary} has {known[dictionary]}: use fewer squares or a larger dictionary")
+
+
 DEFAULT_BOARD = BoardSpec()
 
 
@@ -109,8 +154,10 @@ def load_board_spec(path: str | os.PathLike[str]) -> BoardSpec:
         data = parse_toml_or_json(text, path)
     except Exception as exc:  # tomllib.TOMLDecodeError, json.JSONDecodeError
         raise BoardSpecError(f"{path}: not valid {path.suffix.lstrip('.').upper() or 'TOML'}: {exc}") from exc
-    if "board" in data and isinstance(data["board"], dict):
+    if isinstance(data, dict) and "board" in data and isinstance(data["board"], dict):
         data = data["board"]
+    if not isinstance(data, dict):
+        raise BoardSpecError(f"{path}: expected a table of board fields, got {type(data).__name__}")
     known = set(BoardSpec.__dataclass_fields__)
     unknown = sorted(set(data) - known)
     if unknown:

@@ -42,6 +42,8 @@ __all__ = [
     "decode_depth_mm",
     "RectifiedScene",
     "RectifiedSet",
+    "png_problem",
+    "png_decodes",
 ]
 
 log = logging.getLogger(__name__)
@@ -86,6 +88,50 @@ def decode_depth_mm(mm: np.ndarray) -> np.ndarray:
     return np.asarray(mm).astype(np.float32) / 1000.0
 
 
+# ----------------------------------------------------------------------------------- PNG check
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def png_problem(path: str | os.PathLike[str], size: tuple[int, int] | None = None) -> str | None:
+    """What is wrong with a PNG file, cheaply (its first 33 and last 12 bytes: the signature, the
+    IHDR chunk and the closing IEND chunk; a truncated or overwritten file fails), or None.
+
+    ``size`` (w, h): the size its IHDR must give."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(33)
+            f.seek(0, os.SEEK_END)
+            n = f.tell()
+            f.seek(max(0, n - 12))
+            tail = f.read(12)
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror})"
+    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return "not a PNG file (bad header)"
+    if tail != _PNG_IEND:
+        return "truncated or corrupt PNG (no IEND chunk at the end)"
+    w, h = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if size is not None and (w, h) != tuple(size):
+        return f"{w}x{h} px, expected {size[0]}x{size[1]}"
+    return None
+
+
+def png_decodes(path: str | os.PathLike[str], size: tuple[int, int] | None = None) -> bool:
+    """Whether a PNG file decodes whole (every chunk's CRC checked) to ``size`` (w, h) when given."""
+    import cv2
+
+    if png_problem(path, size) is not None:
+        return False
+    try:
+        data = np.fromfile(os.fspath(path), np.uint8)
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except (OSError, cv2.error):
+        return False
+    return img is not None and (size is None or (img.shape[1], img.shape[0]) == tuple(size))
+
+
 # ----------------------------------------------------------------------------------- the set
 
 @dataclass(frozen=True)
@@ -101,6 +147,20 @@ class RectifiedScene:
     def missing(self) -> list[str]:
         """The view names whose file is not there (empty for a complete scene)."""
         return [v for v, p in self.views.items() if not p.is_file()]
+
+    def file_problem(self) -> str | None:
+        """``"PATH: what is wrong"`` for the first view or depth file that fails the cheap PNG
+        check (:func:`png_problem`; all of one size), or None."""
+        size = None
+        for p in [*self.views.values(), *([self.depth] if self.depth is not None else [])]:
+            problem = png_problem(p, size)
+            if problem is not None:
+                return f"{p}: {problem}"
+            if size is None:
+                with open(p, "rb") as f:
+                    head = f.read(24)
+                size = (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"))
+        return None
 
 
 class RectifiedSet:

@@ -13,7 +13,9 @@
   ``K_rect`` is that of the flipped images), ``rect_size`` [w, h], ``mirrored``;
 * ``quality``: the figures of the intrinsics and stage calibrations.
 
-This module is the one reader (:func:`load_rig`, :func:`rig_from_dict`) and the one writer
+Every field is checked on reading (:mod:`mbrig.formats.rigcheck`: shapes, finiteness, positive
+sizes, orthonormal rotations, one baseline per view after L, the version); a failure is one line
+naming the file and the field. This module is the one reader (:func:`load_rig`, :func:`rig_from_dict`) and the one writer
 (:func:`save_rig`) of ``rig.json``. A file without ``"format"`` (what the previous mbrig wrote for
 virtual-rig and layered training sets, a hand-written rig dict, a checkpoint's ``rig`` entry) is
 version 0: :func:`migrate_rig_dict` turns it into the current fields, once, with its documented
@@ -34,6 +36,7 @@ import numpy as np
 
 from mbrig.formats.errors import RigFileError
 from mbrig.formats.rectified import RECTIFIED_DIR
+from mbrig.formats.rigcheck import check_rig_fields
 from mbrig.fileio import atomic_write_json, atomic_write_text
 
 __all__ = ["RIG_FILE", "RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "migrate_rig_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
@@ -169,7 +172,9 @@ def rig_from_dict(data: Any, path: str | os.PathLike[str] = RIG_FILE, require_ca
     if not isinstance(data, Mapping) or data.get("format") != RIG_FORMAT:
         raise RigFileError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\")")
     version = data.get("version")
-    if not isinstance(version, int) or version > RIG_VERSION:
+    if isinstance(version, bool) or not isinstance(version, int) or version < 0:
+        raise RigFileError(f"{path}: version: {version!r} is not a rig file version (a non-negative integer); recalibrate to rewrite it")
+    if version > RIG_VERSION:
         raise RigFileError(f"{path}: rig file version {version!r}; this mbrig reads up to version {RIG_VERSION}: upgrade mbrig")
     known = set(Rig.__dataclass_fields__)  # "format" and unknown keys dropped
     data = {k: v for k, v in data.items() if k in known}
@@ -178,6 +183,7 @@ def rig_from_dict(data: Any, path: str | os.PathLike[str] = RIG_FILE, require_ca
         if version == 0:
             raise RigFileError(f"{path}: not an mbrig rig file (no \"format\": \"{RIG_FORMAT}\", and no {', '.join(missing)})")
         raise RigFileError(f"{path}: malformed rig file (no {', '.join(missing)}); recalibrate to rewrite it")
+    check_rig_fields(data, path)
     try:
         rig = Rig(**data)
         K = rig.K_array if rig.K is not None else None

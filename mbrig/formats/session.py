@@ -17,7 +17,10 @@ Layout (see docs/capture.md for an example of every JSON file)::
 
 A journal line is ``{"kind": "scene"|"intrinsics"|"stage", "id": N, "files": [{"path", "sha256",
 ...}], ...}``; a ``{"kind": "discard", "of": KIND, "id": N}`` line retracts an earlier one (the
-lab mode's redo). A torn last line (a crash mid-write) is ignored.
+lab mode's redo). A torn last line (a crash mid-write) is ignored. A line that parses but breaks
+the rules of :mod:`mbrig.formats.session_rules` (a path outside the session, an id that is not a
+non-negative integer, ``files`` that is not a list) is refused with one line naming the file and
+the line, as is a session.json or meta.json that breaks them.
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ from mbrig.formats.errors import SessionFormatError
 from mbrig.formats.rectified import RECTIFIED_DIR, RectifiedSet
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session_check import CheckReport, Problem, aside_name, check_session
-from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir
+from mbrig.formats.session_rules import check_journal_entry, check_meta, check_session_info
+from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, remove_stale_temps
 
 __all__ = [
     "SESSION_FILE",
@@ -144,11 +148,12 @@ class SessionFolder:
     def session_info(self) -> dict[str, Any]:
         """session.json as a dict; :class:`SessionFormatError` if it is missing or unreadable."""
         try:
-            return json.loads(self.session_json.read_text())
+            info = json.loads(self.session_json.read_text())
         except FileNotFoundError:
             raise SessionFormatError(f"{self.path}: not a session folder (no session.json); capture into it first") from None
         except (OSError, ValueError) as exc:
             raise SessionFormatError(f"{self.session_json}: unreadable ({exc}); restore it from a backup") from None
+        return check_session_info(info, self.session_json)
 
     @property
     def positions_mm(self) -> tuple[float, ...]:
@@ -213,12 +218,16 @@ class SessionFolder:
             return None
         cache = self._journal_cache
         if cache is None or cache[0] != data:
-            cache = self._journal_cache = (data, *self._parse_journal(data), {})
+            parsed = self._parse_journal(data)
+            for entry, n in zip(parsed[0], parsed[3]):  # a line that parses must obey the rules
+                check_journal_entry(entry, self.path, f"{self.journal_path} line {n}")
+            cache = self._journal_cache = (data, *parsed[:3], {})
         return cache
 
     @staticmethod
-    def _parse_journal(data: bytes) -> tuple[list[dict[str, Any]], list[int], int]:
+    def _parse_journal(data: bytes) -> tuple[list[dict[str, Any]], list[int], int, list[int]]:
         entries: list[dict[str, Any]] = []
+        numbers: list[int] = []  # the line number of each entry
         bad: list[int] = []
         last = 0
         for n, raw in enumerate(data.split(b"\n"), start=1):
@@ -233,7 +242,8 @@ class SessionFolder:
                 bad.append(n)
                 continue
             entries.append(entry)
-        return entries, bad, last
+            numbers.append(n)
+        return entries, bad, last, numbers
 
     def append_journal(self, entry: dict[str, Any]) -> None:
         """Append one entry as one fsynced line (call only once every file it names is on disk).
@@ -300,9 +310,17 @@ class SessionFolder:
         """Ground-truth depth files of ``scene`` (virtual rig only; empty on the real rig)."""
         return self._files("scene", scene, "depth", ".npy")
 
+    def _meta(self, directory: Path) -> dict[str, Any]:
+        path = self.meta_path(directory)
+        try:
+            meta = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise SessionFormatError(f"{path}: unreadable ({exc}); run `mbrig session check {self.path}`") from None
+        return check_meta(meta, directory, path)
+
     def scene_meta(self, scene: int) -> dict[str, Any]:
         self._entry("scene", scene)
-        return json.loads(self.meta_path(self.scene_dir(scene)).read_text())
+        return self._meta(self.scene_dir(scene))
 
     def intrinsics_images(self) -> list[Path]:
         return [self.path / e["files"][0]["path"] for e in self.completed_entries("intrinsics").values()]
@@ -315,7 +333,7 @@ class SessionFolder:
 
     def stage_meta(self, capture: int) -> dict[str, Any]:
         self._entry("stage", capture)
-        return json.loads(self.meta_path(self.stage_dir(capture)).read_text())
+        return self._meta(self.stage_dir(capture))
 
     # -- recovery --------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -324,10 +342,12 @@ class SessionFolder:
 
         An aborted start leaves no trace: when nothing but the lock file is in the folder at the
         end (an error before session.json was written), the lock file is removed again, and the
-        folder too if this call created it."""
+        folder too if this call created it. A lock file this call created is removed at the end in
+        any case (still held then), so a refused run leaves an existing session as it was."""
         created = not self.path.exists()
         self.path.mkdir(parents=True, exist_ok=True)
         lock_file = self.path / ".lock"
+        lock_existed = lock_file.exists()
         fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             try:
@@ -338,6 +358,8 @@ class SessionFolder:
                 yield
             finally:
                 self._remove_empty_start(lock_file, created)
+                if not lock_existed:
+                    lock_file.unlink(missing_ok=True)
         finally:
             os.close(fd)
 
@@ -369,6 +391,7 @@ class SessionFolder:
         """Move aside every capture folder or file the journal does not list, and delete
         leftover temporary files; returns where things were moved."""
         moved: list[Path] = []
+        remove_stale_temps(self.path, "session")
         done = {k: set(self.completed(k)) for k in KINDS}
         # a redo's discard is journaled before its folder moves: a crash in between leaves a
         # folder whose last journal word is that discard
@@ -382,9 +405,6 @@ class SessionFolder:
             if not parent.is_dir():
                 continue
             for p in sorted(parent.iterdir()):
-                if p.name.startswith(".") and p.name.endswith(".tmp"):
-                    p.unlink()
-                    continue
                 stem = p.name if is_dir else p.name.split(".")[0]
                 if not stem.isdigit() or (p.is_dir() != is_dir):
                     continue

@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mbrig.fileio import sha256_bytes, sha256_file
+from mbrig.fileio import find_stale_temps, sha256_bytes, sha256_file
 
 if TYPE_CHECKING:
     from mbrig.formats.session import SessionFolder
@@ -127,6 +127,7 @@ class CheckReport:
     aside: list[str] = field(default_factory=list)  # every name under incomplete/
     aside_entries: list[AsideEntry] = field(default_factory=list)
     unfinished: list[str] = field(default_factory=list)  # what an interruption left to capture
+    stale_temps: list[str] = field(default_factory=list)  # temporary files a killed write left
 
     @property
     def ok(self) -> bool:
@@ -184,6 +185,10 @@ class CheckReport:
             out.append("  a torn journal line (power lost while it was written) is ignored: that capture was not counted")
         if any(p.what == "unjournaled" for p in self.problems):
             out.append("  folders not in the journal are unfinished captures: `mbrig capture ... --resume` moves them aside and goes on")
+        if self.stale_temps:
+            shown = ", ".join(self.stale_temps[:4]) + (f" and {len(self.stale_temps) - 4} more" if len(self.stale_temps) > 4 else "")
+            out.append(f"  {len(self.stale_temps)} stale temporary file(s) left by an interrupted write: {shown} "
+                       "(harmless; the next --resume or rerun removes them)")
         if self.unfinished:
             out.append("  the session was interrupted: " + "; ".join(self.unfinished)
                        + ": run the same `mbrig capture ...` with --resume to finish it")
@@ -203,6 +208,7 @@ class CheckReport:
             "redone": [asdict(e) for e in self.redos],
             "interrupted": [asdict(e) for e in self.interruptions],
             "unfinished": self.unfinished,
+            "stale_temps": self.stale_temps,
         }
 
 
@@ -275,6 +281,7 @@ def check_session(folder: "SessionFolder", decode: bool = True,
     for e in (e for key, e in latest.items() if key not in left):
         what = "discarded for a redo" if e.intended else "interrupted"
         report.unfinished.append(f"{e.kind} {e.id:04d} was {what} and not captured again")
+    report.stale_temps = [folder.rel(p) for p in find_stale_temps(folder.path)]
     if bad_lines and last_line in bad_lines:
         report.unfinished.append("the journal's last line is torn (power lost while a capture was journaled)")
     plan_count = (info.get("plan") or {}).get("count")

@@ -18,54 +18,32 @@ never clears WR.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.sim.zaber.motion import Motion, plan_phases, stop_phases
 from mbrig.capture.zaber_profile import StageProfile
+from mbrig.sim.zaber.motion import Motion, plan_phases, stop_phases
+from mbrig.sim.zaber.settings import WRITABLE, SimIdentity, axis_settings, device_settings, help_lines, initial_settings
 
-__all__ = ["SimDevice", "SimIdentity", "MOTION_FAULTS", "REPLY_FAULTS", "ALL_FAULTS"]
+__all__ = ["SimDevice", "SimIdentity", "MOTION_FAULTS", "REPLY_FAULTS", "ALL_FAULTS", "DRIVER_FAULTS", "KNOWN_FAULTS",
+           "CONDITIONS"]
 
 log = logging.getLogger(__name__)
 
-MOTION_FAULTS = ("stall", "limit", "encoder", "disconnect")
+MOTION_FAULTS = ("stall", "limit", "encoder", "disconnect", "short")
+#: the ``short`` fault ends a move IDLE this many microsteps short of its target, with no flag
+SHORT_FAULT_USTEPS = 50
 REPLY_FAULTS = ("drop_reply", "delay_reply", "bad_checksum", "garbage")
-ALL_FAULTS = MOTION_FAULTS + REPLY_FAULTS
-_FAULT_FLAG = {"stall": "FS", "limit": "WL", "encoder": "FQ"}
-
-
-@dataclass(frozen=True)
-class SimIdentity:
-    """What the simulated device answers to the identification settings (placeholders, not
-    Zaber's catalogue numbers)."""
-
-    address: int = 1
-    device_id: int = 50999
-    serial: int = 123456
-    version: str = "7.38"
-    build: int = 17853
-    peripheral_id: int = 0
-    peripheral_serial: int = 0
-
-
-_DEVICE_SETTINGS = (
-    "deviceid", "system.serial", "version", "version.build", "device.hw.modified", "system.axiscount",
-    "comm.packet.size.max", "comm.command.packets.max", "comm.word.size.max", "get.settings.max",
-    "comm.alert", "comm.checksum",
-)
-_AXIS_SETTINGS = (
-    "resolution", "peripheralid", "peripheral.serial", "peripheral.hw.modified", "limit.min", "limit.max",
-    "maxspeed", "accel", "pos", "limit.home.triggered",
-)
-_WRITABLE = {"comm.alert", "comm.checksum", "maxspeed", "accel", "limit.min", "limit.max", "pos"}
-_HELP = (
-    "COMMANDS: (empty) home move abs|rel|min|max stop estop get set warnings help",
-    "SETTINGS: " + " ".join(_DEVICE_SETTINGS),
-    "AXIS SETTINGS: " + " ".join(_AXIS_SETTINGS),
-)
+ALL_FAULTS = MOTION_FAULTS + REPLY_FAULTS  # faults that fire and are gone
+#: Motion faults whose flag stays (the driver turns off) until :meth:`SimDevice.clear_condition`.
+DRIVER_FAULTS = ("voltage", "driver")
+KNOWN_FAULTS = ALL_FAULTS + DRIVER_FAULTS
+_FAULT_FLAG = {"stall": "FS", "limit": "WL", "encoder": "FQ", "voltage": "FV", "driver": "FD"}
+#: Flags that stay until their condition clears (``warnings clear`` does not remove them).
+CONDITIONS = ("WV", "WT", "FD", "FV")
 
 
 class SimDevice:
@@ -74,7 +52,8 @@ class SimDevice:
     def __init__(self, profile: StageProfile, *, identity: SimIdentity = SimIdentity(), time_scale: float = 1.0,
                  homed: bool = False, initial_position_mm: float = 12.5, maxspeed_mm_s: float | None = None,
                  accel_mm_s2: float | None = None, fault_at_fraction: float = 0.5,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, firmware: int = 7, backlash_mm: float = 0.0,
+                 approach_mm_s: float | None = None) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale {time_scale} must be > 0")
         if not 0.0 < fault_at_fraction < 1.0:
@@ -94,17 +73,16 @@ class SimDevice:
         x0 = initial_position_mm / self._ustep_mm
         if not 0 <= x0 <= travel:
             raise ValueError(f"initial_position_mm {initial_position_mm} is outside the travel 0..{profile.travel_mm}")
-        self._settings: dict[str, int | str] = {
-            "deviceid": identity.device_id, "system.serial": identity.serial, "version": identity.version,
-            "version.build": identity.build, "device.hw.modified": 0, "system.axiscount": 1,
-            "comm.packet.size.max": 80, "comm.command.packets.max": 1, "comm.word.size.max": 16,
-            "get.settings.max": 16, "comm.alert": 0, "comm.checksum": 0,
-            "resolution": profile.default_resolution, "peripheralid": identity.peripheral_id,
-            "peripheral.serial": identity.peripheral_serial, "peripheral.hw.modified": 0,
-            "limit.min": 0, "limit.max": travel,
-            "maxspeed": zp.speed_to_data(vmax), "accel": max(1, zp.accel_to_data(amax)),
-        }
+        if not backlash_mm >= 0:
+            raise ValueError(f"backlash_mm {backlash_mm} must be >= 0")
+        self.firmware = firmware
+        self._device_names = device_settings(firmware)
+        self._axis_names = axis_settings(firmware)
+        approach = (approach_mm_s or profile.default_maxspeed_mm_s / 5) / self._ustep_mm
+        self._settings = initial_settings(profile, identity, firmware, vmax, amax, approach)
+        self._backlash = backlash_mm / self._ustep_mm
         self._x = float(x0)
+        self._c = float(x0)  # the carriage: within [motor - backlash, motor], pushed by the motor
         self._offset = 0.0 if homed else float(x0)
         self._homed = homed
         self._home_triggered = homed  # limit.home.triggered: 1 once a `home` found the sensor (not `set pos`)
@@ -114,6 +92,8 @@ class SimDevice:
         self._alerts: list[str] = []
         self._disconnect = False
         self._armed: dict[str, tuple[int, str]] = {}  # fault -> (shots left, -1 = forever; match)
+        self._conditions: set[str] = set()  # persistent flags (CONDITIONS) until clear_condition()
+        self.power_cycles = 0
 
     # ----- what other simulated devices read ---------------------------------------------
     def now(self) -> float:
@@ -121,11 +101,17 @@ class SimDevice:
         return (self._clock() - self._t_origin) * self.time_scale
 
     def true_position_mm(self) -> float:
+        """Where the carriage is (the motor's position less the backlash taken up)."""
         with self._lock:
             self._update(self.now())
             if self._motion is None:
-                return self._x * self._ustep_mm
-            return self._motion.state_at(self.now())[0] * self._ustep_mm
+                return self._c * self._ustep_mm
+            return self._carriage(self._motion.state_at(self.now())[0]) * self._ustep_mm
+
+    def _carriage(self, motor: float) -> float:
+        """The carriage once the motor is at ``motor``: pushed from below it lags by the
+        backlash, pushed from above it follows exactly (homing loads it that way)."""
+        return min(max(self._c, motor - self._backlash), motor)
 
     def is_moving(self) -> bool:
         with self._lock:
@@ -140,14 +126,56 @@ class SimDevice:
     def flags(self) -> frozenset[str]:
         with self._lock:
             self._update(self.now())
-            return frozenset(self._flags)
+            return frozenset(self._flags | self._conditions)
+
+    # ----- conditions, power ----------------------------------------------------------------
+    def set_condition(self, flag: str) -> None:
+        """Raise a persistent flag (WV, WT, FD, FV) until :meth:`clear_condition`; FD/FV turn the
+        driver off, so a move in progress stops at once."""
+        if flag not in CONDITIONS:
+            raise ValueError(f"unknown condition {flag!r}; choose from {', '.join(CONDITIONS)}")
+        with self._lock:
+            now = self.now()
+            self._update(now)
+            self._conditions.add(flag)
+            if flag.startswith("F") and self._motion is not None:
+                self._halt(self._motion.state_at(now)[0])
+
+    def clear_condition(self, flag: str | None = None) -> None:
+        """The condition behind ``flag`` (None: all) is gone: its flag clears."""
+        with self._lock:
+            if flag is None:
+                self._conditions.clear()
+            else:
+                self._conditions.discard(flag)
+
+    def power_cycle(self) -> None:
+        """Power lost and back: the motion stops where it is, the position counter restarts at 0
+        wherever the carriage is, WR is set, ``limit.home.triggered`` is 0 (settings are kept)."""
+        with self._lock:
+            now = self.now()
+            self._update(now)
+            if self._motion is not None:
+                self._halt(self._motion.state_at(now)[0])
+            self._offset = self._x
+            self._homed = self._home_triggered = False
+            self._flags = {"WR"}
+            self._alerts.clear()
+            self.power_cycles += 1
+            log.info("simulated power cycle at %.4f mm", self._c * self._ustep_mm)
+
+    def _halt(self, x: float) -> None:
+        self._x = x
+        self._c = self._carriage(x)
+        self._motion = None
+        self._event = None
 
     # ----- faults ---------------------------------------------------------------------------
     def arm(self, fault: str, *, shots: int = 1, match: str = "") -> None:
         """Arm ``fault`` for the next ``shots`` eligible events (-1: every one). Motion faults fire
         during the next move; reply faults on the next reply (to a command starting with ``match``)."""
-        if fault not in ALL_FAULTS:
-            raise ValueError(f"unknown fault {fault!r}; choose from {', '.join(ALL_FAULTS)}")
+        if fault not in KNOWN_FAULTS:
+            raise ValueError(f"unknown fault {fault!r}; choose from {', '.join(KNOWN_FAULTS)}")
         with self._lock:
             self._armed[fault] = (shots, match)
 
@@ -204,29 +232,33 @@ class SimDevice:
             self._event = None
             if kind == "disconnect":
                 self._disconnect = True
+            elif kind == "short":  # IDLE, short of the target, no flag: only the position tells
+                self._halt(m.target - math.copysign(SHORT_FAULT_USTEPS, m.target - m.x0))
+                log.info("simulated short move: stopped %d microsteps short", SHORT_FAULT_USTEPS)
+                self._alert()
+                return
             else:
                 x, _ = m.state_at(t_ev)
-                self._x = x
-                self._motion = None
-                self._flags.add(_FAULT_FLAG[kind])
+                self._halt(x)
+                flag = _FAULT_FLAG[kind]
+                (self._conditions if flag in CONDITIONS else self._flags).add(flag)
                 log.info("simulated %s fault at %.4f mm", kind, x * self._ustep_mm)
                 self._alert()
                 return
         if now >= m.end:
-            self._x = m.target
-            self._motion = None
+            self._halt(m.target)
             if m.kind == "home":  # as the manual says: position reset, limit.home.triggered 1, WR cleared
                 self._offset = 0.0
                 self._homed = True
                 self._home_triggered = True
-                self._flags.discard("WR")
+                self._flags -= {"WR", "WH"}
             if m.end_flag:
                 self._flags.add(m.end_flag)
             self._alert()
 
     def _alert(self) -> None:
         if int(self._settings["comm.alert"]):
-            self._alerts.append(zp.format_alert(self.identity.address, 1, False, zp.highest_flag(self._flags), "",
+            self._alerts.append(zp.format_alert(self.identity.address, 1, False, zp.highest_flag(self._flags | self._conditions), "",
                                                 bool(int(self._settings["comm.checksum"]))))
 
     # ----- motion ------------------------------------------------------------------------------
@@ -241,18 +273,26 @@ class SimDevice:
     def _amax(self) -> float:
         return zp.data_to_accel(int(self._settings["accel"]))
 
+    def _approach_speed(self) -> float:
+        """``limit.approach.maxspeed`` in microsteps/s: the speed a ``home`` runs at here."""
+        return zp.data_to_speed(int(self._settings["limit.approach.maxspeed"]))
+
     def _start(self, now: float, target_phys: float, kind: str, end_flag: str = "", fault_text: str = "") -> None:
         x, v = self._state(now)
         if self._motion is not None:
             self._flags.add("NI")  # a new movement interrupts the current one
-        phases = plan_phases(x, v, target_phys, self._vmax(), self._amax())
+            self._c = self._carriage(x)
+        if self._conditions & {"FD", "FV"}:  # the driver is off: the command is taken, nothing moves
+            return
+        vmax = self._vmax() if kind != "home" else min(self._vmax(), self._approach_speed())
+        phases = plan_phases(x, v, target_phys, vmax, self._amax())
         self._motion = Motion(now, x, v, tuple(phases), target_phys, kind, end_flag)
         self._event = None
         if not phases:
             self._x = target_phys
             self._update(now)
             return
-        fault = self._take(MOTION_FAULTS, fault_text) if kind == "move" else None
+        fault = self._take(MOTION_FAULTS + DRIVER_FAULTS, fault_text) if kind == "move" else None
         if fault is not None:
             self._event = (now + self.fault_at_fraction * self._motion.duration, fault)
 
@@ -263,10 +303,10 @@ class SimDevice:
         self._flags.add("NI")
         self._event = None
         if emergency:
-            self._x = x
-            self._motion = None
+            self._halt(x)
             self._alert()
             return
+        self._c = self._carriage(x)
         phases = stop_phases(v, self._amax())
         duration = sum(t for t, _ in phases)
         end_x = x + v * duration / 2  # the stopping distance v^2 / (2a), along v
@@ -292,7 +332,7 @@ class SimDevice:
             self._update(now)
             csum = bool(int(self._settings["comm.checksum"]))
             busy = self._motion is not None
-            flag = zp.highest_flag(self._flags)
+            flag = zp.highest_flag(self._flags | self._conditions)
             addr, axis, mid = self.identity.address, cmd.axis, cmd.msg_id
             header = len(zp.format_reply(addr, axis, mid, ok, busy, flag, "", True)) + 1
             packets = zp.split_data(data, int(self._settings["comm.packet.size.max"]) - header)
@@ -316,12 +356,12 @@ class SimDevice:
         if head == "warnings":
             if args not in ([], ["clear"]):
                 return False, "BADDATA", []
-            listed = sorted(self._flags, key=zp.flag_priority)
-            if args == ["clear"]:
-                self._flags &= {"WR"} if not self._homed else set()
+            listed = sorted(self._flags | self._conditions, key=zp.flag_priority)
+            if args == ["clear"]:  # WR/WH go only with a reference; conditions only when they clear
+                self._flags &= {"WR", "WH"}
             return True, " ".join([f"{len(listed):02d}", *listed]), []
         if head == "help":
-            return True, "0", list(_HELP)
+            return True, "0", list(help_lines(self.firmware))
         if head == "home":
             if args:
                 return False, "BADDATA", []
@@ -370,9 +410,9 @@ class SimDevice:
         return True, "0", []
 
     def _setting_scope_error(self, axis: int, name: str) -> str | None:
-        if name in _DEVICE_SETTINGS:
+        if name in self._device_names:
             return "DEVICEONLY" if axis != 0 else None
-        if name in _AXIS_SETTINGS:
+        if name in self._axis_names:
             return None
         return "BADCOMMAND"
 
@@ -402,15 +442,15 @@ class SimDevice:
         err = self._setting_scope_error(axis, name)
         if err:
             return False, err, []
-        if name not in _WRITABLE:
+        if name not in WRITABLE:
             return False, "BADCOMMAND", []
         try:
             value = int(raw)
         except ValueError:
             return False, "BADDATA", []
-        if name in ("comm.alert", "comm.checksum") and value not in (0, 1):
+        if name in ("comm.alert", "comm.checksum", "knob.enable") and value not in (0, 1):
             return False, "BADDATA", []
-        if name == "maxspeed":
+        if name in ("maxspeed", "limit.approach.maxspeed"):
             vmax_data = zp.speed_to_data(self.profile.max_speed_mm_s / self._ustep_mm)
             if not 1 <= value <= vmax_data:
                 return False, "BADDATA", []
@@ -422,6 +462,8 @@ class SimDevice:
             if self._motion is not None:
                 return False, "BADDATA", []
             self._offset = self._x - value
+            if not self._home_triggered:  # a reference without homing: WH (zaber-motion: device not homed)
+                self._flags.add("WH")
             self._homed = True
             self._flags.discard("WR")
             return True, "0", []

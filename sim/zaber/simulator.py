@@ -6,9 +6,17 @@
         with ZaberStage(url) as stage: ...
         sim.true_position_mm(); sim.is_moving()   # for the virtual camera (any thread)
         sim.inject("stall")                       # the next move stalls half way
+        sim.power_cycle()                         # position lost, WR set (the carriage stays)
+        sim.set_condition("WV"); sim.clear_condition("WV")   # a persistent flag until it clears
+
+``firmware`` (7 or 6) decides the setting names it answers (``device.id`` or ``deviceid``, ...);
+``backlash_mm`` models the play of the lead screw (approached from below, the carriage stops
+short by that much; from above, where homing loads it, it lands exactly).
 
 Faults (:data:`ALL_FAULTS`): ``stall`` (FS, stops short), ``limit`` (WL, stops short),
-``encoder`` (FQ, stops short), ``disconnect`` (the line drops mid-move; the move goes on),
+``encoder`` (FQ, stops short), ``voltage`` (FV) and ``driver`` (FD): the driver turns off
+mid-move and the flag stays until :meth:`ZaberSimulator.clear_condition`, ``disconnect`` (the
+line drops mid-move; the move goes on),
 ``drop_reply``, ``delay_reply`` (by ``FaultConfig.delay_s`` real seconds), ``bad_checksum``
 (the reply's checksum does not match), ``garbage`` (line noise before the reply). Motion
 faults fire part way (``at_fraction``) through the next ``move``; reply faults on the next
@@ -21,11 +29,13 @@ import logging
 from dataclasses import dataclass
 from types import TracebackType
 
-from mbrig.sim.zaber.device import ALL_FAULTS, MOTION_FAULTS, REPLY_FAULTS, SimDevice, SimIdentity
+from mbrig.sim.zaber.device import (ALL_FAULTS, CONDITIONS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS, REPLY_FAULTS,
+                                    SimDevice, SimIdentity)
 from mbrig.sim.zaber.server import LineServer
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 
-__all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS"]
+__all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS", "DRIVER_FAULTS",
+           "KNOWN_FAULTS", "CONDITIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -42,9 +52,9 @@ class FaultConfig:
     garbage: bytes = b"\x00\xfe\x13 noise \xff"
 
     def __post_init__(self) -> None:
-        unknown = [f for f in self.armed if f not in ALL_FAULTS]
+        unknown = [f for f in self.armed if f not in KNOWN_FAULTS]
         if unknown:
-            raise ValueError(f"unknown fault(s) {', '.join(unknown)}; choose from {', '.join(ALL_FAULTS)}")
+            raise ValueError(f"unknown fault(s) {', '.join(unknown)}; choose from {', '.join(KNOWN_FAULTS)}")
         if not 0.0 < self.at_fraction < 1.0:
             raise ValueError(f"at_fraction {self.at_fraction} must be in (0, 1)")
         if self.delay_s < 0:
@@ -62,12 +72,15 @@ class ZaberSimulator:
 
     def __init__(self, time_scale: float = 1.0, faults: FaultConfig = FaultConfig(), profile: StageProfile = A_LSQ600D,
                  homed: bool = False, maxspeed_mm_s: float | None = None, accel_mm_s2: float | None = None,
-                 initial_position_mm: float = 12.5, identity: SimIdentity = SimIdentity()) -> None:
+                 initial_position_mm: float = 12.5, identity: SimIdentity = SimIdentity(), firmware: int = 7,
+                 backlash_mm: float = 0.0, approach_mm_s: float | None = None) -> None:
         self.faults = faults
         self.profile = profile
+        self.firmware = firmware
         self.device = SimDevice(profile, identity=identity, time_scale=time_scale, homed=homed,
                                 initial_position_mm=initial_position_mm, maxspeed_mm_s=maxspeed_mm_s,
-                                accel_mm_s2=accel_mm_s2, fault_at_fraction=faults.at_fraction)
+                                accel_mm_s2=accel_mm_s2, fault_at_fraction=faults.at_fraction, firmware=firmware,
+                                backlash_mm=backlash_mm, approach_mm_s=approach_mm_s)
         for name in faults.armed:
             self.inject(name, match=faults.match, persistent=faults.persistent)
         self._server = LineServer(self.device, delay_s=faults.delay_s, garbage=faults.garbage)
@@ -132,9 +145,23 @@ class ZaberSimulator:
     def inject(self, name: str, *, match: str = "", persistent: bool = False, shots: int = 1) -> None:
         """Arm fault ``name`` now (see the module docstring). ``match`` limits a reply fault to the
         reply to a command starting with that text (e.g. ``"move"``)."""
-        if name not in ALL_FAULTS:
-            raise ValueError(f"unknown fault {name!r}; choose from {', '.join(ALL_FAULTS)}")
+        if name not in KNOWN_FAULTS:
+            raise ValueError(f"unknown fault {name!r}; choose from {', '.join(KNOWN_FAULTS)}")
         self.device.arm(name, shots=-1 if persistent else shots, match=match)
 
     def clear_faults(self) -> None:
+        """Disarm every fault and clear every condition (WV, WT, FD, FV)."""
         self.device.disarm()
+        self.device.clear_condition()
+
+    def power_cycle(self) -> None:
+        """Power lost and back: motion stops, the position counter restarts at 0 where the
+        carriage is, WR is set (a real stage's position is lost the same way)."""
+        self.device.power_cycle()
+
+    def set_condition(self, flag: str) -> None:
+        """Raise a flag that stays until :meth:`clear_condition` (one of :data:`CONDITIONS`)."""
+        self.device.set_condition(flag)
+
+    def clear_condition(self, flag: str | None = None) -> None:
+        self.device.clear_condition(flag)

@@ -1,0 +1,104 @@
+"""Identifying a Zaber device: settings under their firmware-7 or firmware-6 names, and the
+check of the device ID against the stage profile.
+
+Firmware 7 names the identity settings ``device.id`` and ``peripheral.id``; firmware 6 named
+them ``deviceid`` and ``peripheralid``. :func:`get_settings` asks for the new name first and
+falls back to the old one, so either firmware identifies (docs/stage.md gives the sources).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping
+
+from mbrig.capture import zaber_protocol as zp
+from mbrig.capture.errors import StageError, StageIdentityMismatch, StageRejected
+from mbrig.capture.zaber_profile import PROFILES, StageProfile, profile_for_device_id
+
+__all__ = ["DEVICE_SETTINGS", "AXIS_SETTINGS", "REQUIRED", "get_settings", "resolve_profile"]
+
+log = logging.getLogger(__name__)
+
+Command = Callable[[str, int], zp.Reply]
+
+#: key -> the names to try, firmware 7 first (device scope, axis 0).
+DEVICE_SETTINGS: dict[str, tuple[str, ...]] = {
+    "device.id": ("device.id", "deviceid"),
+    "system.serial": ("system.serial",),
+    "version": ("version",),
+    "version.build": ("version.build",),
+}
+#: key -> the names to try (axis scope). ``limit.approach.maxspeed`` and ``knob.enable`` are
+#: optional: a device without them still opens.
+AXIS_SETTINGS: dict[str, tuple[str, ...]] = {
+    "resolution": ("resolution",),
+    "peripheral.id": ("peripheral.id", "peripheralid"),
+    "peripheral.serial": ("peripheral.serial",),
+    "limit.min": ("limit.min",),
+    "limit.max": ("limit.max",),
+    "maxspeed": ("maxspeed",),
+    "accel": ("accel",),
+    "limit.approach.maxspeed": ("limit.approach.maxspeed",),
+    "knob.enable": ("knob.enable",),
+}
+REQUIRED = ("device.id", "version", "limit.min", "limit.max", "maxspeed", "accel")
+
+
+def get_settings(command: Command, wanted: Mapping[str, tuple[str, ...]], axis: int, url: str,
+                 answered: dict[str, str] | None = None) -> dict[str, str | None]:
+    """Read ``wanted`` (key -> candidate names, newest first) on ``axis``: one ``get`` with all
+    the newest names, then one with the older names, then one setting at a time (a device
+    that rejects a name answers the whole ``get`` with RJ). ``answered`` receives, per key,
+    the name the device took. A missing required setting raises :class:`StageError`."""
+    keys = list(wanted)
+    depth = max(len(c) for c in wanted.values())
+    for variant in range(depth):
+        names = [wanted[k][min(variant, len(wanted[k]) - 1)] for k in keys]
+        try:
+            values = command("get " + " ".join(names), axis).data.split()
+        except StageRejected:
+            continue
+        if len(values) == len(names):
+            if answered is not None:
+                answered.update(zip(keys, names))
+            return dict(zip(keys, values))
+    out: dict[str, str | None] = {}
+    for key in keys:
+        out[key] = None
+        for name in wanted[key]:
+            try:
+                out[key] = command(f"get {name}", axis).data
+            except StageRejected:
+                continue
+            if answered is not None:
+                answered[key] = name
+            break
+    for required in REQUIRED:
+        if required in out and out[required] is None:
+            names = " or ".join(f"`{n}`" for n in wanted[required])
+            raise StageError(f"device on {url} reports neither {names}: is it a Zaber ASCII device?")
+    return out
+
+
+def resolve_profile(device_id: int, profile: StageProfile, explicit: bool, url: str, firmware: str
+                    ) -> tuple[StageProfile, str]:
+    """The profile to use and the name to record for a device reporting ``device_id``.
+
+    Not ``explicit`` (no ``--profile`` or ``--microstep-mm``): the known profile for that ID,
+    or :class:`StageIdentityMismatch`. ``explicit``: ``profile`` is used whatever the ID says
+    (a mismatch is logged), and the recorded name says what the device is."""
+    known = profile_for_device_id(device_id)
+    if not explicit:
+        if known is None:
+            expected = ", ".join(f"{p.name} = {'/'.join(map(str, p.device_ids)) or '?'}" for p in PROFILES.values())
+            raise StageIdentityMismatch(
+                f"the device on {url} reports device id {device_id} (firmware {firmware}), which no mbrig stage "
+                f"profile expects ({expected}; unverified: see docs/stage.md); if you are sure it is one, give "
+                f"--profile NAME or --microstep-mm X", device_id=device_id)
+        return known, known.name
+    if device_id in profile.device_ids:
+        return profile, profile.name
+    what = known.name if known is not None else f"Zaber device id {device_id}"
+    log.warning("stage on %s reports device id %d, not the %s profile's %s; using that profile as asked",
+                url, device_id, profile.name, "/".join(map(str, profile.device_ids)) or "(none)")
+    return profile, f"{what} (as {profile.name})"
