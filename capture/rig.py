@@ -21,6 +21,7 @@ import numpy as np
 from mbrig.capture.camera import Camera, CameraSettings
 from mbrig.capture.errors import StageNotHomed
 from mbrig.capture.stage import Stage
+from mbrig.capture.zaber_profile import StageProfile
 
 __all__ = ["OpenedRig", "closing_camera", "open_real_rig", "stage_record"]
 
@@ -81,22 +82,28 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
                   strict: bool = False, home: bool = False, loop: bool = False,
                   exposure_steps: tuple[float, ...] | None = None,
                   soft_limits_mm: tuple[float, float] | None = None,
-                  microstep_mm: float | None = None, require_homed: bool = False) -> Iterator[OpenedRig]:
+                  microstep_mm: float | None = None, require_homed: bool = False,
+                  profile: StageProfile | None = None, approach_mm: float | None = None) -> Iterator[OpenedRig]:
     """Open the Zaber stage on ``port`` (None: no stage) and the webcam ``camera_source``
     (index, /dev/videoN, video file or image pattern) and apply ``settings``.
     ``home``: home the stage first; else with ``require_homed`` a stage without a reference
     position (flag WR) is a :class:`StageNotHomed` at once, before the camera opens and before
     any capture is set up (a capture that moves the stage would otherwise fail at its first move).
     ``exposure_steps``: the exposures the camera honours (None: a LifeCam's; ``()``: any).
-    ``soft_limits_mm``: the rig's soft limits; ``microstep_mm``: overrides the A-LSQ600D
-    profile's microstep size (check it against your unit)."""
+    ``soft_limits_mm``: the rig's soft limits; ``profile``: the stage profile, used whatever the
+    device ID says (None: picked from the device ID, an unknown device refused);
+    ``microstep_mm``: overrides the profile's (default A-LSQ600D) microstep size (check it against
+    your unit); ``approach_mm``: the one-sided approach's overshoot (None: the profile's; 0:
+    straight to each target), recorded in each capture's meta.json."""
     from mbrig.capture.opencv_camera import LIFECAM_EXPOSURES, OpenCVCamera
     from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 
-    # no --microstep-mm: the profile comes from the device ID (an unknown device is refused)
-    profile = None if microstep_mm is None else A_LSQ600D.with_microstep(microstep_mm)
+    # neither --profile nor --microstep-mm: the profile comes from the device ID (an unknown device is refused)
+    if microstep_mm is not None:
+        profile = (profile or A_LSQ600D).with_microstep(microstep_mm)
     with contextlib.ExitStack() as stack:
-        stage = stack.enter_context(ZaberStage(port, profile=profile, soft_limits_mm=soft_limits_mm)) if port else None
+        stage = stack.enter_context(ZaberStage(port, profile=profile, soft_limits_mm=soft_limits_mm,
+                                               approach_mm=approach_mm)) if port else None
         if stage is not None:
             if home:
                 stage.home()

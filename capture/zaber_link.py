@@ -14,6 +14,11 @@ lines; line noise is skipped (parsing starts again at the next ``@``, ``#`` or `
 timeout retries idempotent queries (``get``, the empty status command, ``warnings``), never a
 move. A dropped line marks the link broken: only :meth:`reopened` (or close and open) helps.
 
+A ``socket://`` bridge serves one client at a time: when another client holds it, a bridge such
+as ser2net answers ``Port already in use`` and closes the connection. That line, or a connection
+closed before the device said anything, is a :class:`StagePortBusy` ("the stage port
+socket://... is in use by another client").
+
 :class:`mbrig.capture.zaber.ZaberStage` drives a stage through one of these; this module
 knows nothing of motion or units.
 """
@@ -39,6 +44,7 @@ log = logging.getLogger(__name__)
 
 #: Commands that may be sent again when their reply does not come (``warnings clear`` excepted).
 IDEMPOTENT_PREFIXES = ("get ", "warnings")
+_BRIDGE_BUSY = "already in use"  # ser2net's "Port already in use" to a client over its max-connections
 _PORT_TIMEOUT_S = 0.02  # each read() waits at most this long; the reply deadline bounds the loop
 
 
@@ -57,6 +63,7 @@ class ZaberLink:
         self._rx = b""
         self._next_id = 0
         self._broken = False
+        self._heard = False  # a byte came back on this connection (a bridge that refuses says nothing valid)
 
     # ----- the port ---------------------------------------------------------------------------
     @property
@@ -74,6 +81,7 @@ class ZaberLink:
             return
         try:
             self._port = self._open_port()
+            self._heard = False
         except (serial.SerialException, OSError, ValueError) as exc:
             self._port = None
             if _in_use(exc):
@@ -92,6 +100,7 @@ class ZaberLink:
             self._port = self._open_port()
             self._rx = b""
             self._broken = False
+            self._heard = False
             yield
         finally:
             if old is not None:
@@ -110,7 +119,20 @@ class ZaberLink:
         extra = {"exclusive": True} if os.name == "posix" and "://" not in self.url else {}
         port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1,
                                      timeout=_PORT_TIMEOUT_S, write_timeout=2.0, **extra)
-        port.reset_input_buffer()
+        if "://" not in self.url:
+            port.reset_input_buffer()
+            return port
+        # a bridge that refuses this client says so at once (and closes): read what is there, not just drop it
+        stale = b""
+        try:
+            while port.in_waiting and len(stale) < 65536:
+                stale += port.read(4096)
+        except (serial.SerialException, OSError) as exc:
+            _close_quietly(port)
+            self._busy(exc)
+        if _BRIDGE_BUSY.encode() in stale.lower():
+            _close_quietly(port)
+            self._busy(None)
         return port
 
     # ----- commands -----------------------------------------------------------------------------
@@ -160,6 +182,7 @@ class ZaberLink:
             self._port.flush()
         except (serial.SerialException, OSError) as exc:
             self._broken = True
+            self._raise_if_refused(exc)
             raise StageConnectionError(f"lost the stage on {self.url} while sending `{text or '(status)'}`: {exc}; "
                                        "check the cable and power, and that the stage has stopped") from exc
         return msg_id
@@ -227,13 +250,31 @@ class ZaberLink:
                 chunk = self._port.read(max(1, self._port.in_waiting))
             except (serial.SerialException, OSError) as exc:
                 self._broken = True
+                self._raise_if_refused(exc)
                 raise StageConnectionError(f"lost the stage on {self.url}: {exc}; check the cable and power, "
                                            "and that the stage has stopped") from exc
             self._rx += chunk
             if len(self._rx) > 65536:
                 self._rx = self._rx[-4096:]
         line, _, self._rx = self._rx.partition(b"\n")
-        return line.decode("ascii", errors="replace").rstrip("\r")
+        text = line.decode("ascii", errors="replace").rstrip("\r")
+        if not self._heard and _BRIDGE_BUSY in text.lower():
+            self._broken = True
+            self._busy(None)
+        self._heard = True
+        return text
+
+    def _raise_if_refused(self, exc: BaseException | None) -> None:
+        """A ``socket://`` connection that ended (or said ``Port already in use``) before the
+        device answered anything: another client holds the bridge. Raises :class:`StagePortBusy`."""
+        if "://" in self.url and not self._heard:
+            self._busy(exc)
+
+    def _busy(self, exc: BaseException | None) -> None:
+        """Raise :class:`StagePortBusy` for this ``socket://`` port."""
+        log.info("the bridge at %s closed the connection before any reply (%s)", self.url, exc or "port in use")
+        raise StagePortBusy(f"the stage port {self.url} is in use by another client: the bridge serves one at a "
+                            "time; close the other one (Zaber Launcher, another mbrig), then retry") from exc
 
 
 def parse_resync(line: str) -> zp.Message | None:

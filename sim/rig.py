@@ -41,6 +41,8 @@ class SimRigConfig:
     board: Any = None  # BoardSpec for the charuco preset (calibration captures)
     realism: Any = None  # a sim Realism (None: the preset's webcam-like default)
     soft_limits_mm: tuple[float, float] | None = None  # the rig's soft limits (checked by the driver)
+    approach_mm: float | None = None  # the one-sided approach's overshoot (None: the profile's; 0: straight)
+    profile: Any = None  # a StageProfile the driver uses whatever the device ID says (None: from the ID)
 
 
 @contextlib.contextmanager
@@ -63,7 +65,8 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
     with contextlib.ExitStack() as stack:
         sim = stack.enter_context(ZaberSimulator(time_scale=cfg.time_scale, faults=faults))
         port = sim.start_pty()
-        stage = stack.enter_context(ZaberStage(port, time_scale=cfg.time_scale, soft_limits_mm=cfg.soft_limits_mm))
+        stage = stack.enter_context(ZaberStage(port, profile=cfg.profile, time_scale=cfg.time_scale,
+                                               soft_limits_mm=cfg.soft_limits_mm, approach_mm=cfg.approach_mm))
         if home:
             stage.home()
         camera = VirtualCamera(base, stage=sim, buffer_size=cfg.buffer_size, seed=cfg.seed, time_scale=cfg.time_scale)

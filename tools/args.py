@@ -22,16 +22,20 @@ from mbrig.imagesize import ImageSize
 if TYPE_CHECKING:
     from mbrig.capture.camera import CameraSettings
     from mbrig.capture.rig_config import RigConfig
+    from mbrig.capture.zaber_profile import StageProfile
 
 __all__ = [
     "add_port",
     "add_stage_config",
+    "add_stage_profile",
     "add_camera_options",
     "add_board",
     "add_workers",
     "rig_config",
     "soft_limits",
     "microstep_mm",
+    "stage_profile",
+    "approach_mm",
     "camera_settings",
     "check_workers",
     "require_positive",
@@ -60,6 +64,18 @@ def add_stage_config(p: Any, *, soft_limits_help: str = SOFT_LIMITS_HELP,
     p.add_argument("--soft-limits", metavar="LO,HI", help=soft_limits_help)
     p.add_argument("--microstep-mm", type=float, help=microstep_help)
     p.add_argument("--rig-config", metavar="FILE", help=rig_config_help)
+
+
+PROFILE_HELP = "stage profile (A-LSQ600D): use it even if the device ID does not match"
+APPROACH_HELP = ("one-sided approach: overshoot by this much, then come back down (default: the profile's; "
+                 "0: straight to the target)")
+
+
+def add_stage_profile(p: Any, *, profile_help: str = PROFILE_HELP, approach_help: str = APPROACH_HELP) -> None:
+    """``--profile NAME`` and ``--approach-mm MM`` (see :func:`stage_profile` and :func:`approach_mm`),
+    as ``mbrig stage`` takes them."""
+    p.add_argument("--profile", help=profile_help)
+    p.add_argument("--approach-mm", type=float, default=None, metavar="MM", help=approach_help)
 
 
 def add_camera_options(p: Any) -> None:
@@ -107,6 +123,30 @@ def microstep_mm(args: argparse.Namespace, cfg: "RigConfig") -> float | None:
     value = args.microstep_mm if args.microstep_mm is not None else cfg.microstep_mm
     if value is not None and not value > 0:
         raise UsageError(f"--microstep-mm must be > 0, got {value}")
+    return value
+
+
+def stage_profile(args: argparse.Namespace, cfg: "RigConfig") -> "StageProfile | None":
+    """The profile named by ``--profile`` and/or ``--microstep-mm`` (or the rig config's microstep);
+    None: the driver picks it from the device ID (and refuses an unknown one)."""
+    from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
+
+    ustep = microstep_mm(args, cfg)
+    name = getattr(args, "profile", None)
+    try:
+        profile = profile_by_name(name) if name else None
+    except KeyError as exc:
+        raise UsageError(f"--profile: {exc.args[0]}") from None
+    if ustep is not None:
+        profile = (profile or A_LSQ600D).with_microstep(ustep)
+    return profile
+
+
+def approach_mm(args: argparse.Namespace) -> float | None:
+    """``--approach-mm``: None (the profile's overshoot) or 0..50 mm."""
+    value = getattr(args, "approach_mm", None)
+    if value is not None and not 0 <= value <= 50:
+        raise UsageError(f"--approach-mm {value:g}: give 0..50 mm (0: straight to the target)")
     return value
 
 

@@ -62,6 +62,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     args_mod.add_stage_config(g, soft_limits_help="the rig's soft limits in mm, e.g. 0,20: a position outside is refused",
                               microstep_help="override the stage profile's microstep size in mm (real rig)",
                               rig_config_help="rig config (TOML/JSON): [stage] microstep_mm, soft_limits_mm")
+    args_mod.add_stage_profile(g, profile_help="stage profile (A-LSQ600D): use it even if the device ID does not match "
+                                               "(default: from the device ID; an unknown device is refused)",
+                               approach_help="one-sided approach against backlash: every position is approached from "
+                                             "above, overshooting by MM (default: the profile's, 0.5 mm for the "
+                                             "A-LSQ600D; 0: straight to each target); recorded in meta.json")
     g = p.add_argument_group("camera")
     args_mod.add_camera_options(g)
     g = p.add_argument_group("timing")
@@ -157,10 +162,12 @@ def _board(args: argparse.Namespace) -> "BoardSpec":
 @contextlib.contextmanager
 def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRig"]:
     from mbrig.capture.rig import open_real_rig
+    from mbrig.capture.rig_config import RigConfig
     from mbrig.sim.rig import SimRigConfig, open_sim_rig
 
     settings = args_mod.camera_settings(args, sim=args.rig == "sim")
     rig_cfg = args_mod.rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
+    approach_mm = args_mod.approach_mm(args)  # the same one-sided approach on both rigs
     if args.rig == "sim":
         if args.time_scale <= 0:
             raise UsageError(f"--time-scale must be > 0, got {args.time_scale}")
@@ -177,17 +184,18 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRi
             realism = Realism.clean(supersampling=1)
         cfg = SimRigConfig(preset=args.preset, seed=args.seed, width=settings.width, height=settings.height,
                            time_scale=args.time_scale, faults=args.faults, board=board, realism=realism,
-                           soft_limits_mm=args_mod.soft_limits(args, rig_cfg))
+                           soft_limits_mm=args_mod.soft_limits(args, rig_cfg), approach_mm=approach_mm,
+                           profile=args_mod.stage_profile(args, RigConfig()))  # --profile only: no microstep
         with open_sim_rig(cfg, settings, strict=args.strict) as rig:
             _report_camera(rig.camera_record)
             yield rig
     else:
         if not args.port and args.capture_mode != "intrinsics":  # the board moves by hand: no stage needed
             raise UsageError("--port is needed on the real rig (e.g. /dev/ttyUSB0), or use --rig sim")
-        microstep_mm = args_mod.microstep_mm(args, rig_cfg)
         with open_real_rig(args.port, args.camera, settings, backend=args.backend, strict=args.strict, home=args.home,
                            exposure_steps=() if args.any_exposure else None, soft_limits_mm=args_mod.soft_limits(args, rig_cfg),
-                           microstep_mm=microstep_mm, require_homed=args.capture_mode != "intrinsics") as rig:
+                           profile=args_mod.stage_profile(args, rig_cfg), approach_mm=approach_mm,
+                           require_homed=args.capture_mode != "intrinsics") as rig:
             _report_camera(rig.camera_record)
             yield rig
 

@@ -9,6 +9,11 @@ The pty transport keeps its own handle on the slave side, so clients may open an
 slave path one after the other (each ``mbrig stage`` command is a new process) without the
 master seeing a hang-up; output written while no client listens is discarded when the next
 client flushes its input (the driver does on open).
+
+The TCP transport serves one client at a time, as a serial-over-TCP bridge does (ser2net with
+its default ``max-connections: 1``): a second connection while one is open gets
+``Port already in use`` and is closed, with a log line; once the first client has gone, the
+next one is served.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ __all__ = ["LineServer"]
 log = logging.getLogger(__name__)
 
 _MAX_LINE = 1024
+#: What a second TCP client gets before the connection is closed (ser2net's words).
+IN_USE_REPLY = b"Port already in use\r\n"
 
 
 class LineServer:
@@ -44,6 +51,7 @@ class LineServer:
         self.bytes_received = 0
         self.commands: collections.deque[str] = collections.deque(maxlen=10000)
         self.disconnects = 0
+        self.refused_clients = 0
         self._lock = threading.Lock()
         self._wake_r, self._wake_w = os.pipe()
         self._stop = threading.Event()
@@ -136,11 +144,11 @@ class LineServer:
                     break
                 if self._wake_r in readable:
                     os.read(self._wake_r, 64)
-                if self._listen is not None and self._listen.fileno() in readable:
-                    self._accept()
-                data = self._read(readable)
+                data = self._read(readable)  # before accepting: a client that has just gone frees the line
                 if data:
                     self._feed(data)
+                if self._listen is not None and self._listen.fileno() in readable:
+                    self._accept()
                 alerts, disconnect = self.device.poll()
                 for line in alerts:
                     self._write((line + "\r\n").encode("ascii"))
@@ -164,13 +172,41 @@ class LineServer:
 
     def _accept(self) -> None:
         assert self._listen is not None
-        conn, _ = self._listen.accept()
+        try:
+            conn, peer = self._listen.accept()
+        except OSError:
+            return
+        if self._client is not None and not self._client_gone():
+            # one serial line, one client at a time (a bridge such as ser2net refuses the second)
+            self.refused_clients += 1
+            log.warning("simulated stage on tcp %s:%d: refused a second client from %s:%d (the port is in use)",
+                        *(self.address or ("?", 0)), *peer[:2])
+            try:
+                conn.sendall(IN_USE_REPLY)
+            except OSError:
+                pass
+            conn.close()
+            return
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         conn.settimeout(2.0)
-        if self._client is not None:  # one serial line: a new client replaces the old one
-            self._client.close()
         self._client = conn
         self._inbuf = b""
+
+    def _client_gone(self) -> bool:
+        """The current TCP client has closed its end (nothing left to read but the end of file)."""
+        assert self._client is not None
+        readable, _, _ = select.select([self._client.fileno()], [], [], 0)
+        if not readable:  # nothing pending, not even the end of file: still connected
+            return False
+        try:
+            data = self._client.recv(1, socket.MSG_PEEK)
+        except OSError:
+            data = b""
+        if data:
+            return False
+        self._client.close()
+        self._client = None
+        return True
 
     def _read(self, readable: list[int]) -> bytes:
         if self._master is not None and self._master in readable:

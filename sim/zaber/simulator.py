@@ -142,6 +142,11 @@ class ZaberSimulator:
     def disconnects(self) -> int:
         return self._server.disconnects
 
+    @property
+    def refused_clients(self) -> int:
+        """TCP clients refused because another one held the port (``Port already in use``)."""
+        return self._server.refused_clients
+
     def inject(self, name: str, *, match: str = "", persistent: bool = False, shots: int = 1) -> None:
         """Arm fault ``name`` now (see the module docstring). ``match`` limits a reply fault to the
         reply to a command starting with that text (e.g. ``"move"``)."""
