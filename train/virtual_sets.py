@@ -95,7 +95,10 @@ def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = 
     width, height = int(size[0]), int(size[1])
 
     def scene_at(i: int):
-        return make_scene(preset, seed=seed + i).with_ideal_mount().with_resolution(width, height)
+        scene = make_scene(preset, seed=seed + i).with_ideal_mount()
+        # the sensor's noise, area-averaged as when a 720p capture is resized to (width, height)
+        area = max(1.0, scene.camera.width * scene.camera.height / float(width * height))
+        return scene.with_resolution(width, height).with_realism(noise_area_px=area)
 
     def make(i: int) -> tuple[list[np.ndarray], np.ndarray]:
         scene = scene_at(i)

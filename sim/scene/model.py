@@ -341,7 +341,11 @@ class Realism:
     ``noise``: shot noise (variance ``shot_noise_dn`` per DN of signal) and read noise
     (std ``read_noise_dn``); ``vignetting``: relative fall-off at the image corner;
     ``jpeg_quality``: MJPG compression (None = none); ``gain``: exposure gain; ``gamma``:
-    encoding gamma of the output (textures are decoded with it, shading is linear).
+    encoding gamma of the output (textures are decoded with it, shading is linear);
+    ``noise_area_px``: sensor pixels (times frames) averaged into one output pixel, dividing the
+    noise std by its square root: a render at a fraction of the webcam's 1280x720 stands for a
+    capture area-resized to that size (``write_virtual_set`` sets it), and ``--average N`` frames
+    multiply it by N. 1 = noise of one sensor pixel of one frame.
     """
 
     supersampling: int = 2
@@ -352,8 +356,11 @@ class Realism:
     jpeg_quality: int | None = 92
     gain: float = 1.0
     gamma: float = 2.2
+    noise_area_px: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.noise_area_px >= 1.0:
+            raise SceneError(f"realism.noise_area_px must be >= 1, got {self.noise_area_px}")
         if not 1 <= int(self.supersampling) <= 4:
             raise SceneError(f"realism.supersampling must be 1..4, got {self.supersampling}")
         if self.jpeg_quality is not None and not 1 <= int(self.jpeg_quality) <= 100:

@@ -5,7 +5,7 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
 
 * ``small-objects``: the paper's lab set: a table and a wall at 1-2 m, 3-12 textured objects
   (boxes, spheres, cylinders, cards) between 0.15 and 1.5 m with strong occlusion boundaries.
-* ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 0.5-80 m, for
+* ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 1.6-80 m (every pixel within the 0.3 W wide head of a 54 cm pair at 256x128), for
   10 cm / 54 cm baselines.
 * ``charuco``: the ChArUco board at a random pose that keeps it in view, with the tilt and
   distance spread a calibration needs, in front of a wall; no smaller than markers of 22 px
@@ -125,6 +125,11 @@ def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | 
     return objs, {"wall_depth_m": z_wall, "table_y_m": table_y}
 
 
+#: The nearest depth (m) of a street scene's objects: the disparity of a 54 cm baseline at 256x128 (the
+#: benchmark's size; f = 0.866 W) is 0.3 W, the default wide head's range, at 1.56 m.
+STREET_NEAREST_M = 1.6
+
+
 def _street(rng: np.random.Generator, cam: CameraModel) -> tuple[list[SceneObject], dict[str, Any]]:
     far = 80.0
     height = float(rng.uniform(1.2, 1.8))
@@ -142,7 +147,7 @@ def _street(rng: np.random.Generator, cam: CameraModel) -> tuple[list[SceneObjec
                                     texture=_random_texture(rng, 1.5, 5.0, _WALLS)))
             z += length
     for i in range(int(rng.integers(2, 9))):
-        z = float(rng.uniform(4.0, 60.0))
+        z = float(rng.uniform(STREET_NEAREST_M + 3.5, 60.0))  # the near face (half a 5 m car, turned) beyond the limit
         x = float(rng.choice([-1, 1]) * rng.uniform(1.2, 3.5))
         dims = (float(rng.uniform(1.6, 2.0)), float(rng.uniform(1.4, 1.9)), float(rng.uniform(3.8, 5.0)))
         objs.append(SceneObject("box", name=f"car{i}", center_m=(x, height - dims[1] / 2, z), rotation_rvec=(0.0, float(rng.uniform(-0.2, 0.2)), 0.0),
@@ -154,10 +159,11 @@ def _street(rng: np.random.Generator, cam: CameraModel) -> tuple[list[SceneObjec
         objs.append(SceneObject("cylinder", name=f"pole{i}", center_m=(x, height - hp / 2, z), rotation_rvec=(math.pi / 2, 0.0, 0.0),
                                 radius_m=float(rng.uniform(0.08, 0.15)), height_m=hp, texture=_random_texture(rng, 0.3, 1.0)))
     for i in range(int(rng.integers(1, 4))):  # bollards and crates close to the camera
-        z = float(rng.uniform(0.5, 4.0))
+        s = float(rng.uniform(0.2, 0.6))
+        # every corner (half-diagonal s / sqrt(2) for a turn about y) at least STREET_NEAREST_M away
+        z = float(rng.uniform(STREET_NEAREST_M + 0.75 * s, 6.0))
         tan_x = (cam.width / 2) / cam.fx
         x = float(rng.uniform(-0.8, 0.8) * tan_x * z)
-        s = float(rng.uniform(0.2, 0.6))
         y = min(height - s / 2, float(rng.uniform(-0.3, 0.3) * z))
         objs.append(SceneObject("box", name=f"crate{i}", center_m=(x, y, z), rotation_rvec=(0.0, float(rng.uniform(-0.8, 0.8)), 0.0),
                                 size_m=(s, s, s), texture=_random_texture(rng, 0.2, 0.6)))

@@ -328,6 +328,8 @@ def finish_image(
         sigma = dn * np.float32(realism.shot_noise_dn)
         sigma += np.float32(realism.read_noise_dn**2)
         np.sqrt(sigma, out=sigma)
+        if realism.noise_area_px > 1.0:  # averaged over sensor pixels / frames
+            sigma *= np.float32(1.0 / math.sqrt(realism.noise_area_px))
         sigma *= gauss.reshape(dn.shape)
         dn += sigma
         np.clip(dn, 0.0, 255.0, out=dn)

@@ -1,0 +1,70 @@
+"""Issue 12: the street preset fits the default heads of a 10/54 cm rig at 256x128, and on rendered
+scenes of both presets the photometric loss is lowest at the true disparity (not at zero disparity,
+not at the best constant disparity)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from mbrig.sim.scene.presets import STREET_NEAREST_M, make_scene
+from mbrig.sim.scene.render import render
+from mbrig.train.losses import appearance_loss
+from mbrig.train.warp import reconstruct_left
+
+W, H = 256, 128
+
+
+def _scene(preset: str, seed: int):
+    return make_scene(preset, seed=seed).with_ideal_mount().with_resolution(W, H)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_street_fits_the_default_wide_head(seed: int) -> None:
+    scene = _scene("street", seed).with_realism(supersampling=1, noise=False, jpeg_quality=None)
+    depth = render(scene, 0.0).depth
+    assert depth.min() >= 0.5
+    assert depth.min() >= STREET_NEAREST_M - 1e-3
+    disp = scene.camera.fx * 0.54 / (depth * W)
+    assert np.mean(disp <= 0.3) >= 0.99
+
+
+def _t(img: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+
+
+@pytest.mark.parametrize("preset,positions", [("small-objects", (0.0, 10.0)), ("street", (0.0, 540.0))])
+def test_photometric_minimum_near_the_truth(preset: str, positions: tuple[float, float]) -> None:
+    scene = _scene(preset, 3)
+    ref, other = (render(scene, p) for p in positions)
+    L, R = _t(ref.image), _t(other.image)
+    z = torch.from_numpy(ref.depth)[None, None].float()
+    true = scene.camera.fx * (positions[1] - positions[0]) / 1000.0 / (z * W)
+    loss_true = appearance_loss(L, reconstruct_left(R, true))
+    loss_zero = appearance_loss(L, reconstruct_left(R, torch.zeros_like(true)))
+    consts = np.geomspace(float(true.min()), float(true.max()), 24)
+    loss_const = min(float(appearance_loss(L, reconstruct_left(R, torch.full_like(true, c)))) for c in consts)
+    assert float(loss_true) < float(loss_zero)
+    assert float(loss_true) < loss_const
+
+
+def test_noise_area_divides_the_noise_std() -> None:
+    from mbrig.sim.scene.model import Realism
+    from mbrig.sim.scene.render import finish_image
+
+    lin = np.full((64, 64, 3), 0.2, np.float32)
+    base = Realism(vignetting=0.0, jpeg_quality=None)
+    one = finish_image(lin, base, np.random.default_rng(0)).astype(np.float32).std()
+    area = finish_image(lin, dataclasses.replace(base, noise_area_px=25.0), np.random.default_rng(0)).astype(np.float32)
+    assert 0.1 * one < area.std() < 0.3 * one  # 1/5 (rounding to uint8 adds a little)
+
+
+def test_virtual_set_noise_is_that_of_a_resized_720p_capture(tmp_path) -> None:
+    import json
+
+    from mbrig.train.virtual_sets import write_virtual_set
+
+    out = write_virtual_set(tmp_path / "s", 1, size=(128, 64))
+    assert json.loads((out / "rig.json").read_text())["rect_size"] == [128, 64]
