@@ -3,6 +3,10 @@ smoke run of the real pipeline (render, train two models with one budget, evalua
 
 from __future__ import annotations
 
+import contextlib
+import csv
+import dataclasses
+import io
 import json
 import math
 import shutil
@@ -66,22 +70,100 @@ def test_bad_options_are_one_line(tmp_path, capsys, argv, words):
     assert len(err) == 1 and words in err[0], err
 
 
-@pytest.mark.timeout(300)
-def test_tiny_bench_trains_with_one_budget_and_ends_with_the_summary_line(tmp_path, capsys):
+def test_curve_steps_are_geometric_up_to_the_budget_with_at_least_six_points():
+    from mbrig.tools.depth_curves import curve_steps
+
+    assert curve_steps(750) == [12, 23, 47, 94, 188, 375, 750]
+    assert curve_steps(2) == [1, 2] and curve_steps(1) == [1]
+    small = curve_steps(10)
+    assert len(small) >= 6 and small[-1] == 10 and small == sorted(set(small))
+
+
+def test_prior_comparison_divides_each_model_by_the_best_prior():
+    from mbrig.tools.depth_experiment import prior_comparison
+
+    res = _result({"multi, resnet18": (0.2, 0.1, 0.15), "single(wide), resnet18": (0.4, 0.1, 0.30),
+                   "oracle, resnet18": (0.1, 0.1, 0.06), "per-pixel median": (0.5, 0.2, 0.6),
+                   "best constant": (0.5, 0.2, 0.7)})
+    res.rows[:] = [dataclasses.replace(r, label="prior") if r.model in ("per-pixel median", "best constant") else r
+                   for r in res.rows]
+    pc = prior_comparison(res)
+    assert pc["best_prior_name"] == "prior (per-pixel median)" and pc["best_prior"] == pytest.approx(0.6)
+    assert pc["ratios"] == {"multi": pytest.approx(0.25), "single(wide)": pytest.approx(0.5),
+                            "supervised": pytest.approx(0.1)}
+
+
+@pytest.fixture(scope="module")
+def tiny_bench(tmp_path_factory):
+    """One tiny benchmark (4 scenes, multi and single(wide), plus the references) for the tests below."""
     import torch
 
     torch.set_num_threads(2)
-    out = tmp_path / "bench"
-    rc = main(["bench", "depth", "--tiny", "--scenes", "4", "--test-scenes", "1", "--models", "multi,single_wide",
-               "--out", str(out), "--no-progress", "--threads", "2"])
-    text = capsys.readouterr().out
+    out = tmp_path_factory.mktemp("bench") / "bench"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["bench", "depth", "--tiny", "--scenes", "4", "--test-scenes", "1", "--models", "multi,single_wide",
+                   "--out", str(out), "--no-progress", "--threads", "2"])
+    yield out, rc, buf.getvalue()
+    shutil.rmtree(out / "runs", ignore_errors=True)  # ~1 GB of checkpoints: not for pytest's kept tmp folders
+
+
+@pytest.mark.timeout(400)
+def test_tiny_bench_trains_with_one_budget_and_ends_with_the_summary_line(tiny_bench):
+    out, rc, text = tiny_bench
     assert rc == 0, text[-2000:]
     last = text.strip().splitlines()[-1]
     assert last.startswith("SUMMARY depth: full range 0.1-2 m abs_rel multi ") and "ratio" in last
+    assert "vs best prior prior (" in last and "supervised " in last
     summary = json.loads((out / "bench_depth.json").read_text())
-    assert summary["images_per_model"] == [3, 3]  # the same budget: 1 epoch of the 3 train scenes each
+    assert summary["images_per_model"] == [3, 3, 3]  # the same budget: 1 epoch of the 3 train scenes each
     assert summary["comparison"]["ratio"] == pytest.approx(summary["comparison"]["multi"] / summary["comparison"]["best_single"])
-    for name in ("eval.md", "eval.csv", "metrics_table.png", "qualitative.png", "bench_depth.md"):
+    for name in ("eval.md", "eval.csv", "metrics_table.png", "qualitative.png", "bench_depth.md",
+                 "learning_curves.png", "learning_curves.csv", "learning_curves.json"):
         assert (out / "eval" / name).is_file(), name
     assert "+pp" in (out / "eval" / "eval.md").read_text()
-    shutil.rmtree(out / "runs")  # ~0.5 GB of checkpoints: not for pytest's kept tmp folders
+
+
+def test_tiny_bench_table_has_the_prior_and_supervised_rows(tiny_bench):
+    out, rc, text = tiny_bench
+    methods = [line.split("|")[2].strip() for line in text.splitlines() if line.startswith("| 0.1-2 m |")]
+    assert "prior (per-pixel median)" in methods and "prior (best constant)" in methods
+    assert any(m.startswith("supervised") for m in methods), methods
+    csv_text = (out / "eval" / "eval.csv").read_text()
+    assert "prior,per-pixel median" in csv_text and "supervised,\"oracle" in csv_text
+
+
+def test_tiny_bench_curve_ends_at_the_tables_value(tiny_bench):
+    out, rc, _ = tiny_bench
+    curves = json.loads((out / "eval" / "learning_curves.json").read_text())
+    assert set(curves["curves"]) == {"multi", "single(wide)", "supervised (oracle)"}
+    assert set(curves["references"]) == {"prior (per-pixel median)", "prior (best constant)"}
+    rows = {(r["run"], r["range_min_m"], r["range_max_m"], r["pp"]): r
+            for r in csv.DictReader(io.StringIO((out / "eval" / "eval.csv").read_text()))}
+    for title, run in (("multi", "multi"), ("single(wide)", "single_wide"), ("supervised (oracle)", "supervised")):
+        pts = curves["curves"][title]
+        assert [p["step"] for p in pts] == [1, 2] and pts[-1]["images_seen"] == 3
+        assert pts[-1]["ranges"]["0.1-2 m"]["abs_rel"] == float(rows[(run, "0.1", "2", "0")]["abs_rel"])
+
+
+def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench, capsys):
+    out, _, _ = tiny_bench
+    assert main(["bench", "depth", "--resume", str(out), "--models", "multi"]) == 2
+    assert "saved settings" in capsys.readouterr().err
+    assert main(["bench", "depth", "--resume", str(out), "--epochs", "0"]) == 2
+    assert "only extend" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
+    """The last test of the fixture's folder: it trains single(wide) on to 2 epochs."""
+    from mbrig.tools.depth_curves import extend_run, run_epochs
+
+    run_dir = out = tiny_bench[0] / "runs" / "single_wide"
+    assert extend_run(run_dir, 2) and run_epochs(run_dir) == (2, 2, 4)
+    from mbrig.train.trainer import resume
+
+    summary = resume(out, progress=False)
+    assert summary.status == "finished" and summary.steps == 4 and summary.images_seen == 6
+    lrs = [float(r["learning_rate"]) for r in csv.DictReader((run_dir / "log.csv").open())]
+    assert lrs == [pytest.approx(1e-4), pytest.approx(1e-4), pytest.approx(2.5e-5), pytest.approx(2.5e-5)]

@@ -152,7 +152,7 @@ def test_configs_round_trip_and_survive_weights_only_load() -> None:
 @pytest.mark.parametrize(
     "factory,match",
     [
-        (lambda: ModelConfig(kind="triple"), "multi or single"),
+        (lambda: ModelConfig(kind="triple"), "multi, single or supervised"),
         (lambda: ModelConfig(pair="medium"), "small or wide"),
         (lambda: ModelConfig(encoder="resnet50"), "vgg, resnet18"),
         (lambda: ModelConfig(baseline_ratio=0.0), "baseline_ratio"),

@@ -121,6 +121,11 @@ def _previous_main_payload(cfg_dict: dict, model: torch.nn.Module, total_steps: 
             "data": {"fingerprint": "f", "sessions": [], "n_train": 4, "n_val": 1, "n_test": 1}}
 
 
+def _restricted(new: dict, old: dict) -> dict:
+    """``new`` cut down to the keys of ``old``, recursively."""
+    return {k: _restricted(new[k], v) if isinstance(v, dict) else new[k] for k, v in old.items()}
+
+
 def test_a_checkpoint_of_the_previous_main_still_loads(session, tmp_path):
     # the config dict as the previous TrainConfig.to_dict wrote it, spelled out by hand
     old_cfg = {"model": {"kind": "single", "pair": "wide", "encoder": "resnet18", "baseline_ratio": 5.0,
@@ -135,7 +140,9 @@ def test_a_checkpoint_of_the_previous_main_still_loads(session, tmp_path):
                "seed": 0, "device": "auto", "amp": False, "channels_last": False, "checkpoint_every_steps": 0,
                "log_every_steps": 1, "threads": 1}
     cfg = _cfg()
-    assert TrainConfig.from_dict(old_cfg) == cfg and cfg.to_dict() == old_cfg
+    assert TrainConfig.from_dict(old_cfg) == cfg
+    # fields added since (e.g. the training graph) are written too, at their defaults; every old key keeps its value
+    assert _restricted(cfg.to_dict(), old_cfg) == old_cfg
     run = prepare_run(cfg, [session], INFO)
     state = new_state(cfg, run.total_steps, INFO.device)
     torch.save(_previous_main_payload(old_cfg, state.model, run.total_steps), tmp_path / "last.pt")

@@ -22,12 +22,16 @@ DESCRIPTION = (
     "Eigen metrics per image on valid ground truth inside each range, predictions clamped to the\n"
     "range, averaged over images. Prints one markdown table (best of each column in bold per\n"
     "range) and writes OUT/eval.md, OUT/eval.csv and OUT/qualitative.png (input, ground truth,\n"
-    "each model's disparity and depth, zoomed crops of a near boundary and a far region)."
+    "each model's disparity and depth, zoomed crops of a near boundary and a far region).\n"
+    "--references adds prior rows that never see the test image, fitted on the training split's\n"
+    "depth maps: prior (per-pixel median) and prior (best constant); a run of `mbrig train --model\n"
+    "supervised` (trained on the ground-truth disparity) is the oracle row, Method NAME (oracle)."
 )
 EPILOG = """\
 example:
   mbrig eval runs/multi runs/single_small runs/single_wide --data sessions/lab1 --split test --pp
   mbrig eval runs/multi --data sessions/street1 --ranges street --out eval_street
+  mbrig eval runs/multi runs/single_wide --data sessions/virtual --references
   mbrig eval runs/multi --data sessions/lab1 --ranges 0.1-0.3,0.3-1 --median-scaling
 
 The test split is the split file given (--split-file, JSON {"train": [...], "test": [...]}), else
@@ -74,6 +78,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="small-objects (0.1-0.5,0.5-2,0.1-2 m), street (0.1-10,10-80,0.1-80 m) or MIN-MAX,... in m "
                              "(default: the session's preset, else small-objects)")
     parser.add_argument("--pp", action="store_true", help="also rows with Monodepth's flip-and-blend post-processing (+pp)")
+    parser.add_argument("--references", action="store_true",
+                        help="also the prior rows: per-pixel median and best constant depth of the training split's "
+                             "depth maps (predictors that never see the test image)")
     parser.add_argument("--median-scaling", action="store_true", help="scale each prediction by median(gt)/median(pred) (rows marked)")
     parser.add_argument("--out", default="eval", metavar="DIR", help="where eval.md, eval.csv and qualitative.png go (default ./eval)")
     parser.add_argument("--figure-scenes", type=int, default=2, metavar="N", help="scenes in the qualitative figure (0: none; default 2)")
@@ -95,7 +102,7 @@ def run(args: argparse.Namespace) -> int:
         args.runs, args.data, args.out, split=args.split, split_file=args.split_file, ranges=ranges,
         pp=args.pp, median_scaling=args.median_scaling, figure_scenes=args.figure_scenes, size=size,
         device=pick_device(args.device), fx_px=args.focal_px, baselines_mm=baselines,
-        progress=lambda it: tqdm(it, desc="eval", unit="scene", leave=False),
+        progress=lambda it: tqdm(it, desc="eval", unit="scene", leave=False), references=args.references,
     )
     res = report.result
     if report.split_file is not None:

@@ -149,6 +149,8 @@ def register(parser: argparse.ArgumentParser) -> None:
          type=int, metavar="STEPS", default_text="0: epoch ends only")
     flag("--log-every", "log_every_steps", "CSV row every STEPS", type=int, metavar="STEPS")
     flag("--threads", "threads", "torch CPU threads", type=int, default_text="0: torch's choice")
+    flag("--graph", "graph", "training step: fast (batched losses, sub-pixel upconvs) or plain (the baseline)",
+         choices=("fast", "plain"))
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")
     parser.add_argument("--allow-data-change", action="store_true", help="resume even if the data fingerprint differs")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -29,6 +29,8 @@ __all__ = [
     "TrainedRun",
     "EvalOutcome",
     "MODELS_ALL",
+    "SUPERVISED",
+    "prior_comparison",
     "write_split_file",
     "train_models",
     "evaluate_test_split",
@@ -43,22 +45,25 @@ Say = Callable[[str], None]
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """One model of the comparison: ``kind`` multi|single, ``pair`` small|wide (single only)."""
+    """One model of the comparison: ``kind`` multi|single|supervised, ``pair`` small|wide (single
+    only; the supervised oracle predicts the wide pair's disparity)."""
 
     kind: str
     pair: str = "wide"
 
     @property
     def name(self) -> str:
-        """Folder name and table label: ``multi``, ``single_small``, ``single_wide``."""
-        return "multi" if self.kind == "multi" else f"single_{self.pair}"
+        """Folder name and table label: ``multi``, ``single_small``, ``single_wide``, ``supervised``."""
+        return f"single_{self.pair}" if self.kind == "single" else self.kind
 
     @property
     def title(self) -> str:
-        return "multi" if self.kind == "multi" else f"single({self.pair})"
+        return {"multi": "multi", "supervised": "supervised (oracle)"}.get(self.kind, f"single({self.pair})")
 
 
 MODELS_ALL: tuple[ModelSpec, ...] = (ModelSpec("multi"), ModelSpec("single", "small"), ModelSpec("single", "wide"))
+#: The oracle reference: the single network trained on the ground-truth disparity (:mod:`mbrig.train.supervised`).
+SUPERVISED = ModelSpec("supervised")
 
 
 @dataclass(frozen=True)
@@ -69,7 +74,9 @@ class TrainBudget:
     epochs, batch: per model; threads: torch CPU threads (0: torch's choice); workers: data loader
     processes; device: auto|cpu|cuda; lr: Adam learning rate; amp: mixed precision (CUDA only);
     near_m: size the disparity heads to the rig for this nearest depth (``mbrig train --near-m``),
-    None keeps the official ranges (0.08 / 0.3 of the width, set for street baselines).
+    None keeps the official ranges (0.08 / 0.3 of the width, set for street baselines);
+    recipe: the training recipe, ``"paper"`` (the official code's; the only one this module applies
+    so far: the ``--recipe`` option plugs in at :func:`_train_config`).
     """
 
     encoder: str = "resnet18"
@@ -84,12 +91,14 @@ class TrainBudget:
     amp: bool = False
     seed: int = 0
     near_m: float | None = None
+    recipe: str = "paper"
 
     def describe(self, n_train: int) -> str:
         steps = self.epochs * math.ceil(n_train / self.batch)
         heads = "official head ranges" if self.near_m is None else f"heads sized to a nearest depth of {self.near_m:g} m"
         return (f"{self.encoder} encoder at {self.height}x{self.width}, batch {self.batch}, {self.epochs} epoch(s) of "
-                f"{n_train} training scenes = {steps} steps, about {steps * self.batch} images seen per model; {heads}")
+                f"{n_train} training scenes = {steps} steps, about {steps * self.batch} images seen per model; {heads}; "
+                f"recipe {self.recipe}")
 
 
 @dataclass(frozen=True)
@@ -141,6 +150,10 @@ def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
     from mbrig.train.trainer import config_for_data
 
+    if budget.recipe != "paper":  # the recipe option applies its changes to cfg here
+        from mbrig.errors import UsageError
+
+        raise UsageError(f"recipe {budget.recipe!r}: this build trains with the paper's recipe only")
     cfg = TrainConfig(
         model=ModelConfig(kind=spec.kind, pair=spec.pair, encoder=budget.encoder),
         data=DataConfig(height=budget.height, width=budget.width, workers=budget.workers, val_fraction=0.0,
@@ -175,10 +188,10 @@ def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequ
 
 def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], split_file: Path, out_dir: Path, *,
                         ranges: str = "small-objects", pp: bool = True, figure_scenes: int = 2, device: str = "auto",
-                        title: str = "Evaluation", progress: bool = False) -> EvalOutcome:
+                        title: str = "Evaluation", progress: bool = False, references: Any = False) -> EvalOutcome:
     """Evaluate the runs on the test scenes of ``split_file`` (:func:`mbrig.train.eval_report.evaluate_runs`:
     eval.md, eval.csv, qualitative.png), plus metrics_table.png, in ``out_dir``; ``progress``: a bar over
-    the scenes."""
+    the scenes; ``references``: True or the fitted priors (:mod:`mbrig.train.references`) add their rows."""
     from mbrig.tools.cmd_eval import pick_device
     from mbrig.train import eval_report
     from mbrig.train.metrics import parse_ranges
@@ -189,7 +202,7 @@ def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Pat
     models = [load_model(r.run_dir, device=device, label=r.spec.name) for r in runs]
     report = eval_report.evaluate_runs(models, [str(s) for s in sessions], out_dir, split="test", split_file=split_file,
                                        ranges=parse_ranges(ranges), pp=pp, figure_scenes=figure_scenes, title=title,
-                                       progress=_scene_bar if progress else None)
+                                       progress=_scene_bar if progress else None, references=references)
     files: dict[str, Path] = {"eval.md": report.md_path, "eval.csv": report.csv_path,
                               "metrics_table.png": metrics_table_png(report.result, out_dir / "metrics_table.png",
                                                                      title=title)}
@@ -222,6 +235,32 @@ def full_range_comparison(result: Any, pp: bool = False) -> dict[str, Any] | Non
     ratio = m / s if s > 0 else math.nan
     return {"range": widest.label, "multi": m, "best_single": s, "best_single_name": best.model, "ratio": ratio,
             "lower_pct": 100.0 * (1.0 - ratio) if math.isfinite(ratio) else math.nan, "pp": pp}
+
+
+def _short(model: str) -> str:
+    """``single(wide), resnet18`` -> ``single(wide)``; the oracle's ``oracle, ...`` -> ``supervised``."""
+    name = model.split(",")[0].strip()
+    return "supervised" if name == "oracle" else name
+
+
+def prior_comparison(result: Any) -> dict[str, Any] | None:
+    """Each trained row's full-range abs_rel against the best prior row's (plain rows, the widest range).
+
+    Returns {"range", "best_prior", "best_prior_name", "ratios": {model: its abs_rel / the best prior's}}
+    (models named ``multi``, ``single(small)``, ``supervised``; a ratio < 1: the model beats the prior
+    that never sees the image) or None without a finite prior."""
+    if not result.ranges:
+        return None
+    widest = max(result.ranges, key=lambda r: r.max_m - r.min_m)
+    rows = [r for r in result.rows if r.depth_range == widest and not r.pp]
+    priors = [r for r in rows if r.method.startswith("prior") and math.isfinite(r.metrics.get("abs_rel", math.nan))]
+    if not priors:
+        return None
+    best = min(priors, key=lambda r: r.metrics["abs_rel"])
+    p = float(best.metrics["abs_rel"])
+    ratios = {_short(r.model): float(r.metrics.get("abs_rel", math.nan)) / p if p > 0 else math.nan
+              for r in rows if not r.method.startswith("prior")}
+    return {"range": widest.label, "best_prior": p, "best_prior_name": best.method, "ratios": ratios}
 
 
 def metrics_table_png(result: Any, path: str | Path, title: str = "Evaluation") -> Path:

@@ -39,7 +39,7 @@ __all__ = [
 
 _C = TypeVar("_C")
 
-MODEL_KINDS: tuple[str, ...] = ("multi", "single")
+MODEL_KINDS: tuple[str, ...] = ("multi", "single", "supervised")
 PAIRS: tuple[str, ...] = ("small", "wide")
 ENCODERS: tuple[str, ...] = ("vgg", "resnet18")
 
@@ -147,8 +147,10 @@ class DictConfig:
 class ModelConfig(DictConfig):
     """Which network to build.
 
-    kind: ``"multi"`` (three decoders on a shared encoder, the paper) or ``"single"``
-        (Monodepth-style stereo: one decoder with left and right disparities, one pair).
+    kind: ``"multi"`` (three decoders on a shared encoder, the paper), ``"single"``
+        (Monodepth-style stereo: one decoder with left and right disparities, one pair) or
+        ``"supervised"`` (the single network with pair wide, trained on the ground-truth
+        disparity instead of the photometric loss: the oracle reference, :mod:`mbrig.train.supervised`).
     pair: for ``single`` only: ``"small"`` trains on (L, R1), ``"wide"`` on (L, R2).
     encoder: ``"vgg"`` (Monodepth's VGG, input sides divisible by 128) or ``"resnet18"``
         (sides divisible by 32).
@@ -156,6 +158,9 @@ class ModelConfig(DictConfig):
         (r * d_s is the wide-pair disparity predicted from the small pair). 5.0 for 2 mm / 10 mm.
     max_disp_small: the small-pair heads' range, d = max * sigmoid (fraction of image width).
     max_disp_wide: the wide-pair heads' range (decoders 2 and 3, and single with pair wide).
+    wide_disp_at_1m: ``fx_px * B_wide / width_px`` (B in m): the wide pair's disparity (fraction of
+        width) of a point 1 m away; the supervised kind's target is ``wide_disp_at_1m / depth_m``.
+        Set from the rig by :func:`mbrig.train.rig_heads.config_for_data` for that kind; 0 = unset.
     """
 
     CONFIG_NAME: ClassVar[str] = "model config"
@@ -166,10 +171,15 @@ class ModelConfig(DictConfig):
     baseline_ratio: float = 5.0
     max_disp_small: float = 0.08
     max_disp_wide: float = 0.3
+    wide_disp_at_1m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
-            raise ConfigError(f"model kind {self.kind!r} is unknown; use multi or single")
+            raise ConfigError(f"model kind {self.kind!r} is unknown; use multi, single or supervised")
+        if self.kind == "supervised" and self.pair != "wide":
+            raise ConfigError("the supervised model predicts the wide pair's disparity: use pair wide")
+        if not (self.wide_disp_at_1m >= 0.0):
+            raise ConfigError(f"wide_disp_at_1m {self.wide_disp_at_1m!r} must be >= 0")
         if self.pair not in PAIRS:
             raise ConfigError(f"pair {self.pair!r} is unknown; use small or wide")
         input_multiple(self.encoder)  # raises for an unknown encoder

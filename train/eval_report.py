@@ -21,8 +21,9 @@ from mbrig.train.errors import DatasetError
 from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv
 from mbrig.train.metrics import DepthRange, ranges_for_preset
 from mbrig.train.predict import LoadedModel, load_model
+from mbrig.train.references import PriorReference, priors_from_scenes
 
-__all__ = ["EvalReport", "default_ranges", "evaluate_runs"]
+__all__ = ["EvalReport", "default_ranges", "evaluate_runs", "fit_references"]
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +61,21 @@ def _run_split_file(run: str | Path) -> Path | None:
     return None
 
 
+def fit_references(sessions: Sequence[str | Path], split_file: str | Path | None = None, data_cfg: Any = None,
+                   evaluated: str = "test") -> list[PriorReference]:
+    """The prior references fitted on the TRAINING split of the sessions (``split_file``, else the
+    seeded split of ``data_cfg``, as :func:`mbrig.train.evaluate.select_scenes`). ``evaluated``:
+    the split the table is of; the train or all split overlap the priors' data (a warning)."""
+    try:
+        train_scenes = select_scenes(sessions, "train", split_file, data_cfg)
+    except DatasetError as exc:
+        raise DatasetError(f"--references: the priors are fitted on the training split, and it has no scene with "
+                           f"ground truth ({exc})") from None
+    if evaluated in ("train", "all"):
+        log.warning("the prior rows are fitted on the training split, which the %s split evaluated includes", evaluated)
+    return priors_from_scenes(train_scenes, source=f"training split ({len(train_scenes)} scenes)")
+
+
 def evaluate_runs(
     runs: Sequence[str | Path | LoadedModel],
     sessions: Sequence[str | Path],
@@ -77,12 +93,14 @@ def evaluate_runs(
     baselines_mm: Sequence[float] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
     title: str = "Evaluation",
+    references: bool | Sequence[PriorReference] = False,
 ) -> EvalReport:
     """Evaluate run folders / checkpoint files (or loaded models) and write the report files.
 
     Split: ``split_file``, else the first run's ``split.json`` (the trainer writes it), else the
     trainer's seeded split with the first run's settings; ``split="all"`` takes every scene.
-    ``title`` heads eval.md.
+    ``title`` heads eval.md. ``references``: True adds the prior rows (:mod:`mbrig.train.references`)
+    fitted on the TRAINING split of the same split (:func:`fit_references`); or the fitted priors.
     """
     from mbrig.train.eval_figure import write_figure
 
@@ -107,9 +125,11 @@ def evaluate_runs(
                                "use --split all or --split-file FILE)") from None
         raise
     ranges = tuple(ranges) if ranges else default_ranges(sessions)
+    refs: Sequence[PriorReference] = () if references is False else (
+        fit_references(sessions, used, data_cfg, split) if references is True else references)
     result = evaluate_models(models, scenes, ranges, pp_modes=(False, True) if pp else (False,),
                              median_scaling=median_scaling, fx_px=fx_px, baselines_mm=baselines_mm,
-                             figure_scenes=figure_scenes, size=size, progress=progress)
+                             figure_scenes=figure_scenes, size=size, progress=progress, references=refs)
     table = format_markdown(result)
     out = Path(out_dir)
     notes = "".join(f"- {n}\n" for n in result.notes)

@@ -38,6 +38,7 @@ from mbrig.train.metrics import (
     image_metrics,
 )
 from mbrig.train.predict import LoadedModel, infer_disparity
+from mbrig.train.references import GT_SATURATED_M, PriorReference
 
 __all__ = [
     "EvalRow",
@@ -55,8 +56,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: depth.png stores uint16 mm: 65.535 m and beyond cannot be told apart, so they are not ground truth.
-GT_SATURATED_M = 65.5345  # 65535 mm, less a float32 margin
 
 #: Column headers of the table, as the paper prints them.
 METRIC_HEADERS: dict[str, str] = {
@@ -177,6 +176,50 @@ def select_scenes(sessions: Sequence[str | Path], split: str = "test", split_fil
     return with_gt
 
 
+def _scene_inputs(scene: SceneRef, geo_cache: dict[Path, RigGeometry], fx_px: float | None,
+                  baselines_mm: Sequence[float] | None) -> tuple[np.ndarray, np.ndarray, RigGeometry]:
+    """(L image, ground-truth depth with the saturated values made invalid, geometry at its width)."""
+    image = read_rgb(scene.L)
+    assert scene.depth is not None
+    gt = read_depth_m(scene.depth)
+    # 65535 mm is the format's ceiling: a saturated value, not a measurement (street scenes)
+    gt[gt >= GT_SATURATED_M] = 0.0
+    if scene.session not in geo_cache:
+        geo_cache[scene.session] = session_geometry(scene.session, image.shape[1], fx_px, baselines_mm)
+    # the rectified focal length at the ground truth's width
+    return image, gt, geo_cache[scene.session].at_width(gt.shape[1])
+
+
+def _score_models(models: Sequence[LoadedModel], image: np.ndarray, gt: np.ndarray, geo_gt: RigGeometry,
+                  ranges: Sequence[DepthRange], pp_modes: Sequence[bool], median_scaling: bool,
+                  size: tuple[int, int] | None, acc: MetricAccumulator,
+                  keep: bool) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
+    """Add every model variant's metrics of one scene to ``acc`` (keys (model index, pp, range));
+    with ``keep``, return the plain variants' (disparities, depths) for the figure."""
+    fig_disp: list[np.ndarray] = []
+    fig_depth: list[np.ndarray] = []
+    for mi, m in enumerate(models):
+        for pp in pp_modes:
+            disp = infer_disparity(m, image, pp=pp, size=size)
+            if disp.shape != gt.shape:
+                disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
+            depth = geo_gt.depth(disp, m.depth_pair)
+            for r in ranges:
+                acc.add((mi, pp, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
+            if keep and not pp:
+                fig_disp.append(disp)
+                fig_depth.append(depth)
+    return (fig_disp, fig_depth) if keep and len(fig_disp) == len(models) else None
+
+
+def _mean_row(acc: MetricAccumulator, key: Any, label: str, model: str, pp: bool, median_scaling: bool,
+              r: DepthRange, source: str) -> EvalRow:
+    mean = acc.mean(key)
+    n_img = int(mean.pop("n_images"))
+    mean.pop("scale", None)
+    return EvalRow(label, model, pp, median_scaling, r, mean, n_img, source)
+
+
 def evaluate_models(
     models: Sequence[LoadedModel],
     scenes: Sequence[SceneRef],
@@ -188,65 +231,58 @@ def evaluate_models(
     figure_scenes: int = 2,
     size: tuple[int, int] | None = None,
     progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+    references: Sequence[PriorReference] = (),
 ) -> EvalResult:
     """Evaluate every model variant on every scene; per-image metrics averaged per range.
 
     ``pp_modes``: (False,) for plain rows, (False, True) for plain and +pp rows. ``figure_scenes``
     scenes (spread over the list) keep their predictions for the qualitative figure.
+    ``references``: prior-only predictors (:mod:`mbrig.train.references`, fitted on the training
+    split) scored by the same code after the models, one plain row per range each (Method
+    ``prior (...)``).
     """
-    if not models:
+    if not models and not references:
         raise DatasetError("no model to evaluate: pass at least one RUN")
     ranges = tuple(ranges)
     acc = MetricAccumulator()
     geo_cache: dict[Path, RigGeometry] = {}
     n = len(scenes)
-    pick = set(np.linspace(0, n - 1, num=min(figure_scenes, n)).round().astype(int).tolist()) if figure_scenes > 0 else set()
+    pick = set(np.linspace(0, n - 1, num=min(figure_scenes, n)).round().astype(int).tolist()) if figure_scenes > 0 and models else set()
     samples: list[FigureSample] = []
     it: Iterable[Any] = list(enumerate(scenes))
     if progress is not None:
         it = progress(it)
     for i, scene in it:
-        image = read_rgb(scene.L)
-        assert scene.depth is not None
-        gt = read_depth_m(scene.depth)
-        # 65535 mm is the format's ceiling: a saturated value, not a measurement (street scenes)
-        gt[gt >= GT_SATURATED_M] = 0.0
-        if scene.session not in geo_cache:
-            geo_cache[scene.session] = session_geometry(scene.session, image.shape[1], fx_px, baselines_mm)
-        geo = geo_cache[scene.session]
-        # the rectified focal length at the ground truth's width
-        geo_gt = geo.at_width(gt.shape[1])
-        fig_disp: list[np.ndarray] = []
-        fig_depth: list[np.ndarray] = []
-        for mi, m in enumerate(models):
-            for pp in pp_modes:
-                disp = infer_disparity(m, image, pp=pp, size=size)
-                if disp.shape != gt.shape:
-                    disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
-                depth = geo_gt.depth(disp, m.depth_pair)
-                for r in ranges:
-                    acc.add((mi, pp, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
-                if i in pick and not pp:
-                    fig_disp.append(disp)
-                    fig_depth.append(depth)
-        if i in pick and len(fig_disp) == len(models):
-            samples.append(FigureSample(scene.key, image, gt, fig_disp, fig_depth, geo_gt))
-    rows: list[EvalRow] = []
-    for mi, m in enumerate(models):
-        for pp in pp_modes:
+        image, gt, geo_gt = _scene_inputs(scene, geo_cache, fx_px, baselines_mm)
+        fig = _score_models(models, image, gt, geo_gt, ranges, pp_modes, median_scaling, size, acc, i in pick)
+        for ri, ref in enumerate(references):
+            depth = ref.predict(gt.shape)
             for r in ranges:
-                mean = acc.mean((mi, pp, r))
-                n_img = int(mean.pop("n_images"))
-                mean.pop("scale", None)
-                rows.append(EvalRow(m.label, m.description, pp, median_scaling, r, mean, n_img, m.source))
+                acc.add(("ref", ri, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
+        if fig is not None:
+            samples.append(FigureSample(scene.key, image, gt, fig[0], fig[1], geo_gt))
+    rows = [_mean_row(acc, (mi, pp, r), m.label, m.description, pp, median_scaling, r, m.source)
+            for mi, m in enumerate(models) for pp in pp_modes for r in ranges]
+    rows += [_mean_row(acc, ("ref", ri, r), ref.label, ref.model, False, median_scaling, r, ref.source)
+             for ri, ref in enumerate(references) for r in ranges]
+    return EvalResult(rows, ranges, [s.key for s in scenes], [m.label for m in models], samples,
+                      _notes(acc, geo_cache, ranges, models, references, median_scaling))
+
+
+def _notes(acc: MetricAccumulator, geo_cache: dict[Path, RigGeometry], ranges: Sequence[DepthRange],
+           models: Sequence[LoadedModel], references: Sequence[PriorReference], median_scaling: bool) -> list[str]:
     notes = [f"{g.source}: f = {g.fx_px:.2f} px at width {g.width_px}, baselines {g.small_mm:g} / {g.wide_mm:g} mm"
              for g in geo_cache.values()]
-    notes.append("depth = f_px * B / (disp_frac * W); B = the wide baseline for multi and single(wide), the small one for single(small)")
+    notes.append("depth = f_px * B / (disp_frac * W); B = the wide baseline for multi, single(wide) and the "
+                 "supervised oracle, the small one for single(small)")
     notes.append("median scaling: ON (per image, marked [median-scaled])" if median_scaling else "no median scaling (metric depth from the measured baselines)")
-    empty = [r for r in ranges if all(acc.count((mi, False, r)) == 0 for mi in range(len(models)))]
+    for ref in references:
+        notes.append(f"{ref.method}: never sees the test image, fitted on the {ref.source}")
+    keys = [(mi, False) for mi in range(len(models))] + [("ref", ri) for ri in range(len(references))]
+    empty = [r for r in ranges if all(acc.count((*k, r)) == 0 for k in keys)]
     for r in empty:
         notes.append(f"range {r.label}: no ground-truth pixel of any test image falls in it")
-    return EvalResult(rows, ranges, [s.key for s in scenes], [m.label for m in models], samples, notes)
+    return notes
 
 
 def _fmt(v: float) -> str:

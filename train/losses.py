@@ -178,9 +178,15 @@ def compute_loss(
 ) -> tuple[Tensor, dict[str, float]]:
     """The total training loss of ``out = model(batch["L"])`` and its terms for logging.
 
-    batch: "L", "R1", "R2" as (B,3,H,W) in [0, 1] (single needs only L and its pair's view).
-    Returns (scalar loss tensor, {term: float}) with the keys MULTI_LOG_KEYS or SINGLE_LOG_KEYS.
+    batch: "L", "R1", "R2" as (B,3,H,W) in [0, 1] (single needs only L and its pair's view;
+    supervised needs "depth", see :mod:`mbrig.train.supervised`).
+    Returns (scalar loss tensor, {term: float}) with the keys MULTI_LOG_KEYS, SINGLE_LOG_KEYS or
+    SUPERVISED_LOG_KEYS.
     """
+    if model_cfg.kind == "supervised":  # the oracle reference: ground-truth disparity, no photometric term
+        from mbrig.train.supervised import supervised_loss
+
+        return supervised_loss(model_cfg, loss_cfg, out, batch)
     n = loss_cfg.num_scales
     alpha = loss_cfg.ssim_weight
     left = _view(batch, "L", None)

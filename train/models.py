@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
     "multi": ("d_s", "d_l", "d_r", "d_m"),
     "single": ("d_l", "d_r"),
+    "supervised": ("d_l", "d_r"),
 }
 
 
@@ -119,8 +120,8 @@ class SingleBaselineNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        if cfg.kind != "single":
-            raise ValueError(f"SingleBaselineNet needs kind 'single', got {cfg.kind!r}")
+        if cfg.kind not in ("single", "supervised"):  # supervised: the same network, another loss
+            raise ValueError(f"SingleBaselineNet needs kind 'single' or 'supervised', got {cfg.kind!r}")
         self.cfg = cfg
         self.encoder = build_encoder(cfg.encoder)
         self.decoder = DisparityDecoder(self.encoder.channels, 2, cfg.single_max_disp)

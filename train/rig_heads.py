@@ -73,6 +73,12 @@ def config_for_data(cfg: TrainConfig, data_dirs: Sequence[str | Path], near_m: f
         log.info("disparity heads sized to the rig for a nearest depth of %.3g m: small %.4g, wide %.4g of the width",
                  near_m, small, wide)
         model = dataclasses.replace(model, max_disp_small=small, max_disp_wide=wide)
+    if model.kind == "supervised":  # its target disparity needs the focal length and the wide baseline
+        geometry = rig.geometry()
+        if geometry is None:
+            raise DatasetError("the supervised model needs the rig's baselines and rectified focal length (rig.json "
+                               "with baselines_mm, K_rect and rect_size)")
+        model = dataclasses.replace(model, wide_disp_at_1m=float(geometry.disparity(1.0, "wide")))
     ratio = rig.baseline_ratio
     if ratio is None:
         log.warning("no baselines in %s: keeping baseline ratio %.3g", ", ".join(map(str, data_dirs)),

@@ -150,8 +150,10 @@ class RunLogs:
 
     def __init__(self, out: Path | None, cfg: TrainConfig, is_main: bool = True) -> None:
         from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS
+        from mbrig.train.supervised import SUPERVISED_LOG_KEYS
 
-        self.loss_keys: list[str] = list(MULTI_LOG_KEYS if cfg.model.kind == "multi" else SINGLE_LOG_KEYS)
+        keys = {"multi": MULTI_LOG_KEYS, "supervised": SUPERVISED_LOG_KEYS}.get(cfg.model.kind, SINGLE_LOG_KEYS)
+        self.loss_keys: list[str] = list(keys)
         self.log_every = cfg.log_every_steps
         self.on = out is not None and is_main
         self.csv = CsvLog(out / "log.csv", ["epoch", "step", "learning_rate", *self.loss_keys, "images_per_s",

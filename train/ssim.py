@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["SSIM_C1", "SSIM_C2", "ssim_map", "ssim_dissimilarity"]
+__all__ = ["SSIM_C1", "SSIM_C2", "ssim_map", "ssim_dissimilarity", "ssim_dissimilarity_fused"]
 
 SSIM_C1 = 0.01**2
 SSIM_C2 = 0.03**2
@@ -47,3 +47,24 @@ def ssim_map(x: Tensor, y: Tensor, c1: float = SSIM_C1, c2: float = SSIM_C2) -> 
 def ssim_dissimilarity(x: Tensor, y: Tensor) -> Tensor:
     """(1 - SSIM) / 2 clipped to [0, 1], per pixel and channel: (B,C,H,W)."""
     return ((1.0 - ssim_map(x, y)) * 0.5).clamp(0.0, 1.0)
+
+
+def ssim_dissimilarity_fused(x: Tensor, y: Tensor) -> Tensor:
+    """:func:`ssim_dissimilarity` with the products shared by numerator and denominator formed once.
+
+    Measured on a 2-core AVX2 CPU (fwd + bwd of a (52,1,128,256) stack): pooling the five maps as
+    one ``avg_pool2d`` over their concatenation was 1.2x slower (the copy), a separable 1x3 + 3x1
+    box filter 1.3-1.5x slower than five direct 3x3 pools, so the pools stay separate. Equal to
+    :func:`ssim_dissimilarity` up to float rounding. x, y: (B,C,H,W). Returns (B,C,H,W).
+    """
+    if x.dim() != 4 or x.shape != y.shape:
+        raise ValueError(
+            f"SSIM needs two (B,C,H,W) tensors of the same shape, got {tuple(x.shape)} "
+            f"and {tuple(y.shape)}"
+        )
+    mu_x, mu_y, e_xx, e_yy, e_xy = (_box3(t) for t in (x, y, x * x, y * y, x * y))
+    mu_xy = mu_x * mu_y
+    mu_sq = mu_x * mu_x + mu_y * mu_y
+    num = (2.0 * mu_xy + SSIM_C1) * (2.0 * (e_xy - mu_xy) + SSIM_C2)
+    den = (mu_sq + SSIM_C1) * (e_xx + e_yy - mu_sq + SSIM_C2)
+    return ((1.0 - num / den) * 0.5).clamp(0.0, 1.0)

@@ -149,8 +149,11 @@ class TrainConfig(DictConfig):
     checkpoint_every_steps: int = 0
     log_every_steps: int = 10
     threads: int = 0
+    graph: str = "fast"  # the training step: "fast" (mbrig.train.fast_train) or "plain" (the baseline)
 
     def __post_init__(self) -> None:
+        if self.graph not in ("fast", "plain"):
+            raise TrainError(f"graph must be 'fast' or 'plain', got {self.graph!r}")
         if self.checkpoint_every_steps < 0 or self.log_every_steps < 1:
             raise TrainError("checkpoint_every_steps must be >= 0 and log_every_steps >= 1")
         if self.threads < 0:

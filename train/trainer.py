@@ -41,7 +41,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
-from mbrig.fileio import atomic_write_json
+from mbrig.fileio import atomic_write_json, remove_stale_temps
 from mbrig.train import data as D
 from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
@@ -182,8 +182,10 @@ def prepare_run(cfg: TrainConfig, data_dirs: Sequence[str | Path], info: DistInf
     if rig.baseline_ratio is not None and abs(rig.baseline_ratio - cfg.model.baseline_ratio) > 0.02 * rig.baseline_ratio:
         log.warning("the model's baseline ratio %.3f differs from the data's %.3f (%s)", cfg.model.baseline_ratio,
                     rig.baseline_ratio, rig.source)
-    train_ds = D.TripletDataset.from_config(split["train"], cfg.data, augment=True, seed=cfg.seed)
-    val_ds = D.TripletDataset.from_config(split["val"], cfg.data, augment=False, seed=cfg.seed) if split["val"] else None
+    depth = cfg.model.kind == "supervised"  # the oracle trains on the ground truth
+    train_ds = D.TripletDataset.from_config(split["train"], cfg.data, augment=True, seed=cfg.seed, with_depth=depth)
+    val_ds = D.TripletDataset.from_config(split["val"], cfg.data, augment=False, seed=cfg.seed,
+                                          with_depth=depth) if split["val"] else None
     sample_ds = val_ds or D.TripletDataset.from_config(split["train"][:1], cfg.data, augment=False, seed=cfg.seed)
     sampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True,
                                  seed=cfg.seed, drop_last=False)
@@ -197,13 +199,11 @@ def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], c
     """One optimiser step on ``batch`` (already on the device). Returns (loss averaged over the
     processes, the loss terms, whether any process asked to stop, the learning rate used); the
     counters of ``state`` are the caller's. Raises TrainingDiverged on a NaN/inf loss."""
-    from mbrig.train.losses import compute_loss
+    from mbrig.train.fast_train import training_loss
 
     device = info.device
-    with torch.autocast(device.type, enabled=state.amp):
-        outputs = net(batch["L"])
     # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
-    loss, logs = compute_loss(cfg.model, cfg.loss, outputs, batch)
+    loss, logs = training_loss(cfg.graph, net, cfg.model, cfg.loss, batch, state.amp)
     reduced = all_reduce_mean(torch.stack([loss.detach().float(),
                                            torch.tensor(float(stop_requested), device=device)]), info)
     mean_loss = float(reduced[0])
@@ -412,6 +412,7 @@ def _open_run(out: Path, cfg: TrainConfig, run: RunData, info: DistInfo, ckpt: d
                               "give the same --data, or --allow-data-change")
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out, "run")  # e.g. a .last.pt.mbrig-*.tmp a kill left, as large as last.pt
         if ckpt is None:
             for stale in ("log.csv", "val.csv"):  # from a start killed before its first checkpoint
                 (out / stale).unlink(missing_ok=True)

@@ -1,0 +1,231 @@
+"""Where a training step's time goes, its FLOPs, and plain-vs-fast step timing (for ``mbrig bench train``).
+
+:func:`step_flops` counts a step's FLOPs (forward + backward, convolutions and matrix products, 2 per
+multiply-add) with ``torch.utils.flop_counter``. :func:`time_split` runs one step in sections cut at
+the encoder/decoder and decoder/loss boundaries (the boundary tensors become leaves, the backward
+passes run section by section), each timed with synchronisation: encoder, decoders, loss (forward +
+backward each) and the optimiser; the loss is split further into warps and SSIM (the same calls
+timed alone on the same shapes) and the other terms (the rest). :func:`time_steps` times whole
+steps of several variants in turns (A B A B), so load from other processes falls on all alike.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Mapping
+
+import torch
+from torch import Tensor, nn
+
+from mbrig.train.config import LossConfig, ModelConfig
+
+__all__ = ["SECTIONS", "step_flops", "time_split", "time_steps", "make_step"]
+
+log = logging.getLogger(__name__)
+
+SECTIONS: tuple[str, ...] = ("encoder", "decoders", "warps", "ssim", "other loss", "optimiser")
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def make_step(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
+              batch: Mapping[str, Tensor], amp: bool = False) -> Callable[[], float]:
+    """One optimiser step of ``graph`` on ``batch`` as a function (returns the loss)."""
+    from mbrig.train.fast_train import training_loss
+
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+
+    def step() -> float:
+        loss, logs = training_loss(graph, model, cfg, loss_cfg, batch, amp)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(opt)
+        scaler.update()
+        return logs["loss"]
+    return step
+
+
+def step_flops(step: Callable[[], float]) -> float:
+    """GFLOP of one call of ``step`` (forward + backward + optimiser; the optimiser adds none)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        step()
+    return fc.get_total_flops() / 1e9
+
+
+def _decoders(model: nn.Module, graph: str) -> Callable[[list[Tensor]], dict[str, list[Tensor]]]:
+    from mbrig.train.fast_train import decoder_forward
+
+    def run(dec: nn.Module, feats: list[Tensor]) -> list[Tensor]:
+        return decoder_forward(dec, feats) if graph == "fast" else dec(feats)
+
+    def decode(feats: list[Tensor]) -> dict[str, list[Tensor]]:
+        if hasattr(model, "decoder_wide"):
+            wide = run(model.decoder_wide, feats)
+            return {"d_s": run(model.decoder_small, feats), "d_l": [d[:, 0:1] for d in wide],
+                    "d_r": [d[:, 1:2] for d in wide], "d_m": run(model.decoder_multi, feats)}
+        disps = run(model.decoder, feats)
+        return {"d_l": [d[:, 0:1] for d in disps], "d_r": [d[:, 1:2] for d in disps]}
+    return decode
+
+
+def _leaves(tensors: list[Tensor]) -> list[Tensor]:
+    return [t.detach().requires_grad_(True) for t in tensors]
+
+
+def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor], graph: str,
+                     device: torch.device) -> tuple[float, float]:
+    """Seconds of the loss's warps and SSIM (forward + backward) run alone on the step's shapes."""
+    from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
+    from mbrig.train.warp import sample_horizontal
+
+    ssim = ssim_dissimilarity_fused if graph == "fast" else ssim_dissimilarity
+    n_warps = 4 if "d_s" in out else 2
+    t_warp = t_ssim = 0.0
+    for d in out["d_l"]:
+        b, _, h, w = d.shape
+        img = torch.rand(b, 3, h, w, device=device)
+        disp = d.detach().float().requires_grad_(True)
+        _sync(device)
+        t0 = time.perf_counter()
+        for _ in range(n_warps):
+            sample_horizontal(img, -disp).sum().backward()
+        _sync(device)
+        t1 = time.perf_counter()
+        est = img.clone().requires_grad_(True)
+        for _ in range(n_warps):
+            ssim(est, img).sum().backward()
+        ssim(disp, disp.detach() * 1.01).sum().backward()  # the distillation / left-right pair
+        _sync(device)
+        t_warp, t_ssim = t_warp + t1 - t0, t_ssim + time.perf_counter() - t1
+    return t_warp, t_ssim
+
+
+def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
+               batch: Mapping[str, Tensor], device: torch.device) -> dict[str, float]:
+    """Seconds per section (:data:`SECTIONS`) of one training step of ``graph`` on ``batch``."""
+    from mbrig.train.fast_train import fast_compute_loss, supports
+    from mbrig.train.losses import compute_loss
+
+    loss_fn = fast_compute_loss if graph == "fast" and supports(loss_cfg) else compute_loss
+    decode = _decoders(model, graph)
+    opt.zero_grad(set_to_none=True)
+    marks = [time.perf_counter()]
+
+    def mark() -> None:
+        _sync(device)
+        marks.append(time.perf_counter())
+
+    feats = model.encoder(batch["L"])
+    mark()
+    feats_in = _leaves(feats)
+    out = decode(feats_in)
+    mark()
+    keys = list(out)
+    flat = [d for k in keys for d in out[k]]
+    flat_in = _leaves(flat)
+    it = iter(flat_in)
+    out_in = {k: [next(it) for _ in out[k]] for k in keys}
+    loss, _ = loss_fn(cfg, loss_cfg, out_in, batch)
+    loss.backward()
+    mark()
+    torch.autograd.backward(flat, [t.grad for t in flat_in])
+    mark()
+    torch.autograd.backward(feats, [t.grad for t in feats_in])
+    mark()
+    opt.step()
+    mark()
+    enc = (marks[1] - marks[0]) + (marks[5] - marks[4])
+    dec = (marks[2] - marks[1]) + (marks[4] - marks[3])
+    loss_s = marks[3] - marks[2]
+    warp_s, ssim_s = _warp_ssim_alone(out, batch, graph, device)
+    return {"encoder": enc, "decoders": dec, "warps": warp_s, "ssim": ssim_s,
+            "other loss": max(loss_s - warp_s - ssim_s, 0.0), "optimiser": marks[6] - marks[5]}
+
+
+def time_steps(steps: Mapping[str, Callable[[], float]], n: int, device: torch.device) -> dict[str, list[float]]:
+    """Wall seconds of ``n`` calls of each step function, in turns (after one untimed call each)."""
+    for fn in steps.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    for _ in range(n):
+        for name, fn in steps.items():
+            _sync(device)
+            t0 = time.perf_counter()
+            fn()
+            _sync(device)
+            times[name].append(time.perf_counter() - t0)
+    return times
+
+
+def _probe_limit(device: torch.device) -> tuple[dict[str, Callable[[], object]], dict[str, float]]:
+    from mbrig.tools.bench.bench_infer import conv3x3_probe
+
+    with torch.inference_mode():
+        fns, gflop = conv3x3_probe(device)
+    return {k: (lambda f=f: _no_grad(f)) for k, f in fns.items()}, gflop
+
+
+def _no_grad(fn: Callable[[], object]) -> object:
+    with torch.inference_mode():
+        return fn()
+
+
+def _models(kind: str, encoder: str, graphs: tuple[str, ...], device: torch.device, channels_last: bool
+            ) -> dict[str, tuple[nn.Module, torch.optim.Optimizer]]:
+    import copy
+
+    from mbrig.train.models import build_model
+
+    torch.manual_seed(0)
+    base = build_model(ModelConfig(kind=kind, encoder=encoder)).to(device).train()
+    if channels_last:
+        base = base.to(memory_format=torch.channels_last)
+    out = {}
+    for g in graphs:
+        m = copy.deepcopy(base)
+        out[g] = (m, torch.optim.Adam(m.parameters(), lr=1e-4))
+    return out
+
+
+def analyse_step(kind: str, encoder: str, hw: tuple[int, int], batch_size: int, device: torch.device,
+                 graphs: tuple[str, ...], steps: int, amp: bool = False, channels_last: bool = False) -> float | None:
+    """Print FLOPs, step times (in turns, beside the conv limit), the fraction of the limit and the
+    time split of each graph's step on a random (B,3,H,W) batch; return plain/fast (or None)."""
+    loss_cfg = LossConfig()
+    cfg = ModelConfig(kind=kind, encoder=encoder)
+    g = torch.Generator().manual_seed(0)
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    batch = {k: torch.rand(batch_size, 3, *hw, generator=g).to(device).contiguous(memory_format=fmt)
+             for k in ("L", "R1", "R2")}
+    models = _models(kind, encoder, graphs, device, channels_last)
+    fns = {gr: make_step(m, o, gr, cfg, loss_cfg, batch, amp and device.type == "cuda") for gr, (m, o) in models.items()}
+    flops = {gr: step_flops(fn) for gr, fn in fns.items()}
+    probe, probe_gflop = _probe_limit(device)
+    times = time_steps({**fns, **probe}, max(steps, 2), device)
+    limit = max(probe_gflop[k] / min(times[k]) for k in probe)
+    med = {gr: sorted(times[gr])[len(times[gr]) // 2] for gr in fns}
+    label = f"{kind} {hw[0]}x{hw[1]}"
+    print(f"  {label} step analysis (random batch of {batch_size}, in turns with the conv probe; conv limit "
+          f"{limit:.1f} GFLOP/s measured now):")
+    for gr in fns:
+        print(f"    {gr:5s}: {flops[gr]:7.1f} GFLOP per step (fwd+bwd), median {med[gr]:6.2f} s "
+              f"(best {min(times[gr]):.2f}) = {batch_size / med[gr]:6.2f} images/s, "
+              f"{flops[gr] / min(times[gr]):6.1f} GFLOP/s = {100 * flops[gr] / min(times[gr]) / limit:5.1f} % of the "
+              f"limit (network FLOPs of the plain step: {100 * flops.get('plain', flops[gr]) / min(times[gr]) / limit:5.1f} %)")
+    for gr, (m, o) in models.items():
+        with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+            split = time_split(m, o, gr, cfg, loss_cfg, batch, device)
+        total = sum(split.values())
+        parts = ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in split.items())
+        print(f"    {gr:5s} split of {total:.2f} s (fwd+bwd per section): {parts}")
+    if "fast" in med and "plain" in med:
+        speedup = med["plain"] / med["fast"]
+        print(f"    speed-up fast over plain: {speedup:.2f}x (median step times, timed in turns)")
+        return speedup
+    return None

@@ -1,0 +1,245 @@
+"""The fast training step: the same loss and gradients as the plain path, in fewer, larger ops.
+
+``TrainConfig.graph = "fast"`` (the default) makes :func:`mbrig.train.trainer.train_step` call
+:func:`model_forward` and :func:`fast_compute_loss` instead of ``model(L)`` and
+:func:`mbrig.train.losses.compute_loss`; ``"plain"`` keeps those (the baseline). Both use the
+model's own parameters, so checkpoints, the optimiser and resuming are the same.
+
+What is different (each exact up to float rounding; tests/test_train_fast_step.py checks loss and
+gradients within 1e-4 relative):
+
+* decoders: each upconv (nearest x2 upsampling, then a 3x3 conv) runs as a 2x2 conv to 4 phases
+  at low resolution (:func:`mbrig.train.fast_inference.subpixel_upconv_weight`, rebuilt from the
+  trained 3x3 kernel at every step so its gradient flows back to it): 16 instead of 36
+  multiply-adds per input channel and output pixel, forward and backward;
+* pyramids: L, R1 and R2 are area-resized in one call;
+* warps: at each scale the four warps of the multi loss (R1 by d_s, R2 by d_l, L by d_r, R2 by
+  d_m) are one gather over the stacked views;
+* appearance: the four image pairs and the distillation pair are one SSIM
+  (:func:`mbrig.train.ssim.ssim_dissimilarity_fused`: one box filter over x, y, x², y², xy)
+  on a (13 B, 1, h, w) stack (SSIM is per channel);
+* smoothness: the four disparities of a scale are one op against their views' edge weights,
+  computed once per view.
+
+A loss config this module does not know (a field other than the ones it reads set away from its
+default, e.g. a recipe option added later) falls back to the plain loss (:func:`supports`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from mbrig.train.config import LossConfig, ModelConfig
+from mbrig.train.fast_inference import interleave_phases, subpixel_upconv_weight
+from mbrig.train.networks import DISP_LEVELS, DisparityDecoder
+from mbrig.train.ssim import ssim_dissimilarity_fused
+from mbrig.train.warp import occlusion_mask, sample_horizontal
+
+__all__ = ["GRAPHS", "supports", "decoder_forward", "model_forward", "fast_compute_loss", "training_loss"]
+
+log = logging.getLogger(__name__)
+
+GRAPHS: tuple[str, ...] = ("fast", "plain")
+_KNOWN_LOSS_FIELDS = frozenset(
+    {"ssim_weight", "smooth_weight", "num_scales", "occlusion_threshold_px", "lr_weight", "smooth_y"})
+
+
+def supports(loss_cfg: LossConfig) -> bool:
+    """True when every loss-config field this module does not read has its default value."""
+    default = type(loss_cfg)()
+    for f in dataclasses.fields(loss_cfg):
+        if f.name not in _KNOWN_LOSS_FIELDS and getattr(loss_cfg, f.name) != getattr(default, f.name):
+            return False
+    return True
+
+
+def _upconv(x: Tensor, conv: nn.Conv2d) -> Tensor:
+    """ELU(conv3x3(nearest_x2(x))) as a sub-pixel 2x2 conv: (B,C_in,h,w) -> (B,C_out,2h,2w)."""
+    w = subpixel_upconv_weight(conv.weight)
+    b = conv.bias.repeat(4) if conv.bias is not None else None
+    return interleave_phases(F.elu(F.conv2d(x, w, b, padding=1)), conv.out_channels)
+
+
+def decoder_forward(dec: DisparityDecoder, feats: list[Tensor]) -> list[Tensor]:
+    """``dec(feats)`` with sub-pixel upconvs: the list of 4 (B,C,H/2^i,W/2^i) disparities."""
+    if len(feats) != dec.depth:
+        raise ValueError(f"decoder expects {dec.depth} encoder features, got {len(feats)}")
+    x = feats[-1]
+    disps: dict[int, Tensor] = {}
+    for level, upconv, iconv in zip(dec.levels, dec.upconvs, dec.iconvs):
+        parts = [_upconv(x, upconv[0])]
+        if level >= 1:
+            parts.append(feats[level - 1])
+        if level + 1 in disps:
+            parts.append(F.interpolate(disps[level + 1], scale_factor=2.0, mode="nearest"))
+        x = iconv(torch.cat(parts, dim=1))
+        if level in DISP_LEVELS:
+            disps[level] = dec.max_disp * torch.sigmoid(dec.heads[str(level)](x))
+    return [disps[level] for level in DISP_LEVELS]
+
+
+def model_forward(model: nn.Module, left: Tensor) -> dict[str, list[Tensor]]:
+    """What ``model(left)`` returns (a MultiBaselineNet or SingleBaselineNet, possibly inside
+    DistributedDataParallel, where the plain call is kept so that DDP sees its forward)."""
+    if isinstance(model, nn.parallel.DistributedDataParallel):
+        return model(left)
+    feats = model.encoder(left)
+    if hasattr(model, "decoder_wide"):
+        wide = decoder_forward(model.decoder_wide, feats)
+        return {"d_s": decoder_forward(model.decoder_small, feats), "d_l": [d[:, 0:1] for d in wide],
+                "d_r": [d[:, 1:2] for d in wide], "d_m": decoder_forward(model.decoder_multi, feats)}
+    disps = decoder_forward(model.decoder, feats)
+    return {"d_l": [d[:, 0:1] for d in disps], "d_r": [d[:, 1:2] for d in disps]}
+
+
+def _pyramids(batch: Mapping[str, Tensor], keys: Sequence[str], n: int) -> list[list[Tensor]]:
+    """Area pyramids of the views ``keys`` (each (B,3,H,W)), resized together: [view][scale]."""
+    for k in keys:
+        if k not in batch:
+            raise ValueError(f"batch has no view {k!r} (keys: {', '.join(batch)})")
+    stacked = torch.cat([batch[k].float() for k in keys], dim=0)
+    if stacked.dim() != 4 or stacked.shape[1] != 3:
+        raise ValueError(f"batch views must be (B,3,H,W) in [0,1], got {tuple(batch[keys[0]].shape)}")
+    h, w = stacked.shape[2], stacked.shape[3]
+    levels = [stacked] + [F.interpolate(stacked, size=(h // 2**i, w // 2**i), mode="area") for i in range(1, n)]
+    return [list(t) for t in zip(*(lv.chunk(len(keys), dim=0) for lv in levels))]
+
+
+def _disps(out: Mapping[str, Sequence[Tensor]], key: str, n: int, like: list[Tensor]) -> list[Tensor]:
+    if key not in out or len(out[key]) < n:
+        raise ValueError(f"model output needs {n} scales of {key!r} (keys: {', '.join(out)})")
+    res = [out[key][i].float() for i in range(n)]
+    for i, d in enumerate(res):
+        b, _, h, w = like[i].shape
+        if tuple(d.shape) != (b, 1, h, w):
+            raise ValueError(f"model output {key!r} scale {i} must be ({b},1,{h},{w}), got {tuple(d.shape)}")
+    return res
+
+
+def _edge_weight(img: Tensor) -> Tensor:
+    """exp(-mean_c |dx I|): (B,3,h,w) -> (B,1,h,w-1), constant to the loss (images have no grad)."""
+    return torch.exp(-(img[:, :, :, :-1] - img[:, :, :, 1:]).abs().mean(1, keepdim=True))
+
+
+def _smooth(disps: Tensor, weights: Tensor, imgs: Tensor | None, batch: int) -> Tensor:
+    """Sum over the K stacked terms of mean(|dx d| w) (+ the y term when ``imgs`` is given).
+
+    disps: (K B, 1, h, w); weights: (K B, 1, h, w-1); imgs: (K B, 3, h, w) for smooth_y.
+    """
+    k = disps.shape[0] // batch
+    dx = disps[:, :, :, :-1] - disps[:, :, :, 1:]
+    total = (dx * weights).abs().reshape(k, -1).mean(1).sum()
+    if imgs is not None:
+        dy = disps[:, :, :-1, :] - disps[:, :, 1:, :]
+        wy = torch.exp(-(imgs[:, :, :-1, :] - imgs[:, :, 1:, :]).abs().mean(1, keepdim=True))
+        total = total + (dy * wy).abs().reshape(k, -1).mean(1).sum()
+    return total
+
+
+def _appearance(targets: Tensor, estimates: Tensor, alpha: float) -> Tensor:
+    """Per-pixel alpha (1 - SSIM) / 2 + (1 - alpha) |t - e| of (N,C,h,w) stacks, per channel."""
+    l1 = (targets - estimates).abs()
+    if alpha == 0.0:
+        return l1
+    return alpha * ssim_dissimilarity_fused(estimates, targets) + (1.0 - alpha) * l1
+
+
+def _multi_scale(li: Tensor, r1: Tensor, r2: Tensor, d: list[Tensor], loss_cfg: LossConfig,
+                 model_cfg: ModelConfig, width_px: int) -> tuple[Tensor, Tensor, Tensor]:
+    """One scale of the multi loss. d = [d_s, d_l, d_r, d_m], each (B,1,h,w).
+    Returns (terms (5,) = ap_s, ap_wl, ap_wr, ap_m, distill; smoothness sum; occluded fraction)."""
+    b = li.shape[0]
+    d_s, d_l, d_r, d_m = d
+    mask = occlusion_mask(d_l, d_r, width_px, loss_cfg.occlusion_threshold_px)
+    est = sample_horizontal(torch.cat([r1, r2, li, r2]), torch.cat([-d_s, -d_l, d_r, -d_m]))
+    tgt = torch.cat([li, li, r2, li])
+    alpha = loss_cfg.ssim_weight
+    h, w = li.shape[2], li.shape[3]
+    ap = _appearance(torch.cat([tgt.reshape(-1, 1, h, w), model_cfg.baseline_ratio * d_s.detach()]),
+                     torch.cat([est.reshape(-1, 1, h, w), d_m]), alpha)
+    ap_img = ap[:12 * b].reshape(4, b, 3, h, w)
+    plain3 = ap_img[:3].reshape(3, -1).mean(1)
+    ap_m = (ap_img[3] * (1.0 - mask)).mean()
+    distill = (mask * ap[12 * b:]).mean()
+    w_l, w_r2 = _edge_weight(li), _edge_weight(r2)
+    imgs = torch.cat([li, li, r2, li]) if loss_cfg.smooth_y else None
+    smooth = _smooth(torch.cat(d), torch.cat([w_l, w_l, w_r2, w_l]), imgs, b)
+    return torch.cat([plain3, ap_m.reshape(1), distill.reshape(1)]), smooth, mask.mean()
+
+
+def _multi(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
+           batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    n = loss_cfg.num_scales
+    pl, p1, p2 = _pyramids(batch, ("L", "R1", "R2"), n)
+    ds = [_disps(out, k, n, pl) for k in ("d_s", "d_l", "d_r", "d_m")]
+    terms, smooth, occluded = None, None, None
+    for i in range(n):
+        t, s, occ = _multi_scale(pl[i], p1[i], p2[i], [d[i] for d in ds], loss_cfg, model_cfg, pl[0].shape[-1])
+        terms = t if terms is None else terms + t
+        smooth = s / 2**i if smooth is None else smooth + s / 2**i
+        occluded = occ if occluded is None else occluded
+    assert terms is not None and smooth is not None and occluded is not None
+    total = terms.sum() + loss_cfg.smooth_weight * smooth
+    names = ("ap_small", "ap_wide_left", "ap_wide_right", "ap_multi", "distill")
+    return total, {"loss": total, **dict(zip(names, terms.unbind())), "smooth": smooth, "occluded_frac": occluded}
+
+
+def _single(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
+            batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+    n = loss_cfg.num_scales
+    pl, pr = _pyramids(batch, ("L", model_cfg.single_right_key), n)
+    d_l, d_r = _disps(out, "d_l", n, pl), _disps(out, "d_r", n, pl)
+    alpha = loss_cfg.ssim_weight
+    zero = pl[0].new_zeros(())
+    ap_l, ap_r, smooth, lr = zero, zero, zero, zero
+    for i in range(n):
+        li, ri = pl[i], pr[i]
+        est = sample_horizontal(torch.cat([ri, li]), torch.cat([-d_l[i], d_r[i]]))
+        ap = _appearance(torch.cat([li, ri]), est, alpha).reshape(2, -1).mean(1)
+        ap_l, ap_r = ap_l + ap[0], ap_r + ap[1]
+        sy = torch.cat([li, ri]) if loss_cfg.smooth_y else None
+        s = _smooth(torch.cat([d_l[i], d_r[i]]), torch.cat([_edge_weight(li), _edge_weight(ri)]), sy,
+                   li.shape[0])
+        smooth = smooth + s / 2**i
+        if loss_cfg.lr_weight > 0.0:
+            warped = sample_horizontal(torch.cat([d_r[i], d_l[i]]), torch.cat([-d_l[i], d_r[i]]))
+            lr = lr + (warped - torch.cat([d_l[i], d_r[i]])).abs().reshape(2, -1).mean(1).sum()
+    total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
+    return total, {"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr}
+
+
+def fast_compute_loss(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
+                      batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+    """:func:`mbrig.train.losses.compute_loss` in batched ops: (scalar loss, {term: float}), the
+    same keys. batch: "L", "R1", "R2" (B,3,H,W) in [0, 1]; out: the model's output dict."""
+    fn = _multi if model_cfg.kind == "multi" else _single
+    total, terms = fn(model_cfg, loss_cfg, out, batch)
+    keys = list(terms)
+    values = torch.stack([terms[k].detach().float() for k in keys]).tolist()  # one host sync
+    return total, dict(zip(keys, values))
+
+
+def training_loss(graph: str, net: nn.Module, model_cfg: ModelConfig, loss_cfg: LossConfig,
+                  batch: Mapping[str, Tensor], amp: bool = False) -> tuple[Tensor, dict[str, float]]:
+    """Forward (under autocast when ``amp``) and loss (float32) of one training step on ``batch``
+    by ``graph`` ("fast" or "plain"). Returns (scalar loss, {term: float})."""
+    if graph not in GRAPHS:
+        raise ValueError(f"graph {graph!r}: use one of {', '.join(GRAPHS)}")
+    left = batch["L"]
+    with torch.autocast(left.device.type, enabled=amp):
+        outputs = net(left) if graph == "plain" else model_forward(net, left)
+    if graph == "plain":
+        from mbrig.train.losses import compute_loss
+
+        return compute_loss(model_cfg, loss_cfg, outputs, batch)
+    if not supports(loss_cfg) or model_cfg.kind == "supervised":  # the oracle's loss (train/supervised.py)
+        from mbrig.train.losses import compute_loss
+
+        return compute_loss(model_cfg, loss_cfg, outputs, batch)
+    return fast_compute_loss(model_cfg, loss_cfg, outputs, batch)
