@@ -91,6 +91,12 @@ def _pair_fields(first: str, second: str) -> Callable[[Any], dict[str, Any]]:
     return fields_of
 
 
+def _recipe_field(name: str) -> dict[str, Any]:
+    from mbrig.train.recipe import recipe_by_name
+
+    return {"recipe": recipe_by_name(name)}
+
+
 def _config_flag(parser: argparse.ArgumentParser, flag: str, fields: str | Callable[[Any], dict[str, Any]],
                  help: str, *, default_text: str | None = None, **kw: Any) -> None:
     """Add ``flag`` (default None: not given) that sets the TrainConfig field ``fields`` (a dotted
@@ -149,6 +155,9 @@ def register(parser: argparse.ArgumentParser) -> None:
          type=int, metavar="STEPS", default_text="0: epoch ends only")
     flag("--log-every", "log_every_steps", "CSV row every STEPS", type=int, metavar="STEPS")
     flag("--threads", "threads", "torch CPU threads", type=int, default_text="0: torch's choice")
+    flag("--recipe", _recipe_field, "training recipe: paper (the official code's) or fast (full-resolution multi-scale "
+         "loss, heads started at 1 m, warm-up and a 3x rate, per-pixel pair minimum; mbrig.train.recipe)",
+         choices=("paper", "fast"), default_text="paper")
     flag("--graph", "graph", "training step: fast (batched losses, sub-pixel upconvs) or plain (the baseline)",
          choices=("fast", "plain"))
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")

@@ -75,8 +75,8 @@ class TrainBudget:
     processes; device: auto|cpu|cuda; lr: Adam learning rate; amp: mixed precision (CUDA only);
     near_m: size the disparity heads to the rig for this nearest depth (``mbrig train --near-m``),
     None keeps the official ranges (0.08 / 0.3 of the width, set for street baselines);
-    recipe: the training recipe, ``"paper"`` (the official code's; the only one this module applies
-    so far: the ``--recipe`` option plugs in at :func:`_train_config`).
+    recipe: the training recipe of every model, ``"paper"`` (the official code's) or ``"fast"``
+    (:mod:`mbrig.train.recipe`; the supervised oracle takes its learning-rate switches only).
     """
 
     encoder: str = "resnet18"
@@ -148,18 +148,16 @@ def write_split_file(path: str | Path, scene_ids: Sequence[str], n_test: int) ->
 def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]):
     from mbrig.train.config import ModelConfig
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
+    from mbrig.train.recipe import recipe_by_name
     from mbrig.train.trainer import config_for_data
 
-    if budget.recipe != "paper":  # the recipe option applies its changes to cfg here
-        from mbrig.errors import UsageError
-
-        raise UsageError(f"recipe {budget.recipe!r}: this build trains with the paper's recipe only")
     cfg = TrainConfig(
         model=ModelConfig(kind=spec.kind, pair=spec.pair, encoder=budget.encoder),
         data=DataConfig(height=budget.height, width=budget.width, workers=budget.workers, val_fraction=0.0,
                         test_fraction=0.0),
         optim=OptimConfig(epochs=budget.epochs, batch_size=budget.batch, lr=budget.lr),
         seed=budget.seed, device=budget.device, amp=budget.amp, threads=budget.threads, log_every_steps=1,
+        recipe=recipe_by_name(budget.recipe),
     )
     return config_for_data(cfg, [str(s) for s in sessions], near_m=budget.near_m)
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -226,20 +227,19 @@ def fast_compute_loss(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping
 
 
 def training_loss(graph: str, net: nn.Module, model_cfg: ModelConfig, loss_cfg: LossConfig,
-                  batch: Mapping[str, Tensor], amp: bool = False) -> tuple[Tensor, dict[str, float]]:
+                  batch: Mapping[str, Tensor], amp: bool = False, recipe: Any = None) -> tuple[Tensor, dict[str, float]]:
     """Forward (under autocast when ``amp``) and loss (float32) of one training step on ``batch``
-    by ``graph`` ("fast" or "plain"). Returns (scalar loss, {term: float})."""
+    by ``graph`` ("fast" or "plain"). ``recipe``: :class:`mbrig.train.recipe.Recipe` switches; the
+    fast loss computes the paper's recipe only, so any other recipe takes the plain loss (after the
+    fast forward). Returns (scalar loss, {term: float})."""
     if graph not in GRAPHS:
         raise ValueError(f"graph {graph!r}: use one of {', '.join(GRAPHS)}")
     left = batch["L"]
     with torch.autocast(left.device.type, enabled=amp):
         outputs = net(left) if graph == "plain" else model_forward(net, left)
-    if graph == "plain":
-        from mbrig.train.losses import compute_loss
+    paper = recipe is None or recipe.is_paper
+    if graph == "plain" or not supports(loss_cfg) or not paper or model_cfg.kind == "supervised":
+        from mbrig.train.losses import compute_loss  # the supervised oracle's loss: train/supervised.py
 
-        return compute_loss(model_cfg, loss_cfg, outputs, batch)
-    if not supports(loss_cfg) or model_cfg.kind == "supervised":  # the oracle's loss (train/supervised.py)
-        from mbrig.train.losses import compute_loss
-
-        return compute_loss(model_cfg, loss_cfg, outputs, batch)
+        return compute_loss(model_cfg, loss_cfg, outputs, batch, recipe=recipe)
     return fast_compute_loss(model_cfg, loss_cfg, outputs, batch)

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from mbrig.train.config import LossConfig, ModelConfig
+from mbrig.train.recipe import Recipe, presmooth, upsample_disp
 from mbrig.train.ssim import ssim_dissimilarity
 from mbrig.train.warp import occlusion_mask, reconstruct_left, reconstruct_right
 
@@ -175,11 +176,14 @@ def compute_loss(
     loss_cfg: LossConfig,
     out: Mapping[str, Sequence[Tensor]],
     batch: Mapping[str, Tensor],
+    recipe: Recipe | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
     """The total training loss of ``out = model(batch["L"])`` and its terms for logging.
 
     batch: "L", "R1", "R2" as (B,3,H,W) in [0, 1] (single needs only L and its pair's view;
     supervised needs "depth", see :mod:`mbrig.train.supervised`).
+    recipe: :class:`mbrig.train.recipe.Recipe` switches (None: the paper's loss; the supervised
+    oracle has no photometric term, so they do not apply to it).
     Returns (scalar loss tensor, {term: float}) with the keys MULTI_LOG_KEYS, SINGLE_LOG_KEYS or
     SUPERVISED_LOG_KEYS.
     """
@@ -187,30 +191,48 @@ def compute_loss(
         from mbrig.train.supervised import supervised_loss
 
         return supervised_loss(model_cfg, loss_cfg, out, batch)
+    rec = recipe if recipe is not None else Recipe()
     n = loss_cfg.num_scales
     alpha = loss_cfg.ssim_weight
     left = _view(batch, "L", None)
     pyr_l = scale_pyramid(left, n)
     if model_cfg.kind == "multi":
-        return _multi_loss(model_cfg, loss_cfg, out, batch, pyr_l)
+        return _multi_loss(model_cfg, loss_cfg, out, batch, pyr_l, rec)
     right = _view(batch, model_cfg.single_right_key, left)
     pyr_r = scale_pyramid(right, n)
+    ph_l, ph_r = _photo_pyramid(left, pyr_l, n, rec), _photo_pyramid(right, pyr_r, n, rec)
     d_l = _scales(out, "d_l", n, pyr_l)
     d_r = _scales(out, "d_r", n, pyr_l)
     zero = left.new_zeros(())
     ap_l, ap_r, smooth, lr = zero, zero, zero, zero
     for i in range(n):
-        ap_l = ap_l + appearance_loss(pyr_l[i], reconstruct_left(pyr_r[i], d_l[i]), alpha)
-        ap_r = ap_r + appearance_loss(pyr_r[i], reconstruct_right(pyr_l[i], d_r[i]), alpha)
+        dl, dr = _photo_disp(d_l[i], rec, left), _photo_disp(d_r[i], rec, left)
+        li, ri = ph_l[i], ph_r[i]
+        ap_l = ap_l + appearance_loss(li, reconstruct_left(ri, dl), alpha)
+        ap_r = ap_r + appearance_loss(ri, reconstruct_right(li, dr), alpha)
         s = smoothness_loss(d_l[i], pyr_l[i], loss_cfg.smooth_y) + smoothness_loss(
             d_r[i], pyr_r[i], loss_cfg.smooth_y
         )
         smooth = smooth + s / 2**i
         if loss_cfg.lr_weight > 0.0:
-            lr = lr + lr_consistency_loss(d_l[i], d_r[i])
+            lr = lr + lr_consistency_loss(dl, dr)
     total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
     logs = _logs({"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr})
     return total, logs
+
+
+def _photo_pyramid(img: Tensor, pyr: list[Tensor], n: int, rec: Recipe) -> list[Tensor]:
+    """The views the photometric terms compare at each scale: the pyramid (paper), or the
+    full-resolution view at every scale (``full_res_loss``); blurred first with ``presmooth_px``."""
+    if rec.presmooth_px > 0:
+        img = presmooth(img, rec.presmooth_px)
+        pyr = scale_pyramid(img, n) if not rec.full_res_loss else pyr
+    return [img] * n if rec.full_res_loss else pyr
+
+
+def _photo_disp(d: Tensor, rec: Recipe, full: Tensor) -> Tensor:
+    """A scale's disparity as the photometric terms use it (upsampled with ``full_res_loss``)."""
+    return upsample_disp(d, tuple(full.shape[-2:])) if rec.full_res_loss else d
 
 
 def _multi_loss(
@@ -219,12 +241,16 @@ def _multi_loss(
     out: Mapping[str, Sequence[Tensor]],
     batch: Mapping[str, Tensor],
     pyr_l: list[Tensor],
+    rec: Recipe,
 ) -> tuple[Tensor, dict[str, float]]:
     n = loss_cfg.num_scales
     alpha = loss_cfg.ssim_weight
     left = pyr_l[0]
-    pyr_r1 = scale_pyramid(_view(batch, "R1", left), n)
-    pyr_r2 = scale_pyramid(_view(batch, "R2", left), n)
+    r1_full, r2_full = _view(batch, "R1", left), _view(batch, "R2", left)
+    pyr_r1 = scale_pyramid(r1_full, n)
+    pyr_r2 = scale_pyramid(r2_full, n)
+    ph_l = _photo_pyramid(left, pyr_l, n, rec)
+    ph_r1, ph_r2 = _photo_pyramid(r1_full, pyr_r1, n, rec), _photo_pyramid(r2_full, pyr_r2, n, rec)
     d_s = _scales(out, "d_s", n, pyr_l)
     d_l = _scales(out, "d_l", n, pyr_l)
     d_r = _scales(out, "d_r", n, pyr_l)
@@ -235,20 +261,26 @@ def _multi_loss(
     ap_s, ap_wl, ap_wr, ap_m, da, smooth = zero, zero, zero, zero, zero, zero
     occluded = zero
     for i in range(n):
-        li, r1, r2 = pyr_l[i], pyr_r1[i], pyr_r2[i]
-        ap_s = ap_s + appearance_loss(li, reconstruct_left(r1, d_s[i]), alpha)
-        ap_wl = ap_wl + appearance_loss(li, reconstruct_left(r2, d_l[i]), alpha)
-        ap_wr = ap_wr + appearance_loss(r2, reconstruct_right(li, d_r[i]), alpha)
-        mask = occlusion_mask(d_l[i], d_r[i], width_px, loss_cfg.occlusion_threshold_px)
+        li, r1, r2 = ph_l[i], ph_r1[i], ph_r2[i]
+        ds, dl, dr, dm = (_photo_disp(d[i], rec, left) for d in (d_s, d_l, d_r, d_m))
+        ap_s = ap_s + appearance_loss(li, reconstruct_left(r1, ds), alpha)
+        ap_wl = ap_wl + appearance_loss(li, reconstruct_left(r2, dl), alpha)
+        ap_wr = ap_wr + appearance_loss(r2, reconstruct_right(li, dr), alpha)
+        mask = occlusion_mask(dl, dr, width_px, loss_cfg.occlusion_threshold_px)
         if i == 0:
             occluded = mask.mean()
-        ap_m = ap_m + ((1.0 - mask) * appearance_map(li, reconstruct_left(r2, d_m[i]), alpha)).mean()
-        da = da + distill_loss(d_m[i], d_s[i], mask, model_cfg.baseline_ratio, alpha)
+        err_m = appearance_map(li, reconstruct_left(r2, dm), alpha)
+        if rec.min_pairs:  # per pixel, the pair that sees it: R2 by d_m or R1 by d_m / r
+            err_1 = appearance_map(li, reconstruct_left(r1, dm / model_cfg.baseline_ratio), alpha)
+            ap_m = ap_m + torch.minimum(err_m.mean(1, keepdim=True), err_1.mean(1, keepdim=True)).mean()
+        else:
+            ap_m = ap_m + ((1.0 - mask) * err_m).mean()
+        da = da + distill_loss(dm, ds, mask, model_cfg.baseline_ratio, alpha)
         s = (
-            smoothness_loss(d_s[i], li, sy)
-            + smoothness_loss(d_l[i], li, sy)
-            + smoothness_loss(d_r[i], r2, sy)
-            + smoothness_loss(d_m[i], li, sy)
+            smoothness_loss(d_s[i], pyr_l[i], sy)
+            + smoothness_loss(d_l[i], pyr_l[i], sy)
+            + smoothness_loss(d_r[i], pyr_r2[i], sy)
+            + smoothness_loss(d_m[i], pyr_l[i], sy)
         )
         smooth = smooth + s / 2**i
     total = ap_s + ap_wl + ap_wr + ap_m + da + loss_cfg.smooth_weight * smooth

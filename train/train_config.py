@@ -19,6 +19,7 @@ from typing import Any, ClassVar
 
 from mbrig.train.config import DictConfig, LossConfig, ModelConfig
 from mbrig.train.errors import TrainError
+from mbrig.train.recipe import Recipe
 
 __all__ = ["DataConfig", "OptimConfig", "TrainConfig", "lr_factor", "step_lr_factor"]
 
@@ -133,7 +134,10 @@ class TrainConfig(DictConfig):
     device: "auto" (CUDA when present, else CPU), "cpu", "cuda" or "cuda:N";
     amp: mixed precision (CUDA only; ignored with a warning on CPU); channels_last: memory format;
     checkpoint_every_steps: also checkpoint every N steps inside an epoch (0: at epoch ends only);
-    log_every_steps: CSV/TensorBoard row every N steps; threads: torch CPU threads (0: torch's choice).
+    log_every_steps: CSV/TensorBoard row every N steps; threads: torch CPU threads (0: torch's choice);
+    graph: the training step, "fast" (:mod:`mbrig.train.fast_train`, the same function with less
+    work) or "plain" (the modules as written, the baseline); recipe: :class:`mbrig.train.recipe.Recipe`
+    switches (default: the paper's recipe; ``--recipe fast``).
     """
 
     CONFIG_NAME: ClassVar[str] = "training config"
@@ -142,6 +146,7 @@ class TrainConfig(DictConfig):
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    recipe: Recipe = field(default_factory=Recipe)
     seed: int = 0
     device: str = "auto"
     amp: bool = False

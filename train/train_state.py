@@ -66,18 +66,27 @@ class TrainState:
     rng: dict[str, Any] | None = None
 
 
-def new_state(cfg: TrainConfig, total_steps: int, device: torch.device) -> TrainState:
+def new_state(cfg: TrainConfig, total_steps: int, device: torch.device, rig: Any = None) -> TrainState:
     """A fresh state: torch seeded with ``cfg.seed``, the model built on ``device`` (channels_last
-    when asked), Adam and the step schedule over ``total_steps``; AMP only on CUDA."""
+    when asked; its heads started where ``cfg.recipe`` says, from ``rig``'s focal length and
+    baselines, a :class:`~mbrig.train.geometry.RigInfo`), Adam and the step schedule over
+    ``total_steps`` (with the recipe's warm-up and rate multiplier); AMP only on CUDA."""
     from mbrig.train.models import build_model
+    from mbrig.train.recipe import RecipeSchedule, init_heads
 
     amp = cfg.amp and device.type == "cuda"
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.model).to(device)
+    model = build_model(cfg.model)
+    if rig is not None and rig.focal_px and rig.rect_size:
+        init_heads(model, cfg.recipe, rig.focal_px / rig.rect_size[0], rig.baselines_mm)
+    model = model.to(device)
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=cfg.optim.betas, eps=cfg.optim.eps)
-    schedule = StepSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors)
+    schedule: Any = StepSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors)
+    if cfg.recipe.warmup_steps or cfg.recipe.lr_mult != 1.0:
+        schedule = RecipeSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors,
+                                  cfg.recipe.warmup_steps, cfg.recipe.lr_mult)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     return TrainState(model, optimizer, scheduler, scaler, amp=amp, total_steps=int(total_steps))

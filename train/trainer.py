@@ -203,7 +203,7 @@ def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], c
 
     device = info.device
     # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
-    loss, logs = training_loss(cfg.graph, net, cfg.model, cfg.loss, batch, state.amp)
+    loss, logs = training_loss(cfg.graph, net, cfg.model, cfg.loss, batch, state.amp, recipe=cfg.recipe)
     reduced = all_reduce_mean(torch.stack([loss.detach().float(),
                                            torch.tensor(float(stop_requested), device=device)]), info)
     mean_loss = float(reduced[0])
@@ -307,7 +307,7 @@ def validate(net: torch.nn.Module, val_ds: D.TripletDataset, cfg: TrainConfig, i
         batch = _to_device(batch, info.device, cfg.channels_last)
         with torch.autocast(info.device.type, enabled=cfg.amp and info.device.type == "cuda"):
             outputs = model(batch["L"])
-        loss, _ = compute_loss(cfg.model, cfg.loss, outputs, batch)
+        loss, _ = compute_loss(cfg.model, cfg.loss, outputs, batch, recipe=cfg.recipe)
         total += torch.stack([loss.detach().float() * len(batch["L"]), torch.tensor(float(len(batch["L"])), device=info.device)])
     model.train()
     if info.distributed:
@@ -432,7 +432,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
         log.warning("--amp needs CUDA; training in float32 on %s", device)
     run = prepare_run(cfg, data_dirs, info, split_file=split_file, rig=rig)
     _open_run(out, cfg, run, info, ckpt, allow_data_change)
-    state = new_state(cfg, run.total_steps, device)
+    state = new_state(cfg, run.total_steps, device, rig=run.rig)
     if ckpt is not None:
         load_state(state, ckpt)
         if info.is_main:

@@ -75,7 +75,7 @@ BUDGETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "gpu": (2000, 200, dict(encoder="vgg", height=256, width=512, epochs=30, batch=8, workers=4)),
 }
 #: the nearest depth each preset's scenes hold: the disparity heads are sized to it (--near-m)
-PRESET_NEAR_M: dict[str, float] = {"small-objects": 0.15, "street": 0.5}
+PRESET_NEAR_M: dict[str, float] = {"small-objects": 0.15, "street": 1.6}  # street: presets.STREET_NEAREST_M
 MARKER = "bench_depth.json"
 
 
@@ -97,7 +97,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="leave out the supervised (oracle) reference (trained on the ground truth, same budget)")
     parser.add_argument("--near-m", type=float, default=None, metavar="Z",
                         help="size the disparity heads to the rig for this nearest depth (default: the preset's, "
-                             "0.15 m small-objects, 0.5 m street); 0 keeps the official 0.08 / 0.3 ranges")
+                             "0.15 m small-objects, 1.6 m street); 0 keeps the official 0.08 / 0.3 ranges")
+    parser.add_argument("--recipe", choices=("paper", "fast"), default=None,
+                        help="training recipe of every model (mbrig.train.recipe; default paper)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the scenes and the training (default 0)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
@@ -175,13 +177,14 @@ def _settings(args: argparse.Namespace) -> Plan:
     near_m = PRESET_NEAR_M[preset] if args.near_m is None else args.near_m
     if near_m < 0:
         raise UsageError(f"--near-m {near_m}: give the nearest depth in m (> 0), or 0 for the official head ranges")
-    budget = dataclasses.replace(budget, near_m=near_m or None)
+    budget = dataclasses.replace(budget, near_m=near_m or None, recipe=args.recipe or "paper")
     _check_budget(budget)
     return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
                 tiny=bool(args.tiny))
 
 
-_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "batch", "size", "encoder", "models", "near_m", "seed")
+_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "batch", "size", "encoder", "models", "near_m", "seed",
+                 "recipe")
 
 
 def _resume_plan(args: argparse.Namespace) -> Plan:
@@ -316,7 +319,7 @@ def _near_far(result: Any) -> list[str]:
 
 def _command(plan: Plan) -> str:
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + f" --epochs {plan.budget.epochs}")
+            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe == "paper" else f" --recipe {plan.budget.recipe}"))
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,92 @@
+"""mbrig.train.recipe: the switches of ``--recipe fast`` (issue 12)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mbrig.train.config import ConfigError, LossConfig, ModelConfig
+from mbrig.train.losses import compute_loss
+from mbrig.train.models import build_model
+from mbrig.train.recipe import Recipe, RecipeSchedule, init_heads, presmooth, recipe_by_name
+from mbrig.train.train_config import TrainConfig, step_lr_factor
+from mbrig.train.warp import reconstruct_left
+
+
+def _batch(d_px: float, w: int = 64, h: int = 32) -> dict:
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(1, 3, h, w + 16, generator=g)
+    base = torch.nn.functional.avg_pool2d(base, 3, 1, 1)
+    L = base[..., 8:8 + w]
+    # R_B(x) = L(x + d_B): shift right views by whole pixels
+    R1 = base[..., 8 + 1:8 + 1 + w]
+    R2 = base[..., 8 + 5:8 + 5 + w]
+    return {"L": L, "R1": R1, "R2": R2}
+
+
+def test_defaults_are_the_paper_and_round_trip() -> None:
+    assert Recipe().is_paper and not Recipe.fast().is_paper
+    assert recipe_by_name("fast") == Recipe.fast()
+    cfg = TrainConfig(recipe=Recipe.fast())
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert TrainConfig.from_dict({k: v for k, v in TrainConfig().to_dict().items() if k != "recipe"}).recipe == Recipe()
+    with pytest.raises(ConfigError):
+        Recipe(lr_mult=0)
+    with pytest.raises(ConfigError):
+        recipe_by_name("turbo")
+
+
+def test_paper_recipe_leaves_the_loss_unchanged() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="multi", encoder="resnet18", max_disp_small=0.02, max_disp_wide=0.1)
+    model = build_model(cfg)
+    b = _batch(1.0)
+    out = model(b["L"])
+    a, _ = compute_loss(cfg, LossConfig(), out, b)
+    c, _ = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe())
+    assert float(a) == float(c)
+
+
+@pytest.mark.parametrize("kind,pair", [("multi", "wide"), ("single", "small"), ("single", "wide")])
+def test_fast_recipe_loss_is_lowest_at_the_true_disparity(kind: str, pair: str) -> None:
+    cfg = ModelConfig(kind=kind, pair=pair, encoder="resnet18", max_disp_small=0.05, max_disp_wide=0.2)
+    b = _batch(1.0)
+    w = b["L"].shape[-1]
+
+    def outputs(scale: float) -> dict:
+        sizes = [(32 // 2**i, w // 2**i) for i in range(4)]
+        d1, d5 = scale * 1.0 / w, scale * 5.0 / w
+        mk = lambda v: [torch.full((1, 1, *s), v) for s in sizes]  # noqa: E731
+        if kind == "multi":
+            return {"d_s": mk(d1), "d_l": mk(d5), "d_r": mk(d5), "d_m": mk(d5)}
+        v = d1 if pair == "small" else d5
+        return {"d_l": mk(v), "d_r": mk(v)}
+
+    rec = Recipe.fast()
+    losses = {s: float(compute_loss(cfg, LossConfig(), outputs(s), b, recipe=rec)[0]) for s in (0.0, 0.5, 1.0, 1.5)}
+    assert losses[1.0] == min(losses.values())
+
+
+def test_init_heads_starts_at_the_disparity_of_init_depth() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="single", pair="wide", encoder="resnet18", max_disp_wide=0.1)
+    model = build_model(cfg)
+    for head in model.decoder.heads.values():  # only the bias speaks: a zero-weight head
+        torch.nn.init.zeros_(head.weight)
+    init_heads(model, Recipe(init_depth_m=1.0), focal_frac=0.866, baselines_mm=(2.0, 10.0))
+    d = model.infer(torch.rand(1, 3, 64, 128))
+    assert torch.allclose(d, torch.full_like(d, 0.866 * 0.01 / 1.0), rtol=1e-4)
+
+
+def test_schedule_warmup_and_multiplier() -> None:
+    s = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), warmup_steps=9, lr_mult=3.0)
+    assert math.isclose(s(0), 0.3) and math.isclose(s(9), 3.0) and math.isclose(s(70), 1.5)
+    plain = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25))
+    assert all(plain(k) == step_lr_factor(k, 100, (0.6, 0.8), (0.5, 0.25)) for k in range(100))
+
+
+def test_presmooth_keeps_constants_and_shape() -> None:
+    x = torch.full((2, 3, 16, 20), 0.4)
+    y = presmooth(x, 1.0)
+    assert y.shape == x.shape and torch.allclose(y, x)

@@ -1,0 +1,162 @@
+"""Training-recipe switches on top of the paper's recipe: what makes the models learn within a
+small (CPU) budget. The default :class:`Recipe` is the paper's recipe unchanged; ``Recipe.fast()``
+(``--recipe fast``) turns on every switch measured to help (FINDINGS.md of branch exp12).
+
+Switches (each independent):
+
+* ``full_res_loss``: monodepth2's multi-scale loss. Each scale's disparity is upsampled
+  (bilinear) to full resolution and the full-resolution views are warped and compared, instead of
+  comparing area-resized views at each scale (at coarse scales the per-scale loss is lower at a
+  wrong disparity than at the true one).
+* ``init_depth_m``: > 0 sets the disparity heads' bias so that a fresh network predicts the
+  disparity of a point at this depth (from the rig's focal length and baselines), instead of half
+  the head range (sigmoid(0)).
+* ``warmup_steps``: linear learning-rate warm-up over the first steps; ``lr_mult`` scales the base
+  rate (both act through the step schedule's factor).
+* ``min_pairs``: multi only. Decoder 3's photometric term is the per-pixel minimum of the errors of
+  R2 warped by d_m and of R1 warped by d_m / r (occluded in one pair, visible in the other), on all
+  pixels instead of the non-occluded ones.
+* ``presmooth_px``: Gaussian blur (sigma in full-resolution px) of the views before the
+  photometric loss. Sensor noise makes linear interpolation at half-pixel offsets look better than
+  at the true one (the interpolated view is less noisy); blurring both views first removes that
+  bias (the far-pixel bias of issue 12).
+
+Hooks: :func:`init_heads` (after ``build_model``), :class:`RecipeSchedule` (the LambdaLR factor),
+and ``compute_loss(..., recipe=)`` in :mod:`mbrig.train.losses`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # torch is imported where it is used: the config (and `mbrig --help`) does not need it
+    from torch import Tensor, nn
+
+from mbrig.train.config import ConfigError, DictConfig
+
+__all__ = ["Recipe", "RECIPES", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth", "upsample_disp"]
+
+
+@dataclass(frozen=True)
+class Recipe(DictConfig):
+    """Recipe switches; the defaults are the paper's recipe (all off)."""
+
+    CONFIG_NAME: ClassVar[str] = "recipe"
+
+    full_res_loss: bool = False
+    init_depth_m: float = 0.0
+    warmup_steps: int = 0
+    lr_mult: float = 1.0
+    min_pairs: bool = False
+    presmooth_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.init_depth_m >= 0 and math.isfinite(self.init_depth_m)):
+            raise ConfigError(f"recipe init_depth_m {self.init_depth_m!r} must be >= 0 (0: off)")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"recipe warmup_steps {self.warmup_steps!r} must be >= 0")
+        if not (self.lr_mult > 0 and math.isfinite(self.lr_mult)):
+            raise ConfigError(f"recipe lr_mult {self.lr_mult!r} must be > 0")
+        if not (0.0 <= self.presmooth_px <= 5.0):
+            raise ConfigError(f"recipe presmooth_px {self.presmooth_px!r} must be in [0, 5]")
+
+    @classmethod
+    def fast(cls) -> "Recipe":
+        """Every switch that helped at the CPU budget (FINDINGS.md)."""
+        return cls(full_res_loss=True, init_depth_m=1.0, warmup_steps=20, lr_mult=3.0, min_pairs=True)
+
+    @property
+    def is_paper(self) -> bool:
+        return self == Recipe()
+
+
+RECIPES: dict[str, Recipe] = {"paper": Recipe(), "fast": Recipe.fast()}
+
+
+def recipe_by_name(name: str) -> Recipe:
+    """``paper`` or ``fast``."""
+    if name not in RECIPES:
+        raise ConfigError(f"recipe {name!r} is unknown; use {' or '.join(RECIPES)}")
+    return RECIPES[name]
+
+
+def _logit(p: float) -> float:
+    p = min(max(p, 1e-4), 1 - 1e-4)
+    return math.log(p / (1 - p))
+
+
+def init_heads(model: nn.Module, recipe: Recipe, focal_frac: float | None, baselines_mm: Sequence[float] | None) -> None:
+    """Set the disparity heads' bias so the fresh model predicts the disparity of a point at
+    ``recipe.init_depth_m`` (``focal_frac`` = fx / width; ``baselines_mm`` = (small, wide)).
+    No-op when the switch is off or the rig is unknown."""
+    if recipe.init_depth_m <= 0 or focal_frac is None or not baselines_mm:
+        return
+    small, wide = (focal_frac * float(b) / 1000.0 / recipe.init_depth_m for b in baselines_mm)
+    cfg = model.cfg
+    if cfg.kind == "multi":
+        decoders = [(model.decoder_small, small), (model.decoder_wide, wide), (model.decoder_multi, wide)]
+    else:
+        decoders = [(model.decoder, small if cfg.pair == "small" else wide)]
+    import torch
+
+    with torch.no_grad():
+        for dec, disp in decoders:
+            b = _logit(disp / dec.max_disp)
+            for head in dec.heads.values():
+                head.bias.fill_(b)
+
+
+class RecipeSchedule:
+    """LambdaLR factor: the paper's step schedule times ``lr_mult``, with a linear warm-up over
+    ``warmup_steps`` (plain attributes only, so the scheduler's state dict loads with weights_only)."""
+
+    def __init__(self, total_steps: int, milestones: Sequence[float], factors: Sequence[float],
+                 warmup_steps: int = 0, lr_mult: float = 1.0) -> None:
+        self.total_steps = int(total_steps)
+        self.milestones = [float(m) for m in milestones]
+        self.factors = [float(f) for f in factors]
+        self.warmup_steps = int(warmup_steps)
+        self.lr_mult = float(lr_mult)
+
+    def __call__(self, step: int) -> float:
+        # the paper's step schedule (mbrig.train.train_config.step_lr_factor; not imported: that
+        # module imports this one)
+        m0, m1 = self.milestones
+        f = 1.0 if step < m0 * self.total_steps else self.factors[0] if step < m1 * self.total_steps else self.factors[1]
+        f *= self.lr_mult
+        if step < self.warmup_steps:
+            f *= (step + 1) / (self.warmup_steps + 1)
+        return f
+
+
+def presmooth(img: Tensor, sigma_px: float) -> Tensor:
+    """Separable Gaussian blur (sigma in px, radius 2 sigma, replicate padding) of (B,C,H,W)."""
+    import torch
+    import torch.nn.functional as F
+
+    if sigma_px <= 0:
+        return img
+    r = max(1, int(math.ceil(2.0 * sigma_px)))
+    x = torch.arange(-r, r + 1, dtype=img.dtype, device=img.device)
+    k = torch.exp(-0.5 * (x / sigma_px) ** 2)
+    k = k / k.sum()
+    c = img.shape[1]
+    kx = k.view(1, 1, 1, -1).expand(c, 1, 1, -1)
+    ky = k.view(1, 1, -1, 1).expand(c, 1, -1, 1)
+    out = F.conv2d(F.pad(img, (r, r, 0, 0), mode="replicate"), kx, groups=c)
+    return F.conv2d(F.pad(out, (0, 0, r, r), mode="replicate"), ky, groups=c)
+
+
+def upsample_disp(disp: Tensor, size: tuple[int, int]) -> Tensor:
+    """A scale's disparity (a fraction of the width, so unchanged in value) at full resolution."""
+    import torch.nn.functional as F
+
+    if tuple(disp.shape[-2:]) == tuple(size):
+        return disp
+    return F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
