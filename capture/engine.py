@@ -144,7 +144,7 @@ class CaptureEngine:
             raise CaptureError(f"{self.folder.path}: scene {self.folder.id_name(scene)} is already complete")
         events = self.plan.views(scene, self._position_or_none())
         return self.capture_events("scene", scene, self.folder.scene_dir(scene), events,
-                                   {"positions_mm": list(self.plan.positions_mm), **_approach(self.stage), **(extra_meta or {})})
+                                   {"positions_mm": list(self.plan.positions_mm), **(extra_meta or {})})
 
     def capture_events(
         self, kind: str, capture_id: int, directory: Path, events: tuple[ViewEvent, ...], meta: dict[str, Any]
@@ -176,6 +176,7 @@ class CaptureEngine:
                 "kind": kind,
                 "id": capture_id,
                 **meta,
+                **({} if kind == "intrinsics" or self.stage is None else _approach(self.stage)),
                 "order": [r.view for r in records],
                 "views": [_record_json(r) for r in sorted(records, key=lambda r: r.view)],
                 "started": started,

@@ -94,3 +94,14 @@ def test_capture_help_names_profile_and_approach_mm(mode, capsys):
 def test_capture_docs_name_profile_and_approach_mm():
     text = (Path(__file__).resolve().parents[1] / "docs" / "capture.md").read_text()
     assert "`--profile NAME`" in text and "`--approach-mm MM`" in text and '"approach"' in text
+
+
+@pytest.mark.timeout(90)
+def test_stage_calibration_captures_record_the_approach(tmp_path, capsys):
+    out = tmp_path / "S"
+    sim = ["--rig", "sim", "--time-scale", "20", "--settle-ms", "0"]
+    assert main(["capture", "stage", *sim, "--positions", "0:2:2", "--poses", "1", "--approach-mm", "1",
+                 "--out", str(out)]) == 0
+    capsys.readouterr()
+    meta = json.loads((out / "calib" / "stage" / "0000" / "meta.json").read_text())
+    assert meta["approach"] == {"side": "from above (the last motion is toward home)", "overshoot_mm": 1.0}
