@@ -281,8 +281,10 @@ def test_bench_capture_smoke(capsys):
 def test_ctrl_c_stops_discards_and_says_how_to_resume(tmp_path):
     out = tmp_path / "S"
     folder = SessionFolder(out)
+    # the child gets Ctrl-C as a terminal delivers it, even when this test run ignores SIGINT (a background job)
     proc = subprocess.Popen([sys.executable, "-m", "mbrig", "capture", "scenes", *SIM, "--count", "50", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.monotonic()
     while not _journal_ids(folder) and time.monotonic() - t0 < 40:
         time.sleep(0.01)

@@ -6,6 +6,7 @@ Nothing in pyserial or the driver is patched: faults are injected in the simulat
 from __future__ import annotations
 
 import _thread
+import signal
 import threading
 import time
 
@@ -211,6 +212,15 @@ def test_a_lost_move_reply_is_never_retried_and_the_stage_is_stopped(homed_stage
 
 
 def test_ctrl_c_during_a_move_sends_stop():
+    # Ctrl-C as Python delivers it, even when the test run itself ignores SIGINT (a background job)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_during_a_move()
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def _ctrl_c_during_a_move() -> None:
     with ZaberSimulator(time_scale=1.0, homed=True) as sim:
         with ZaberStage(sim.start_pty(), reply_timeout_s=RT) as stage:
             timer = threading.Timer(0.2, _thread.interrupt_main)

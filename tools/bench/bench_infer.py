@@ -20,6 +20,12 @@ by ``torch.utils.flop_counter`` (2 per multiply-add; convolutions and matrix pro
 of the graph as trained. The fraction of the limit is given for both: executed (how well the
 machine is used) and network (the trained network's work per second).
 
+With ``--split`` (the default) it then prints, for the eager and the fast graph, where their time
+goes by layer group (encoder stages, decoder levels by resolution, disparity heads, activations,
+concatenation and copies), each group's time share, GFLOP and GFLOP/s as a fraction of the limit,
+and each limit-probe convolution's GFLOP/s; see :mod:`mbrig.tools.bench.infer_split`. The split is
+a separate pass, after the timing: its per-operator timer does not touch the fps figures.
+
 Targets (goals, not assertions), on a 2-core CPU: VGG >= 2 fps at 256x512 (the paper's Core i5
 figure) and >= 85 % of the convolution limit; ResNet-18 >= 8 fps.
 """
@@ -33,11 +39,15 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
+
+if TYPE_CHECKING:
+    from mbrig.tools.bench.infer_split import Split
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "conv3x3_probe", "count_gflop"]
 
@@ -50,6 +60,7 @@ example:
   mbrig bench infer                                  # VGG and ResNet-18 at 256x512, all backends
   mbrig bench infer --encoders vgg --iters 10 --train-size 256x512
   mbrig bench infer --checkpoint runs/multi --device cuda
+  mbrig bench infer --encoders vgg --backends eager,fast --no-split   # timing only, no per-layer-group split
 """
 
 TARGETS = {"vgg": {"fps": 2.0, "frac": 0.85}, "resnet18": {"fps": 8.0}}
@@ -70,6 +81,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=1, help="untimed runs first (default 1)")
     parser.add_argument("--threads", type=int, default=0, help="CPU threads (default: torch's, i.e. the machine's cores)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    parser.add_argument("--split", action=argparse.BooleanOptionalAction, default=True,
+                        help="after the timing, print where the eager and fast graphs' time goes by layer group "
+                             "(encoder stages, decoder levels, heads, activations, copies) and each group's % of "
+                             "the conv limit, in a separate pass (default on)")
 
 
 def _parse_hw(text: str, flag: str) -> ImageSize:
@@ -197,10 +212,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 Row = tuple[str, float, float]  # backend, best s, median s
+SplitRow = tuple[str, "Split", float | None]  # graph, its split, its best timed forward (s) when timed
+
+
+def _splits(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wanted: list[str],
+            rows: list[Row], passes: int) -> list[SplitRow]:
+    """The per-layer-group split of the eager graph and of the fast graph (those of them among the
+    backends; the fast one when neither is), in passes of their own after the timing."""
+    from mbrig.tools.bench.infer_split import split_forward
+
+    best = {name: b for name, b, _ in rows}
+    graphs = [g for g in ("eager", "fast") if g in wanted] or ["fast"]
+    return [(g, split_forward(plain if g == "eager" else fast, x, passes), best.get(g)) for g in graphs]
 
 
 def _report(label: str, enc: str, hw: tuple[int, int], net_gflop: float, fast_gflop: float, rows: list[Row],
-            limit: float) -> str:
+            limit: float, splits: list[SplitRow]) -> str:
     print(f"{label}: network {net_gflop:.2f} GFLOP per image as trained; the fast graph executes "
           f"{fast_gflop:.2f} (a multiply-add counts 2)")
     tgt = TARGETS.get(enc, {})
@@ -217,6 +244,11 @@ def _report(label: str, enc: str, hw: tuple[int, int], net_gflop: float, fast_gf
         print(f"  {name:13s} {graph:6s} {best * 1000:8.1f} {f'({med * 1000:.1f})':>9s} {1 / best:7.2f} "
               f"{executed / best:13.1f} {100 * frac:7.1f}% {100 * net_frac:9.1f}%")
         parts.append(f"{name} {1 / best:.2f} fps ({100 * frac:.0f}% exec, {100 * net_frac:.0f}% network)")
+    if splits:
+        from mbrig.tools.bench.infer_split import format_split
+
+        for graph, split, best_s in splits:
+            print("\n".join(format_split(graph, split, limit, best_s)))
     return f"{enc} {hw[0]}x{hw[1]} " + ", ".join(parts)
 
 
@@ -263,8 +295,9 @@ def _run(args: argparse.Namespace) -> int:
           + (" (a busy machine: figures are lower than on an idle one)" if load0 > 0.5 * cores else ""))
     print(f"timing: best of {args.iters} runs per case (median in brackets); backends and dense 3x3 "
           "convolutions timed in turns")
-    results: list[tuple[str, str, tuple[int, int], float, float, list[Row]]] = []
+    results: list[tuple[str, str, tuple[int, int], float, float, list[Row], list[SplitRow]]] = []
     limit, limit_name = 0.0, ""
+    probe_best: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="mbrig-bench-infer-") as tmpdir, torch.inference_mode():
         for enc, plain, tsize in cases:
             fast = fast_inference_net(plain)
@@ -278,12 +311,17 @@ def _run(args: argparse.Namespace) -> int:
                 timed = _time_round_robin({**fns, **probe_fns}, args.iters, args.warmup, device)
                 for name in probe_fns:
                     g = probe_gflop[name] / timed[name][0]
+                    probe_best[name] = max(probe_best.get(name, 0.0), g)
                     if g > limit:
                         limit, limit_name = g, name
                 rows = [(name, *timed[name]) for name in fns]
-                results.append((label, enc, hw, net_gflop, fast_gflop, rows))
+                splits = _splits(plain, fast, x, wanted, rows, min(args.iters, 3)) if args.split else []
+                results.append((label, enc, hw, net_gflop, fast_gflop, rows, splits))
     print(f"dense 3x3 convolution limit: {limit:.1f} GFLOP/s (best: {limit_name})")
-    summary = [_report(label, enc, hw, net, fastg, rows, limit) for label, enc, hw, net, fastg, rows in results]
+    if args.split:
+        print("  limit probe, each convolution's best GFLOP/s: "
+              + "; ".join(f"{name} {g:.1f} ({100 * g / limit:.0f} %)" for name, g in probe_best.items()))
+    summary = [_report(*r[:6], limit, r[6]) for r in results]
     print("% limit: executed GFLOP/s over the limit; network %: the trained graph's GFLOP per image times fps "
           "over the limit (above 100 %: less work than the network as written, e.g. sub-pixel upconvs)")
     print(f"SUMMARY infer: {'; '.join(summary)}; conv limit {limit:.1f} GFLOP/s, {device}, {threads} threads")
