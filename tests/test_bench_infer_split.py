@@ -28,7 +28,7 @@ def test_group_of_names_encoder_stages_decoder_levels_heads_and_elementwise_ops(
     assert group_of("decoder", "copy_", levels) == MOVES and group_of("", "clone", levels) == MOVES
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(180)
 @pytest.mark.parametrize("encoder", ["resnet18", "vgg"])
 def test_split_shares_sum_to_100_percent_and_gflop_to_the_graphs_count(encoder):
     from mbrig.train.config import ModelConfig

@@ -83,7 +83,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--split", action=argparse.BooleanOptionalAction, default=True,
                         help="after the timing, print where the eager and fast graphs' time goes by layer group "
-                             "(encoder stages, decoder levels, heads, activations, copies) and each group's % of "
+                             "(encoder stages, decoder levels, heads, activations, copies) and each group's %% of "
                              "the conv limit, in a separate pass (default on)")
 
 
