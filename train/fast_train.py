@@ -38,7 +38,7 @@ from torch import Tensor, nn
 
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_inference import interleave_phases, subpixel_upconv_weight
-from mbrig.train.networks import DISP_LEVELS, DisparityDecoder
+from mbrig.train.networks import DisparityDecoder
 from mbrig.train.ssim import ssim_dissimilarity_fused
 from mbrig.train.warp import occlusion_mask, sample_horizontal
 
@@ -69,20 +69,7 @@ def _upconv(x: Tensor, conv: nn.Conv2d) -> Tensor:
 
 def decoder_forward(dec: DisparityDecoder, feats: list[Tensor]) -> list[Tensor]:
     """``dec(feats)`` with sub-pixel upconvs: the list of 4 (B,C,H/2^i,W/2^i) disparities."""
-    if len(feats) != dec.depth:
-        raise ValueError(f"decoder expects {dec.depth} encoder features, got {len(feats)}")
-    x = feats[-1]
-    disps: dict[int, Tensor] = {}
-    for level, upconv, iconv in zip(dec.levels, dec.upconvs, dec.iconvs):
-        parts = [_upconv(x, upconv[0])]
-        if level >= 1:
-            parts.append(feats[level - 1])
-        if level + 1 in disps:
-            parts.append(F.interpolate(disps[level + 1], scale_factor=2.0, mode="nearest"))
-        x = iconv(torch.cat(parts, dim=1))
-        if level in DISP_LEVELS:
-            disps[level] = dec.max_disp * torch.sigmoid(dec.heads[str(level)](x))
-    return [disps[level] for level in DISP_LEVELS]
+    return dec(feats, upsample=lambda x, upconv: _upconv(x, upconv[0]))
 
 
 def model_forward(model: nn.Module, left: Tensor) -> dict[str, list[Tensor]]:
