@@ -68,3 +68,39 @@ def test_virtual_set_noise_is_that_of_a_resized_720p_capture(tmp_path) -> None:
 
     out = write_virtual_set(tmp_path / "s", 1, size=(128, 64))
     assert json.loads((out / "rig.json").read_text())["rect_size"] == [128, 64]
+
+
+def _object_height_and_base(obj) -> tuple[float, float]:
+    """(height, lowest y) of a small-objects object, world frame (y down)."""
+    if obj.kind == "sphere":
+        return 2 * obj.radius_m, obj.center_m[1] + obj.radius_m
+    if obj.kind == "cylinder":
+        return obj.height_m, obj.center_m[1] + obj.height_m / 2
+    h = obj.size_m[1]
+    return h, obj.center_m[1] + h / 2
+
+
+def test_small_objects_stand_on_the_table_at_physical_sizes() -> None:
+    """The monocular cues a lab scene has: every object stands on the table, and its size does not
+    grow with its distance, so the nearer an object, the larger it looks. (The earlier preset drew
+    sizes in proportion to the depth, so nothing in the image told an object's depth.)"""
+    from mbrig.sim.scene.presets import SMALL_OBJECTS_NEAREST_M
+
+    depth_log, apparent_log = [], []
+    for seed in range(40):
+        scene = make_scene("small-objects", seed=seed)
+        table_y = scene.meta["table_y_m"]
+        for obj in scene.objects:
+            if obj.name in ("wall", "table"):
+                continue
+            height, base = _object_height_and_base(obj)
+            assert base == pytest.approx(table_y, abs=1e-9), obj.name
+            assert 0.04 - 1e-9 <= height <= 0.25 + 1e-9
+            depth_log.append(np.log(obj.center_m[2]))
+            apparent_log.append(np.log(height / obj.center_m[2]))
+    corr = np.corrcoef(depth_log, apparent_log)[0, 1]
+    assert corr < -0.5, corr
+    for seed in range(6):
+        depth = render(_scene("small-objects", seed).with_realism(supersampling=1, noise=False, jpeg_quality=None), 0.0).depth
+        assert depth.min() >= SMALL_OBJECTS_NEAREST_M - 1e-3
+        assert depth.max() <= 2.05

@@ -3,8 +3,11 @@
 All presets share one virtual rig (camera :data:`RIG_CAMERA` on mount :data:`RIG_MOUNT`), so
 a calibration from ``charuco`` scenes applies to the other scenes of the same rig.
 
-* ``small-objects``: the paper's lab set: a table and a wall at 1-2 m, 3-12 textured objects
-  (boxes, spheres, cylinders, cards) between 0.15 and 1.5 m with strong occlusion boundaries.
+* ``small-objects``: the paper's lab set: a webcam 12 cm above a table, a wall at 1.5-2 m, and
+  3-12 textured objects (boxes, spheres, upright cylinders, standing cards) of 4-25 cm standing on
+  the table between 0.15 and 1.5 m, with strong occlusion boundaries. Sizes and texture scales are
+  physical (they do not grow with the distance), so the image holds the cues a monocular network
+  learns from: apparent size, texture density, and where an object meets the table.
 * ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 1.6-80 m (every pixel within the 0.3 W wide head of a 54 cm pair at 256x128), for
   10 cm / 54 cm baselines.
 * ``charuco``: the ChArUco board at a random pose that keeps it in view, with the tilt and
@@ -19,6 +22,7 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from typing import Any, Callable
@@ -43,6 +47,8 @@ from mbrig.sim.scene.textures import charuco_texture_px_per_square
 __all__ = [
     "PRESETS",
     "RIG_CAMERA",
+    "SMALL_OBJECTS_NEAREST_M",
+    "SMALL_OBJECTS_CAMERA_HEIGHT_M",
     "RIG_MOUNT",
     "make_scene",
     "board_pose_in_camera",
@@ -87,41 +93,60 @@ def _lights(rng: np.random.Generator) -> Lighting:
     return Lighting(ambient=float(rng.uniform(0.3, 0.5)), directional=(DirectionalLight(direction=d, intensity=float(rng.uniform(0.45, 0.75))),))
 
 
+#: The nearest surface (m) of a small-objects scene: the default heads' nearest depth (``--near-m 0.15``).
+SMALL_OBJECTS_NEAREST_M = 0.15
+#: The webcam's height (m) above the table top in small-objects scenes. The rig stands on the table
+#: and the stage moves the camera sideways only, so a lab's sessions share it while the objects and
+#: the wall change. (Were it drawn per scene, one image could not tell a low camera near a small
+#: scene from a high one far from a large scene: a scale no monocular network can learn.)
+SMALL_OBJECTS_CAMERA_HEIGHT_M = 0.12
+
+
+def _resting_object(rng: np.random.Generator, name: str, kind: str, z: float, x: float, table_y: float, size: float) -> tuple[SceneObject, float]:
+    """One object of height ``size`` (m) standing on the table (its base at ``y = table_y``) at
+    depth ``z``; with the half-extent (m) it reaches towards the camera. A real object's size
+    and its texture's scale do not change with its distance, so the apparent size, the texture
+    density and where its base meets the table all tell the depth, as in a lab."""
+    tex = _random_texture(rng, 0.02, 0.12)
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    if kind == "box":
+        dims = (size * float(rng.uniform(0.5, 1.5)), size, size * float(rng.uniform(0.5, 1.5)))
+        extent = 0.5 * math.hypot(dims[0], dims[2])
+        centre = (x, table_y - size / 2, z)
+        return SceneObject("box", name=name, center_m=centre, rotation_rvec=(0.0, yaw, 0.0), size_m=dims, texture=tex), extent
+    if kind == "sphere":
+        r = size / 2
+        return SceneObject("sphere", name=name, center_m=(x, table_y - r, z), radius_m=r, rotation_rvec=_random_rotation(rng), texture=tex), r
+    if kind == "cylinder":  # upright: local z turned onto the world's vertical
+        r = size * float(rng.uniform(0.15, 0.4))
+        return SceneObject("cylinder", name=name, center_m=(x, table_y - size / 2, z), rotation_rvec=(math.pi / 2, 0.0, 0.0),
+                           radius_m=r, height_m=size, texture=tex), r
+    w = size * float(rng.uniform(0.6, 1.4))  # a standing card or frame, turned a little away from the camera
+    rv = (0.0, float(rng.uniform(-0.6, 0.6)), 0.0)
+    return SceneObject("rect", name=name, center_m=(x, table_y - size / 2, z), rotation_rvec=rv, size_m=(w, size), texture=tex), w / 2
+
+
 def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | None = None) -> tuple[list[SceneObject], dict[str, Any]]:
     tan_x = (cam.width / 2) / cam.fx
     tan_y = (cam.height / 2) / cam.fy
     z_wall = float(rng.uniform(1.5, 2.0))
-    table_y = float(rng.uniform(0.18, 0.35))
+    table_y = SMALL_OBJECTS_CAMERA_HEIGHT_M  # the rig stands on the table: the same height in every scene
     objs = [
         SceneObject("rect", name="wall", center_m=(0.0, 0.0, z_wall), size_m=(4 * z_wall * tan_x, 4 * z_wall * tan_y),
                     texture=_random_texture(rng, 0.25, 0.8, _WALLS)),
         SceneObject("rect", name="table", center_m=(0.0, table_y, z_wall / 2), rotation_rvec=(math.pi / 2, 0.0, 0.0),
-                    size_m=(4 * z_wall * tan_x, z_wall), texture=_random_texture(rng, 0.15, 0.5, _GROUNDS + _NATURAL)),
+                    size_m=(4 * z_wall * tan_x, z_wall), texture=_random_texture(rng, 0.05, 0.3, _GROUNDS + _NATURAL)),
     ]
     n = int(rng.integers(3, 13)) if n_objects is None else int(n_objects)
     for i in range(n):
-        z = float(math.exp(rng.uniform(math.log(0.15), math.log(1.5))))
-        xn = rng.uniform(-0.85, 0.85) * tan_x
-        yn = rng.uniform(-0.85, 0.85) * tan_y
-        size = z * float(rng.uniform(0.08, 0.3))
+        z = float(math.exp(rng.uniform(math.log(0.2), math.log(1.4))))
+        size = float(math.exp(rng.uniform(math.log(0.04), math.log(0.25))))  # 4-25 cm tall, whatever the distance
         kind = str(rng.choice(["box", "box", "sphere", "cylinder", "rect"]))
-        center = np.array([xn * z, yn * z, z])
-        if center[1] + size / 2 > table_y:  # rests on the table rather than sinking into it
-            center[1] = table_y - size / 2
-        tex = _random_texture(rng, 0.3 * size, 1.5 * size)
-        name = f"{kind}{i}"
-        if kind == "box":
-            dims = size * rng.uniform(0.5, 1.0, 3)
-            objs.append(SceneObject("box", name=name, center_m=tuple(center), rotation_rvec=_random_rotation(rng), size_m=tuple(dims), texture=tex))
-        elif kind == "sphere":
-            objs.append(SceneObject("sphere", name=name, center_m=tuple(center), radius_m=size / 2, rotation_rvec=_random_rotation(rng), texture=tex))
-        elif kind == "cylinder":
-            objs.append(SceneObject("cylinder", name=name, center_m=tuple(center), radius_m=size * float(rng.uniform(0.2, 0.4)),
-                                    height_m=size, rotation_rvec=_random_rotation(rng), texture=tex))
-        else:
-            rv = (math.pi + rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.3, 0.3))
-            objs.append(SceneObject("rect", name=name, center_m=tuple(center), rotation_rvec=tuple(float(v) for v in rv),
-                                    size_m=(size, size * float(rng.uniform(0.6, 1.4))), texture=tex))
+        x = float(rng.uniform(-0.9, 0.9)) * tan_x * z
+        obj, extent = _resting_object(rng, f"{kind}{i}", kind, z, x, table_y, size)
+        if z - extent < SMALL_OBJECTS_NEAREST_M:  # pushed back so that no surface comes nearer than the heads allow
+            obj = dataclasses.replace(obj, center_m=(obj.center_m[0], obj.center_m[1], SMALL_OBJECTS_NEAREST_M + extent))
+        objs.append(obj)
     return objs, {"wall_depth_m": z_wall, "table_y_m": table_y}
 
 
