@@ -204,7 +204,9 @@ def _warp_right_to_left(L, R, f_px: float, baseline_mm: float, scale: float = 1.
     return img, depth, valid
 
 
-@pytest.mark.parametrize("preset, baseline_mm, seed", [("small-objects", 10.0, 1), ("street", 540.0, 2)])
+# the small-objects baseline is 4x the rig's 10 mm: its scenes are mostly the far wall and table, whose
+# disparities at 320x180 (1.5-4 px) a 3 % error moves too little to show above the texture's sampling
+@pytest.mark.parametrize("preset, baseline_mm, seed", [("small-objects", 40.0, 1), ("street", 540.0, 2)])
 def test_views_of_a_preset_agree_through_their_depth(preset, baseline_mm, seed):
     """Ideal mount: R warped by L's exact depth (disparity f B / Z) reproduces L (Lambertian
     scenes look the same from both views), and a 3 % wrong disparity does visibly worse."""

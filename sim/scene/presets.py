@@ -49,6 +49,7 @@ __all__ = [
     "RIG_CAMERA",
     "SMALL_OBJECTS_NEAREST_M",
     "SMALL_OBJECTS_CAMERA_HEIGHT_M",
+    "STREET_CAMERA_HEIGHT_M",
     "RIG_MOUNT",
     "make_scene",
     "board_pose_in_camera",
@@ -155,9 +156,14 @@ def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | 
 STREET_NEAREST_M = 1.6
 
 
+#: The camera's height (m) above the street: fixed, as a car-mounted camera is (CARLA's sets too), so
+#: the ground's depth at each image row is the same in every scene.
+STREET_CAMERA_HEIGHT_M = 1.5
+
+
 def _street(rng: np.random.Generator, cam: CameraModel) -> tuple[list[SceneObject], dict[str, Any]]:
     far = 80.0
-    height = float(rng.uniform(1.2, 1.8))
+    height = STREET_CAMERA_HEIGHT_M
     ground_tex = TextureSpec(kind="skimage", name=str(rng.choice(_GROUNDS)), tile_m=float(rng.uniform(1.0, 3.0)), tint=(0.8, 0.8, 0.8))
     objs = [SceneObject("rect", name="ground", center_m=(0.0, height, far / 2), rotation_rvec=(math.pi / 2, 0.0, 0.0), size_m=(60.0, far), texture=ground_tex)]
     for side in (-1.0, 1.0):
