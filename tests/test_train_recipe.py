@@ -79,6 +79,21 @@ def test_init_heads_starts_at_the_disparity_of_init_depth() -> None:
     assert torch.allclose(d, torch.full_like(d, 0.866 * 0.01 / 1.0), rtol=1e-4)
 
 
+def test_init_heads_never_starts_a_head_saturated(caplog) -> None:
+    """1 m on a 54 cm rig is 0.47 W, beyond a 0.3 W head: the head starts at its middle (the
+    sigmoid's steepest point), not at its top where the gradient vanishes (the street bench's
+    multi model stayed at one constant disparity so)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind="single", pair="wide", encoder="resnet18", max_disp_wide=0.3)
+    model = build_model(cfg)
+    for head in model.decoder.heads.values():
+        torch.nn.init.zeros_(head.weight)
+    init_heads(model, Recipe(init_depth_m=1.0), focal_frac=0.866, baselines_mm=(100.0, 540.0))
+    d = model.infer(torch.rand(1, 3, 64, 128))
+    assert torch.allclose(d, torch.full_like(d, 0.15), rtol=1e-4)
+    assert "starting at its middle" in caplog.text
+
+
 def test_schedule_warmup_and_multiplier() -> None:
     s = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), warmup_steps=9, lr_mult=3.0)
     assert math.isclose(s(0), 0.3) and math.isclose(s(9), 3.0) and math.isclose(s(70), 1.5)

@@ -28,6 +28,7 @@ and ``compute_loss(..., recipe=)`` in :mod:`mbrig.train.losses`.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -39,6 +40,8 @@ if TYPE_CHECKING:  # torch is imported where it is used: the config (and `mbrig 
     from torch import Tensor, nn
 
 from mbrig.train.config import ConfigError, DictConfig
+
+log = logging.getLogger(__name__)
 
 __all__ = ["Recipe", "RECIPES", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth", "upsample_disp"]
 
@@ -86,6 +89,10 @@ def recipe_by_name(name: str) -> Recipe:
     return RECIPES[name]
 
 
+#: The highest start of a head, as a fraction of its range: sigmoid(0), its middle and steepest point.
+_MAX_INIT_FRAC = 0.5
+
+
 def _logit(p: float) -> float:
     p = min(max(p, 1e-4), 1 - 1e-4)
     return math.log(p / (1 - p))
@@ -107,7 +114,16 @@ def init_heads(model: nn.Module, recipe: Recipe, focal_frac: float | None, basel
 
     with torch.no_grad():
         for dec, disp in decoders:
-            b = _logit(disp / dec.max_disp)
+            frac = disp / dec.max_disp
+            if frac > _MAX_INIT_FRAC:
+                # A depth nearer than the head's middle (e.g. 1 m on a 54 cm street rig whose heads
+                # reach 1.6 m) would start the sigmoid saturated, where its gradient is ~1e-4 and
+                # the model stays at a constant disparity: start at the middle instead.
+                log.warning("recipe init_depth_m %.3g m: disparity %.4g is %.2f of the head's range %.4g; "
+                            "starting at its middle (%.4g) instead", recipe.init_depth_m, disp, frac, dec.max_disp,
+                            _MAX_INIT_FRAC * dec.max_disp)
+                frac = _MAX_INIT_FRAC
+            b = _logit(frac)
             for head in dec.heads.values():
                 head.bias.fill_(b)
 
