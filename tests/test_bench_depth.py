@@ -122,6 +122,9 @@ def test_tiny_bench_trains_with_one_budget_and_ends_with_the_summary_line(tiny_b
                  "learning_curves.png", "learning_curves.csv", "learning_curves.json"):
         assert (out / "eval" / name).is_file(), name
     assert "+pp" in (out / "eval" / "eval.md").read_text()
+    command = (out / "eval" / "bench_depth.md").read_text().split("Command: `", 1)[1].split("`", 1)[0]
+    assert command.startswith("mbrig bench depth --preset small-objects --tiny") and "--threads 2" in command
+    assert "--no-supervised" not in command  # the oracle ran
 
 
 def test_tiny_bench_table_has_the_prior_and_supervised_rows(tiny_bench):

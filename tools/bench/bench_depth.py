@@ -318,8 +318,12 @@ def _near_far(result: Any) -> list[str]:
 
 
 def _command(plan: Plan) -> str:
+    from mbrig.tools.depth_experiment import SUPERVISED
+
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe == "paper" else f" --recipe {plan.budget.recipe}"))
+            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe == "paper" else f" --recipe {plan.budget.recipe}")
+            + ("" if SUPERVISED in plan.models else " --no-supervised")
+            + (f" --threads {plan.budget.threads}" if plan.budget.threads else ""))
 
 
 def run(args: argparse.Namespace) -> int:
