@@ -5,7 +5,7 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
 
 * ``small-objects``: the paper's lab set: a webcam 12 cm above a table, a wall at 1.5-2 m, and
   3-12 textured objects (boxes, spheres, upright cylinders, standing cards) of 4-25 cm standing on
-  the table between 0.15 and 1.5 m, with strong occlusion boundaries. Sizes and texture scales are
+  the table between 0.15 and 1.4 m, with strong occlusion boundaries. Sizes and texture scales are
   physical (they do not grow with the distance), so the image holds the cues a monocular network
   learns from: apparent size, texture density, and where an object meets the table.
 * ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 1.6-80 m (every pixel within the 0.3 W wide head of a 54 cm pair at 256x128), for

@@ -1,10 +1,10 @@
 """Experiment (not product code; docs/bench/depth-small-objects-cpu.md): the ResNet-18 encoder with two
 coordinate channels (x, y in [-1, 1]) appended to its input (CoordConv), then mbrig's own CLI, eager
-graph. Usage: python coord_exp.py train|eval <mbrig args>."""
+graph. Usage: python coord_exp.py train|eval <mbrig args>. (Simplified after the run to wrap conv1 instead of
+repeating the encoder's forward: the same ops in the same order.)"""
 import sys
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mbrig.train import networks
@@ -17,28 +17,28 @@ def _coords(x):
     return torch.cat([x, xs, ys], 1)
 
 
+class _WithCoords(nn.Module):
+    """The image with its coordinate channels, then the 5-channel conv."""
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x):
+        return self.conv(_coords(x))
+
+
 orig_init = networks.ResNet18Encoder.__init__
 
 
 def init(self):
     orig_init(self)
-    self.conv1 = nn.Conv2d(5, 64, 7, stride=2, padding=3, bias=False)
-    nn.init.kaiming_normal_(self.conv1.weight, mode="fan_out", nonlinearity="relu")
-
-
-def forward(self, x):
-    networks.check_image_input(x, self.input_multiple, "ResNet-18 encoder")
-    x = F.relu(self.bn1(self.conv1(_coords(x))), inplace=True)
-    feats = [x]
-    x = self.maxpool(x)
-    for stage in self.stages:
-        x = stage(x)
-        feats.append(x)
-    return feats
+    conv = nn.Conv2d(5, 64, 7, stride=2, padding=3, bias=False)
+    nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+    self.conv1 = _WithCoords(conv)  # the encoder's own forward runs it in place of its 3-channel conv1
 
 
 networks.ResNet18Encoder.__init__ = init
-networks.ResNet18Encoder.forward = forward
 import mbrig.train.fast_inference as _fi  # noqa: E402
 _fi.fast_inference_net = lambda m: m  # the packed graph knows 3 input channels only
 from mbrig.tools.cli import main  # noqa: E402
