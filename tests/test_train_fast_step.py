@@ -11,6 +11,7 @@ from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_train import fast_compute_loss, model_forward, supports, training_loss
 from mbrig.train.losses import compute_loss
 from mbrig.train.models import build_model
+from mbrig.train.recipe import Recipe
 from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
 
 torch.set_num_threads(2)
@@ -26,9 +27,10 @@ def _batch(b: int, h: int, w: int, seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def _grads(model: torch.nn.Module, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
-           batch: dict[str, torch.Tensor]) -> tuple[float, dict[str, float], dict[str, torch.Tensor]]:
+           batch: dict[str, torch.Tensor], recipe: Recipe | None = None,
+           ) -> tuple[float, dict[str, float], dict[str, torch.Tensor]]:
     model.zero_grad(set_to_none=True)
-    loss, logs = training_loss(graph, model, cfg, loss_cfg, batch)
+    loss, logs = training_loss(graph, model, cfg, loss_cfg, batch, recipe=recipe)
     loss.backward()
     return float(loss.detach()), logs, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
 
@@ -37,13 +39,21 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a - b).norm() / b.norm().clamp_min(1e-30))
 
 
-@pytest.mark.parametrize("kind,encoder,loss_cfg", [
-    ("multi", "resnet18", LossConfig()),
-    ("multi", "vgg", LossConfig(smooth_y=True, num_scales=3)),
-    ("single", "resnet18", LossConfig()),
-    ("single", "resnet18", LossConfig(ssim_weight=0.0, lr_weight=0.0)),
+FAST = Recipe.fast()
+
+
+@pytest.mark.parametrize("kind,encoder,loss_cfg,recipe", [
+    ("multi", "resnet18", LossConfig(), None),
+    ("multi", "vgg", LossConfig(smooth_y=True, num_scales=3), None),
+    ("single", "resnet18", LossConfig(), None),
+    ("single", "resnet18", LossConfig(ssim_weight=0.0, lr_weight=0.0), None),
+    # the fast recipe's loss switches (full_res_loss, min_pairs), each alone and together
+    ("multi", "resnet18", LossConfig(), FAST),
+    ("multi", "resnet18", LossConfig(), Recipe(full_res_loss=True)),
+    ("multi", "resnet18", LossConfig(num_scales=3), Recipe(min_pairs=True)),
+    ("single", "resnet18", LossConfig(smooth_y=True), FAST),
 ])
-def test_fast_step_matches_plain(kind, encoder, loss_cfg):
+def test_fast_step_matches_plain(kind, encoder, loss_cfg, recipe):
     torch.manual_seed(0)
     cfg = ModelConfig(kind=kind, encoder=encoder)
     # float64 network: the warps are piecewise linear in the disparity (a kink at every integer
@@ -53,8 +63,8 @@ def test_fast_step_matches_plain(kind, encoder, loss_cfg):
     model = build_model(cfg).double().train()
     h, w = (128, 128) if encoder == "vgg" else (64, 128)
     batch = {k: v.double() for k, v in _batch(2, h, w).items()}
-    loss_p, logs_p, g_p = _grads(model, "plain", cfg, loss_cfg, batch)
-    loss_f, logs_f, g_f = _grads(model, "fast", cfg, loss_cfg, batch)
+    loss_p, logs_p, g_p = _grads(model, "plain", cfg, loss_cfg, batch, recipe)
+    loss_f, logs_f, g_f = _grads(model, "fast", cfg, loss_cfg, batch, recipe)
     assert abs(loss_f - loss_p) <= RTOL * abs(loss_p)
     assert logs_f.keys() == logs_p.keys()
     for k in logs_p:
@@ -99,6 +109,21 @@ def test_fused_ssim_equals_plain():
     torch.testing.assert_close(ssim_dissimilarity_fused(x, y), ssim_dissimilarity(x, y), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("shape", [(2, 3, 64, 96), (1, 2, 65, 77)])  # >= 4096 pixels: the shifted-sum means
+def test_fused_ssim_with_shifted_sums_matches_plain_with_gradients(shape):
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(*shape, generator=g, dtype=torch.float64).requires_grad_()
+    y = torch.rand(*shape, generator=g, dtype=torch.float64).requires_grad_()
+    wt = torch.rand(*shape, generator=g, dtype=torch.float64)
+    got = ssim_dissimilarity_fused(x, y)
+    want = ssim_dissimilarity(x, y)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+    g_got = torch.autograd.grad((got * wt).sum(), (x, y))
+    g_want = torch.autograd.grad((want * wt).sum(), (x, y))
+    for a, b in zip(g_got, g_want):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
 def test_unknown_loss_option_falls_back_to_plain():
     assert supports(LossConfig(smooth_y=True, num_scales=2))
     fields = {f.name for f in dataclasses.fields(LossConfig)}
@@ -119,3 +144,13 @@ def test_fast_loss_logs_keys():
         _, logs = fast_compute_loss(cfg, LossConfig(), out, batch)
         _, want = compute_loss(cfg, LossConfig(), out, batch)
     assert list(logs) == list(want)
+
+
+def test_presmooth_recipe_takes_the_plain_loss():
+    assert supports(LossConfig(), Recipe.fast())
+    assert not supports(LossConfig(), Recipe(presmooth_px=1.0))
+    cfg = ModelConfig(kind="single", encoder="resnet18")
+    with torch.no_grad():
+        out = build_model(cfg)(_batch(1, 64, 64)["L"])
+        with pytest.raises(ValueError, match="compute_loss"):
+            fast_compute_loss(cfg, LossConfig(), out, _batch(1, 64, 64), Recipe(presmooth_px=1.0))

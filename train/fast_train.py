@@ -19,10 +19,16 @@ gradients within 1e-4 relative):
   (:func:`mbrig.train.ssim.ssim_dissimilarity_fused`: one box filter over x, y, x², y², xy)
   on a (13 B, 1, h, w) stack (SSIM is per channel);
 * smoothness: the four disparities of a scale are one op against their views' edge weights,
-  computed once per view.
+  computed once per view;
+* the recipe's ``full_res_loss`` (:mod:`mbrig.train.recipe`): every scale's disparity, upsampled,
+  is compared at full resolution, one stack per scale; ``min_pairs`` adds the R1-by-d_m/r warp
+  to that stack;
+* SSIM's 3x3 means are shifted sums with a hand-written backward on maps of 4096 pixels or more
+  (:func:`mbrig.train.ssim.ssim_dissimilarity_fused`), 5x faster than ``avg_pool2d`` there.
 
 A loss config this module does not know (a field other than the ones it reads set away from its
-default, e.g. a recipe option added later) falls back to the plain loss (:func:`supports`).
+default, e.g. a recipe option added later) falls back to the plain loss (:func:`supports`), and so
+does a recipe with ``presmooth_px``.
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ from torch import Tensor, nn
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_inference import interleave_phases, subpixel_upconv_weight
 from mbrig.train.networks import DisparityDecoder
+from mbrig.train.recipe import Recipe, upsample_disp
 from mbrig.train.ssim import ssim_dissimilarity_fused
 from mbrig.train.warp import occlusion_mask, sample_horizontal
 
@@ -51,8 +58,11 @@ _KNOWN_LOSS_FIELDS = frozenset(
     {"ssim_weight", "smooth_weight", "num_scales", "occlusion_threshold_px", "lr_weight", "smooth_y"})
 
 
-def supports(loss_cfg: LossConfig) -> bool:
-    """True when every loss-config field this module does not read has its default value."""
+def supports(loss_cfg: LossConfig, recipe: Recipe | None = None) -> bool:
+    """True when every loss-config field this module does not read has its default value and the
+    recipe (None: the paper's) blurs no views (``presmooth_px`` 0)."""
+    if recipe is not None and recipe.presmooth_px != 0.0:
+        return False
     default = type(loss_cfg)()
     for f in dataclasses.fields(loss_cfg):
         if f.name not in _KNOWN_LOSS_FIELDS and getattr(loss_cfg, f.name) != getattr(default, f.name):
@@ -138,76 +148,105 @@ def _appearance(targets: Tensor, estimates: Tensor, alpha: float) -> Tensor:
     return alpha * ssim_dissimilarity_fused(estimates, targets) + (1.0 - alpha) * l1
 
 
-def _multi_scale(li: Tensor, r1: Tensor, r2: Tensor, d: list[Tensor], loss_cfg: LossConfig,
-                 model_cfg: ModelConfig, width_px: int) -> tuple[Tensor, Tensor, Tensor]:
-    """One scale of the multi loss. d = [d_s, d_l, d_r, d_m], each (B,1,h,w).
-    Returns (terms (5,) = ap_s, ap_wl, ap_wr, ap_m, distill; smoothness sum; occluded fraction)."""
-    b = li.shape[0]
+def _photometric(li: Tensor, r1: Tensor, r2: Tensor, d: list[Tensor], loss_cfg: LossConfig,
+                 model_cfg: ModelConfig, width_px: int, min_pairs: bool) -> tuple[Tensor, Tensor]:
+    """The multi loss's photometric terms at one scale: views li, r1, r2 (B, 3, h, w) (the
+    full-resolution ones with ``full_res_loss``), d = [d_s, d_l, d_r, d_m], each (B, 1, h, w).
+    Returns (terms (5,) = ap_s, ap_wl, ap_wr, ap_m, distill; the occluded fraction)."""
+    nb = li.shape[0]
     d_s, d_l, d_r, d_m = d
     mask = occlusion_mask(d_l, d_r, width_px, loss_cfg.occlusion_threshold_px)
-    est = sample_horizontal(torch.cat([r1, r2, li, r2]), torch.cat([-d_s, -d_l, d_r, -d_m]))
-    tgt = torch.cat([li, li, r2, li])
-    alpha = loss_cfg.ssim_weight
+    sources, offsets, targets = [r1, r2, li, r2], [-d_s, -d_l, d_r, -d_m], [li, li, r2, li]
+    if min_pairs:  # per pixel, the pair that sees it: R2 by d_m or R1 by d_m / r
+        sources, offsets, targets = sources + [r1], offsets + [-d_m / model_cfg.baseline_ratio], targets + [li]
+    k = len(sources)
+    est = sample_horizontal(torch.cat(sources), torch.cat(offsets))
     h, w = li.shape[2], li.shape[3]
-    ap = _appearance(torch.cat([tgt.reshape(-1, 1, h, w), model_cfg.baseline_ratio * d_s.detach()]),
-                     torch.cat([est.reshape(-1, 1, h, w), d_m]), alpha)
-    ap_img = ap[:12 * b].reshape(4, b, 3, h, w)
+    ap = _appearance(torch.cat([torch.cat(targets).reshape(-1, 1, h, w), model_cfg.baseline_ratio * d_s.detach()]),
+                     torch.cat([est.reshape(-1, 1, h, w), d_m]), loss_cfg.ssim_weight)
+    ap_img = ap[:3 * k * nb].reshape(k, nb, 3, h, w)
     plain3 = ap_img[:3].reshape(3, -1).mean(1)
-    ap_m = (ap_img[3] * (1.0 - mask)).mean()
-    distill = (mask * ap[12 * b:]).mean()
+    if min_pairs:
+        ap_m = torch.minimum(ap_img[3].mean(1, keepdim=True), ap_img[4].mean(1, keepdim=True)).mean()
+    else:
+        ap_m = (ap_img[3] * (1.0 - mask)).mean()
+    distill = (mask * ap[3 * k * nb:]).mean()
+    return torch.cat([plain3, ap_m.reshape(1), distill.reshape(1)]), mask.mean()
+
+
+def _multi_smooth(li: Tensor, r2: Tensor, d: list[Tensor], smooth_y: bool) -> Tensor:
+    """The four smoothness terms of one scale (views (B,3,h,w), d = [d_s, d_l, d_r, d_m])."""
     w_l, w_r2 = _edge_weight(li), _edge_weight(r2)
-    imgs = torch.cat([li, li, r2, li]) if loss_cfg.smooth_y else None
-    smooth = _smooth(torch.cat(d), torch.cat([w_l, w_l, w_r2, w_l]), imgs, b)
-    return torch.cat([plain3, ap_m.reshape(1), distill.reshape(1)]), smooth, mask.mean()
+    imgs = torch.cat([li, li, r2, li]) if smooth_y else None
+    return _smooth(torch.cat(d), torch.cat([w_l, w_l, w_r2, w_l]), imgs, li.shape[0])
 
 
 def _multi(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
-           batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+           batch: Mapping[str, Tensor], rec: Recipe) -> tuple[Tensor, dict[str, Tensor]]:
     n = loss_cfg.num_scales
     pl, p1, p2 = _pyramids(batch, ("L", "R1", "R2"), n)
     ds = [_disps(out, k, n, pl) for k in ("d_s", "d_l", "d_r", "d_m")]
-    terms, smooth, occluded = None, None, None
-    for i in range(n):
-        t, s, occ = _multi_scale(pl[i], p1[i], p2[i], [d[i] for d in ds], loss_cfg, model_cfg, pl[0].shape[-1])
-        terms = t if terms is None else terms + t
-        smooth = s / 2**i if smooth is None else smooth + s / 2**i
-        occluded = occ if occluded is None else occluded
-    assert terms is not None and smooth is not None and occluded is not None
+    width = pl[0].shape[-1]
+    size = (pl[0].shape[2], pl[0].shape[3])
+    parts = []
+    for i in range(n):  # one stack per scale: one of all four full-resolution scales was slower than plain
+        if rec.full_res_loss:  # the scale's disparities upsampled and compared at full resolution
+            views, di = (pl[0], p1[0], p2[0]), [upsample_disp(d[i], size) for d in ds]
+        else:
+            views, di = (pl[i], p1[i], p2[i]), [d[i] for d in ds]
+        parts.append(_photometric(*views, di, loss_cfg, model_cfg, width, rec.min_pairs))
+    terms, occluded = torch.stack([t for t, _ in parts]).sum(0), parts[0][1]
+    smooth = sum(_multi_smooth(pl[i], p2[i], [d[i] for d in ds], loss_cfg.smooth_y) / 2**i for i in range(n))
+    assert isinstance(smooth, Tensor)
     total = terms.sum() + loss_cfg.smooth_weight * smooth
     names = ("ap_small", "ap_wide_left", "ap_wide_right", "ap_multi", "distill")
     return total, {"loss": total, **dict(zip(names, terms.unbind())), "smooth": smooth, "occluded_frac": occluded}
 
 
+def _single_photometric(li: Tensor, ri: Tensor, d_l: Tensor, d_r: Tensor, loss_cfg: LossConfig) -> Tensor:
+    """(3,) = ap_left, ap_right, lr of one scale: views (B, 3, h, w), disparities (B, 1, h, w)."""
+    est = sample_horizontal(torch.cat([ri, li]), torch.cat([-d_l, d_r]))
+    ap = _appearance(torch.cat([li, ri]), est, loss_cfg.ssim_weight).reshape(2, -1).mean(1)
+    lr = li.new_zeros(1)
+    if loss_cfg.lr_weight > 0.0:
+        warped = sample_horizontal(torch.cat([d_r, d_l]), torch.cat([-d_l, d_r]))
+        lr = (warped - torch.cat([d_l, d_r])).abs().reshape(2, -1).mean(1).sum().reshape(1)
+    return torch.cat([ap, lr])
+
+
 def _single(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
-            batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+            batch: Mapping[str, Tensor], rec: Recipe) -> tuple[Tensor, dict[str, Tensor]]:
     n = loss_cfg.num_scales
     pl, pr = _pyramids(batch, ("L", model_cfg.single_right_key), n)
     d_l, d_r = _disps(out, "d_l", n, pl), _disps(out, "d_r", n, pl)
-    alpha = loss_cfg.ssim_weight
-    zero = pl[0].new_zeros(())
-    ap_l, ap_r, smooth, lr = zero, zero, zero, zero
+    size = (pl[0].shape[2], pl[0].shape[3])
+    parts = []
     for i in range(n):
-        li, ri = pl[i], pr[i]
-        est = sample_horizontal(torch.cat([ri, li]), torch.cat([-d_l[i], d_r[i]]))
-        ap = _appearance(torch.cat([li, ri]), est, alpha).reshape(2, -1).mean(1)
-        ap_l, ap_r = ap_l + ap[0], ap_r + ap[1]
-        sy = torch.cat([li, ri]) if loss_cfg.smooth_y else None
-        s = _smooth(torch.cat([d_l[i], d_r[i]]), torch.cat([_edge_weight(li), _edge_weight(ri)]), sy,
-                   li.shape[0])
-        smooth = smooth + s / 2**i
-        if loss_cfg.lr_weight > 0.0:
-            warped = sample_horizontal(torch.cat([d_r[i], d_l[i]]), torch.cat([-d_l[i], d_r[i]]))
-            lr = lr + (warped - torch.cat([d_l[i], d_r[i]])).abs().reshape(2, -1).mean(1).sum()
+        if rec.full_res_loss:
+            parts.append(_single_photometric(pl[0], pr[0], upsample_disp(d_l[i], size), upsample_disp(d_r[i], size),
+                                             loss_cfg))
+        else:
+            parts.append(_single_photometric(pl[i], pr[i], d_l[i], d_r[i], loss_cfg))
+    terms = torch.stack(parts).sum(0)
+    smooth = sum(_smooth(torch.cat([d_l[i], d_r[i]]), torch.cat([_edge_weight(pl[i]), _edge_weight(pr[i])]),
+                         torch.cat([pl[i], pr[i]]) if loss_cfg.smooth_y else None, pl[i].shape[0]) / 2**i
+                 for i in range(n))
+    assert isinstance(smooth, Tensor)
+    ap_l, ap_r, lr = terms.unbind()
     total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
     return total, {"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr}
 
 
 def fast_compute_loss(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
-                      batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+                      batch: Mapping[str, Tensor], recipe: Recipe | None = None) -> tuple[Tensor, dict[str, float]]:
     """:func:`mbrig.train.losses.compute_loss` in batched ops: (scalar loss, {term: float}), the
-    same keys. batch: "L", "R1", "R2" (B,3,H,W) in [0, 1]; out: the model's output dict."""
+    same keys. batch: "L", "R1", "R2" (B,3,H,W) in [0, 1]; out: the model's output dict; recipe:
+    the switches (None: the paper's), which :func:`supports` must accept."""
+    rec = recipe if recipe is not None else Recipe()
+    if not supports(loss_cfg, rec):
+        raise ValueError("the fast loss does not compute this loss config or recipe; use compute_loss")
     fn = _multi if model_cfg.kind == "multi" else _single
-    total, terms = fn(model_cfg, loss_cfg, out, batch)
+    total, terms = fn(model_cfg, loss_cfg, out, batch, rec)
     keys = list(terms)
     values = torch.stack([terms[k].detach().float() for k in keys]).tolist()  # one host sync
     return total, dict(zip(keys, values))
@@ -217,16 +256,16 @@ def training_loss(graph: str, net: nn.Module, model_cfg: ModelConfig, loss_cfg: 
                   batch: Mapping[str, Tensor], amp: bool = False, recipe: Any = None) -> tuple[Tensor, dict[str, float]]:
     """Forward (under autocast when ``amp``) and loss (float32) of one training step on ``batch``
     by ``graph`` ("fast" or "plain"). ``recipe``: :class:`mbrig.train.recipe.Recipe` switches; the
-    fast loss computes the paper's recipe only, so any other recipe takes the plain loss (after the
-    fast forward). Returns (scalar loss, {term: float})."""
+    fast loss computes the ones that change the loss (``full_res_loss``, ``min_pairs``) but not
+    ``presmooth_px``, which takes the plain loss (after the fast forward). Returns (scalar loss,
+    {term: float})."""
     if graph not in GRAPHS:
         raise ValueError(f"graph {graph!r}: use one of {', '.join(GRAPHS)}")
     left = batch["L"]
     with torch.autocast(left.device.type, enabled=amp):
         outputs = net(left) if graph == "plain" else model_forward(net, left)
-    paper = recipe is None or recipe.is_paper
-    if graph == "plain" or not supports(loss_cfg) or not paper or model_cfg.kind == "supervised":
+    if graph == "plain" or not supports(loss_cfg, recipe) or model_cfg.kind == "supervised":
         from mbrig.train.losses import compute_loss  # the supervised oracle's loss: train/supervised.py
 
         return compute_loss(model_cfg, loss_cfg, outputs, batch, recipe=recipe)
-    return fast_compute_loss(model_cfg, loss_cfg, outputs, batch)
+    return fast_compute_loss(model_cfg, loss_cfg, outputs, batch, recipe)

@@ -49,6 +49,7 @@ examples:
   mbrig bench train --source virtual --device cuda --amp --channels-last
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4   # the issue-13 case
   mbrig bench train --graph plain --no-split          # today's step only, no analysis
+  mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4 --recipe fast   # the fast recipe's loss
 """
 
 DATA_SHARE_TARGET = 0.10
@@ -79,6 +80,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--keep", metavar="DIR", help="keep the set and runs in DIR (default: a temporary folder)")
     parser.add_argument("--graph", choices=("both", "fast", "plain"), default="both",
                         help="training step(s) to run: both (default: fast and plain, and the speed-up), fast, plain")
+    parser.add_argument("--recipe", choices=("paper", "fast"), default="paper",
+                        help="the training recipe whose loss the steps compute (default paper; see mbrig train --recipe)")
     parser.add_argument("--no-split", action="store_true", help="skip the FLOPs, the time split and the conv limit")
 
 
@@ -132,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.train.config import ModelConfig
     from mbrig.train.data import discover_scenes
     from mbrig.train.distributed import pick_device
+    from mbrig.train.recipe import recipe_by_name
     from mbrig.train.virtual_sets import write_layered_set, write_virtual_set
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
     from mbrig.train.trainer import train
@@ -149,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
     device = pick_device(args.device)
     batch = args.batch or (8 if device.type == "cuda" else 2)
     graphs = ("fast", "plain") if args.graph == "both" else (args.graph,)
+    recipe = recipe_by_name(args.recipe)
     src_h, src_w = _hw(args.source_size)
     with tempfile.TemporaryDirectory(prefix="mbrig-bench-train-") as tmp:
         root = Path(args.keep) if args.keep else Path(tmp)
@@ -164,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"set: {args.scenes} {args.source} scenes stored at {src_w}x{src_h} in {session} "
               f"({time.perf_counter() - t0:.1f} s to make), hard-linked to {len(scenes)} samples")
         print(f"device: {device}, torch threads {torch.get_num_threads()}, batch {batch}, workers {args.workers}, "
-              f"encoder {args.encoder}, {args.steps} timed steps after 1 warm-up; {_load()}")
+              f"encoder {args.encoder}, recipe {args.recipe}, {args.steps} timed steps after 1 warm-up; {_load()}")
         results = []
         speedups: dict[tuple[str, int, int], float | None] = {}
         for h, w in sizes:
@@ -176,7 +181,7 @@ def run(args: argparse.Namespace) -> int:
                                                       test_fraction=0.0),
                                       optim=OptimConfig(epochs=1000, batch_size=batch), device=str(device),
                                       amp=args.amp, channels_last=args.channels_last, log_every_steps=1000,
-                                      graph=graph)
+                                      graph=graph, recipe=recipe)
                     out = root / f"run_{kind}_{h}x{w}_{graph}"
                     if out.exists():
                         shutil.rmtree(out)
@@ -192,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
                         shutil.rmtree(out, ignore_errors=True)
                 if not args.no_split:
                     speedups[(kind, h, w)] = analyse_step(kind, args.encoder, (h, w), batch, device, graphs,
-                                                          args.steps, args.amp, args.channels_last)
+                                                          args.steps, args.amp, args.channels_last, recipe)
     if len(models) == 2:
         for h, w in sizes:
             r = {k: ips for k, hh, ww, ips, *_, g in results if (hh, ww) == (h, w) and g == graphs[0]}

@@ -16,9 +16,11 @@ import time
 from collections.abc import Callable, Mapping
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrig.train.config import LossConfig, ModelConfig
+from mbrig.train.recipe import Recipe
 
 __all__ = ["SECTIONS", "step_flops", "time_split", "time_steps", "make_step"]
 
@@ -33,14 +35,14 @@ def _sync(device: torch.device) -> None:
 
 
 def make_step(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
-              batch: Mapping[str, Tensor], amp: bool = False) -> Callable[[], float]:
-    """One optimiser step of ``graph`` on ``batch`` as a function (returns the loss)."""
+              batch: Mapping[str, Tensor], amp: bool = False, recipe: Recipe | None = None) -> Callable[[], float]:
+    """One optimiser step of ``graph`` on ``batch`` (with ``recipe``'s loss) as a function (returns the loss)."""
     from mbrig.train.fast_train import training_loss
 
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
     def step() -> float:
-        loss, logs = training_loss(graph, model, cfg, loss_cfg, batch, amp)
+        loss, logs = training_loss(graph, model, cfg, loss_cfg, batch, amp, recipe=recipe)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(opt)
@@ -79,15 +81,20 @@ def _leaves(tensors: list[Tensor]) -> list[Tensor]:
 
 
 def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor], graph: str,
-                     device: torch.device) -> tuple[float, float]:
-    """Seconds of the loss's warps and SSIM (forward + backward) run alone on the step's shapes."""
+                     device: torch.device, recipe: Recipe | None = None) -> tuple[float, float]:
+    """Seconds of the loss's warps and SSIM (forward + backward) run alone on the step's shapes
+    (every scale at full resolution with the recipe's ``full_res_loss``)."""
     from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
     from mbrig.train.warp import sample_horizontal
 
     ssim = ssim_dissimilarity_fused if graph == "fast" else ssim_dissimilarity
-    n_warps = 4 if "d_s" in out else 2
+    rec = recipe if recipe is not None else Recipe()
+    n_warps = (5 if rec.min_pairs else 4) if "d_s" in out else 2
+    full = out["d_l"][0].shape
     t_warp = t_ssim = 0.0
     for d in out["d_l"]:
+        if rec.full_res_loss:
+            d = F.interpolate(d, size=tuple(full[-2:]), mode="bilinear", align_corners=False)
         b, _, h, w = d.shape
         img = torch.rand(b, 3, h, w, device=device)
         disp = d.detach().float().requires_grad_(True)
@@ -107,12 +114,12 @@ def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor
 
 
 def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
-               batch: Mapping[str, Tensor], device: torch.device) -> dict[str, float]:
+               batch: Mapping[str, Tensor], device: torch.device, recipe: Recipe | None = None) -> dict[str, float]:
     """Seconds per section (:data:`SECTIONS`) of one training step of ``graph`` on ``batch``."""
     from mbrig.train.fast_train import fast_compute_loss, supports
     from mbrig.train.losses import compute_loss
 
-    loss_fn = fast_compute_loss if graph == "fast" and supports(loss_cfg) else compute_loss
+    loss_fn = fast_compute_loss if graph == "fast" and supports(loss_cfg, recipe) else compute_loss
     decode = _decoders(model, graph)
     opt.zero_grad(set_to_none=True)
     marks = [time.perf_counter()]
@@ -131,7 +138,7 @@ def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: Mo
     flat_in = _leaves(flat)
     it = iter(flat_in)
     out_in = {k: [next(it) for _ in out[k]] for k in keys}
-    loss, _ = loss_fn(cfg, loss_cfg, out_in, batch)
+    loss, _ = loss_fn(cfg, loss_cfg, out_in, batch, recipe)
     loss.backward()
     mark()
     torch.autograd.backward(flat, [t.grad for t in flat_in])
@@ -143,7 +150,7 @@ def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: Mo
     enc = (marks[1] - marks[0]) + (marks[5] - marks[4])
     dec = (marks[2] - marks[1]) + (marks[4] - marks[3])
     loss_s = marks[3] - marks[2]
-    warp_s, ssim_s = _warp_ssim_alone(out, batch, graph, device)
+    warp_s, ssim_s = _warp_ssim_alone(out, batch, graph, device, recipe)
     return {"encoder": enc, "decoders": dec, "warps": warp_s, "ssim": ssim_s,
             "other loss": max(loss_s - warp_s - ssim_s, 0.0), "optimiser": marks[6] - marks[5]}
 
@@ -194,7 +201,8 @@ def _models(kind: str, encoder: str, graphs: tuple[str, ...], device: torch.devi
 
 
 def analyse_step(kind: str, encoder: str, hw: tuple[int, int], batch_size: int, device: torch.device,
-                 graphs: tuple[str, ...], steps: int, amp: bool = False, channels_last: bool = False) -> float | None:
+                 graphs: tuple[str, ...], steps: int, amp: bool = False, channels_last: bool = False,
+                 recipe: Recipe | None = None) -> float | None:
     """Print FLOPs, step times (in turns, beside the conv limit), the fraction of the limit and the
     time split of each graph's step on a random (B,3,H,W) batch; return plain/fast (or None)."""
     loss_cfg = LossConfig()
@@ -204,7 +212,8 @@ def analyse_step(kind: str, encoder: str, hw: tuple[int, int], batch_size: int, 
     batch = {k: torch.rand(batch_size, 3, *hw, generator=g).to(device).contiguous(memory_format=fmt)
              for k in ("L", "R1", "R2")}
     models = _models(kind, encoder, graphs, device, channels_last)
-    fns = {gr: make_step(m, o, gr, cfg, loss_cfg, batch, amp and device.type == "cuda") for gr, (m, o) in models.items()}
+    fns = {gr: make_step(m, o, gr, cfg, loss_cfg, batch, amp and device.type == "cuda", recipe)
+           for gr, (m, o) in models.items()}
     flops = {gr: step_flops(fn) for gr, fn in fns.items()}
     probe, probe_gflop = _probe_limit(device)
     times = time_steps({**fns, **probe}, max(steps, 2), device)
@@ -220,7 +229,7 @@ def analyse_step(kind: str, encoder: str, hw: tuple[int, int], batch_size: int, 
               f"limit (network FLOPs of the plain step: {100 * flops.get('plain', flops[gr]) / min(times[gr]) / limit:5.1f} %)")
     for gr, (m, o) in models.items():
         with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-            split = time_split(m, o, gr, cfg, loss_cfg, batch, device)
+            split = time_split(m, o, gr, cfg, loss_cfg, batch, device, recipe)
         total = sum(split.values())
         parts = ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in split.items())
         print(f"    {gr:5s} split of {total:.2f} s (fwd+bwd per section): {parts}")

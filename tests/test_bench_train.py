@@ -1,0 +1,21 @@
+"""`mbrig bench train` runs the trainer and the step analysis, with the recipe's loss, and says so."""
+
+from __future__ import annotations
+
+import re
+
+from mbrig.tools.cli import main
+
+
+def test_bench_train_fast_recipe_prints_split_and_speed_up(capsys):
+    rc = main(["bench", "train", "--models", "single", "--encoder", "resnet18", "--sizes", "64x64", "--batch", "1",
+               "--steps", "1", "--scenes", "1", "--source-size", "64x128", "--workers", "0", "--recipe", "fast"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "recipe fast" in out
+    split = re.search(r"fast  split of [\d.]+ s \(fwd\+bwd per section\): (.*)", out)
+    assert split is not None, out
+    shares = [int(v) for v in re.findall(r"(\d+) %", split.group(1))]
+    assert len(shares) == 6 and 97 <= sum(shares) <= 103  # six sections, rounded to whole percent
+    summary = [line for line in out.splitlines() if line.startswith("SUMMARY train:")]
+    assert len(summary) == 1 and re.search(r"single 64x64 fast [\d.]+ img/s \(speed-up \d+\.\d\dx over plain", summary[0])
