@@ -94,6 +94,15 @@ def test_init_heads_never_starts_a_head_saturated(caplog) -> None:
     assert "starting at its middle" in caplog.text
 
 
+def test_init_heads_warns_once_for_the_decoders_that_share_a_range(caplog) -> None:
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(kind="multi", encoder="resnet18", max_disp_wide=0.3))
+    init_heads(model, Recipe(init_depth_m=1.0), focal_frac=0.866, baselines_mm=(100.0, 540.0))
+    lines = [r.getMessage() for r in caplog.records if "starting at its middle" in r.getMessage()]
+    # the small head (0.08 W) is capped too; the two wide decoders share one line
+    assert len(lines) == 2 and "(decoder small)" in lines[0] and "(decoder wide, multi)" in lines[1], lines
+
+
 def test_schedule_warmup_and_multiplier() -> None:
     s = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), warmup_steps=9, lr_mult=3.0)
     assert math.isclose(s(0), 0.3) and math.isclose(s(9), 3.0) and math.isclose(s(70), 1.5)

@@ -107,25 +107,29 @@ def init_heads(model: nn.Module, recipe: Recipe, focal_frac: float | None, basel
     small, wide = (focal_frac * float(b) / 1000.0 / recipe.init_depth_m for b in baselines_mm)
     cfg = model.cfg
     if cfg.kind == "multi":
-        decoders = [(model.decoder_small, small), (model.decoder_wide, wide), (model.decoder_multi, wide)]
+        decoders = [("small", model.decoder_small, small), ("wide", model.decoder_wide, wide),
+                    ("multi", model.decoder_multi, wide)]
     else:
-        decoders = [(model.decoder, small if cfg.pair == "small" else wide)]
+        decoders = [(cfg.pair, model.decoder, small if cfg.pair == "small" else wide)]
     import torch
 
+    capped: dict[tuple[float, float], list[str]] = {}
     with torch.no_grad():
-        for dec, disp in decoders:
+        for name, dec, disp in decoders:
             frac = disp / dec.max_disp
             if frac > _MAX_INIT_FRAC:
                 # A depth nearer than the head's middle (e.g. 1 m on a 54 cm street rig whose heads
                 # reach 1.6 m) would start the sigmoid saturated, where its gradient is ~1e-4 and
                 # the model stays at a constant disparity: start at the middle instead.
-                log.warning("recipe init_depth_m %.3g m: disparity %.4g is %.2f of the head's range %.4g; "
-                            "starting at its middle (%.4g) instead", recipe.init_depth_m, disp, frac, dec.max_disp,
-                            _MAX_INIT_FRAC * dec.max_disp)
+                capped.setdefault((disp, dec.max_disp), []).append(name)
                 frac = _MAX_INIT_FRAC
             b = _logit(frac)
             for head in dec.heads.values():
                 head.bias.fill_(b)
+    for (disp, max_disp), names in capped.items():  # one line for the decoders that share a range
+        log.warning("recipe init_depth_m %.3g m: disparity %.4g is %.2f of the head's range %.4g (decoder %s); "
+                    "starting at its middle (%.4g) instead", recipe.init_depth_m, disp, disp / max_disp, max_disp,
+                    ", ".join(names), _MAX_INIT_FRAC * max_disp)
 
 
 class RecipeSchedule:
