@@ -58,16 +58,21 @@ _KNOWN_LOSS_FIELDS = frozenset(
     {"ssim_weight", "smooth_weight", "num_scales", "occlusion_threshold_px", "lr_weight", "smooth_y"})
 
 
+# Recipe fields the fast loss computes (full_res_loss, min_pairs) or that do not touch the loss.
+_KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "min_pairs", "init_depth_m", "warmup_steps", "lr_mult"})
+
+
+def _only_known_changed(cfg: Any, known: frozenset[str]) -> bool:
+    """True when every field of the dataclass ``cfg`` outside ``known`` has its default value."""
+    default = type(cfg)()
+    return all(f.name in known or getattr(cfg, f.name) == getattr(default, f.name) for f in dataclasses.fields(cfg))
+
+
 def supports(loss_cfg: LossConfig, recipe: Recipe | None = None) -> bool:
-    """True when every loss-config field this module does not read has its default value and the
-    recipe (None: the paper's) blurs no views (``presmooth_px`` 0)."""
-    if recipe is not None and recipe.presmooth_px != 0.0:
-        return False
-    default = type(loss_cfg)()
-    for f in dataclasses.fields(loss_cfg):
-        if f.name not in _KNOWN_LOSS_FIELDS and getattr(loss_cfg, f.name) != getattr(default, f.name):
-            return False
-    return True
+    """True when every loss-config and recipe (None: the paper's) field this module does not
+    compute has its default value (e.g. the recipe's ``presmooth_px`` takes the plain loss)."""
+    return _only_known_changed(loss_cfg, _KNOWN_LOSS_FIELDS) and (
+        recipe is None or _only_known_changed(recipe, _KNOWN_RECIPE_FIELDS))
 
 
 def _upconv(x: Tensor, conv: nn.Conv2d) -> Tensor:
@@ -181,19 +186,25 @@ def _multi_smooth(li: Tensor, r2: Tensor, d: list[Tensor], smooth_y: bool) -> Te
     return _smooth(torch.cat(d), torch.cat([w_l, w_l, w_r2, w_l]), imgs, li.shape[0])
 
 
+def _at_scale(pyramids: Sequence[list[Tensor]], disps: Sequence[list[Tensor]], i: int,
+              rec: Recipe) -> tuple[list[Tensor], list[Tensor]]:
+    """Scale ``i``'s views and disparities as the photometric terms compare them: the pyramid
+    level, or (``full_res_loss``) the full-resolution views and the disparities upsampled to them."""
+    if not rec.full_res_loss:
+        return [p[i] for p in pyramids], [d[i] for d in disps]
+    size = (pyramids[0][0].shape[2], pyramids[0][0].shape[3])
+    return [p[0] for p in pyramids], [upsample_disp(d[i], size) for d in disps]
+
+
 def _multi(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
            batch: Mapping[str, Tensor], rec: Recipe) -> tuple[Tensor, dict[str, Tensor]]:
     n = loss_cfg.num_scales
     pl, p1, p2 = _pyramids(batch, ("L", "R1", "R2"), n)
     ds = [_disps(out, k, n, pl) for k in ("d_s", "d_l", "d_r", "d_m")]
     width = pl[0].shape[-1]
-    size = (pl[0].shape[2], pl[0].shape[3])
     parts = []
     for i in range(n):  # one stack per scale: one of all four full-resolution scales was slower than plain
-        if rec.full_res_loss:  # the scale's disparities upsampled and compared at full resolution
-            views, di = (pl[0], p1[0], p2[0]), [upsample_disp(d[i], size) for d in ds]
-        else:
-            views, di = (pl[i], p1[i], p2[i]), [d[i] for d in ds]
+        views, di = _at_scale((pl, p1, p2), ds, i, rec)
         parts.append(_photometric(*views, di, loss_cfg, model_cfg, width, rec.min_pairs))
     terms, occluded = torch.stack([t for t, _ in parts]).sum(0), parts[0][1]
     smooth = sum(_multi_smooth(pl[i], p2[i], [d[i] for d in ds], loss_cfg.smooth_y) / 2**i for i in range(n))
@@ -219,14 +230,10 @@ def _single(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequ
     n = loss_cfg.num_scales
     pl, pr = _pyramids(batch, ("L", model_cfg.single_right_key), n)
     d_l, d_r = _disps(out, "d_l", n, pl), _disps(out, "d_r", n, pl)
-    size = (pl[0].shape[2], pl[0].shape[3])
     parts = []
     for i in range(n):
-        if rec.full_res_loss:
-            parts.append(_single_photometric(pl[0], pr[0], upsample_disp(d_l[i], size), upsample_disp(d_r[i], size),
-                                             loss_cfg))
-        else:
-            parts.append(_single_photometric(pl[i], pr[i], d_l[i], d_r[i], loss_cfg))
+        (li, ri), (dl, dr) = _at_scale((pl, pr), (d_l, d_r), i, rec)
+        parts.append(_single_photometric(li, ri, dl, dr, loss_cfg))
     terms = torch.stack(parts).sum(0)
     smooth = sum(_smooth(torch.cat([d_l[i], d_r[i]]), torch.cat([_edge_weight(pl[i]), _edge_weight(pr[i])]),
                          torch.cat([pl[i], pr[i]]) if loss_cfg.smooth_y else None, pl[i].shape[0]) / 2**i

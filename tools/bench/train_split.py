@@ -16,11 +16,10 @@ import time
 from collections.abc import Callable, Mapping
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrig.train.config import LossConfig, ModelConfig
-from mbrig.train.recipe import Recipe
+from mbrig.train.recipe import Recipe, upsample_disp
 
 __all__ = ["SECTIONS", "step_flops", "time_split", "time_steps", "make_step"]
 
@@ -94,7 +93,7 @@ def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor
     t_warp = t_ssim = 0.0
     for d in out["d_l"]:
         if rec.full_res_loss:
-            d = F.interpolate(d, size=tuple(full[-2:]), mode="bilinear", align_corners=False)
+            d = upsample_disp(d, (full[2], full[3]))
         b, _, h, w = d.shape
         img = torch.rand(b, 3, h, w, device=device)
         disp = d.detach().float().requires_grad_(True)

@@ -1,7 +1,7 @@
 """Experiment (not product code; docs/training.md, "What else was tried for the 2x"): three ways to
 speed up the multi ResNet-18 128x256 training step on the CPU, each computing the same thing, timed
-in turns against mbrig's fast step in the same process. (Measured before the fast step's shifted-sum
-SSIM, which changes the loss part only; the compile probe then compared against the eager fast step.)
+in turns against mbrig's fast step in the same process. The fused and threads probes were rerun on the final code;
+the compile probe ran before the fast step's shifted-sum SSIM (which changes the loss part only).
 
     python train_step_probes.py fused      # the three decoders in lockstep: the first upconv (shared
                                            #   input) as one conv, the skip part of each iconv as one conv
