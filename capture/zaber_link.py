@@ -34,6 +34,7 @@ import time
 from collections.abc import Iterator
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as _PyserialSocket
 
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.errors import StageConnectionError, StageError, StagePortBusy, StageRejected, StageTimeout
@@ -46,6 +47,25 @@ log = logging.getLogger(__name__)
 IDEMPOTENT_PREFIXES = ("get ", "warnings")
 _BRIDGE_BUSY = "already in use"  # ser2net's "Port already in use" to a client over its max-connections
 _PORT_TIMEOUT_S = 0.02  # each read() waits at most this long; the reply deadline bounds the loop
+
+
+class _SocketPort(_PyserialSocket):
+    """pyserial's ``socket://`` port without the input flush its ``open()`` ends with: a bridge's
+    ``Port already in use`` arrives just after the connect, and that flush dropped it about half
+    of the time (the refusal then looked like a 6 s reply timeout)."""
+
+    _opening = False
+
+    def open(self) -> None:
+        self._opening = True
+        try:
+            super().open()
+        finally:
+            self._opening = False
+
+    def reset_input_buffer(self) -> None:
+        if not self._opening:
+            super().reset_input_buffer()
 
 
 class ZaberLink:
@@ -117,8 +137,12 @@ class ZaberLink:
         # A device path is opened exclusively where pyserial supports it (POSIX: flock), so that
         # Zaber Launcher or a second mbrig cannot share the line; URLs (socket://) are left as they are.
         extra = {"exclusive": True} if os.name == "posix" and "://" not in self.url else {}
-        port = serial.serial_for_url(self.url, baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1,
-                                     timeout=_PORT_TIMEOUT_S, write_timeout=2.0, **extra)
+        settings = dict(baudrate=self.baudrate, bytesize=8, parity="N", stopbits=1, timeout=_PORT_TIMEOUT_S,
+                        write_timeout=2.0)
+        if self.url.startswith("socket://"):
+            port: serial.SerialBase = _SocketPort(self.url, **settings)
+        else:
+            port = serial.serial_for_url(self.url, **settings, **extra)
         if "://" not in self.url:
             port.reset_input_buffer()
             return port
