@@ -34,6 +34,11 @@ import time
 from collections.abc import Iterator
 
 import serial
+
+try:  # POSIX: pyserial's flush/tcdrain and tcflush raise termios.error (not an OSError) on a dead tty
+    from termios import error as _TermiosError
+except ImportError:  # Windows
+    _TermiosError = OSError
 from serial.urlhandler.protocol_socket import Serial as _PyserialSocket
 
 from mbrig.capture import zaber_protocol as zp
@@ -46,6 +51,9 @@ log = logging.getLogger(__name__)
 #: Commands that may be sent again when their reply does not come (``warnings clear`` excepted).
 IDEMPOTENT_PREFIXES = ("get ", "warnings")
 _BRIDGE_BUSY = "already in use"  # ser2net's "Port already in use" to a client over its max-connections
+#: What a port's read, write, flush or close raises when the line fails. termios.error is no
+#: OSError: a pty whose far end closed raises it from ``flush()`` (tcdrain: EIO).
+_PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, _TermiosError)
 _PORT_TIMEOUT_S = 0.02  # each read() waits at most this long; the reply deadline bounds the loop
 
 
@@ -99,15 +107,8 @@ class ZaberLink:
         """Open the port and flush stale input; :class:`StageConnectionError` if it cannot."""
         if self._port is not None:
             return
-        try:
-            self._port = self._open_port()
-            self._heard = False
-        except (serial.SerialException, OSError, ValueError) as exc:
-            self._port = None
-            if _in_use(exc):
-                raise StagePortBusy(f"stage port {self.url} is in use by another program (Zaber Launcher, another "
-                                    "mbrig?): close it, then retry") from exc
-            raise StageConnectionError(f"cannot open stage port {self.url}: {exc}; check --port and the cable") from exc
+        self._port = self._open_or_raise()
+        self._heard = False
 
     @contextlib.contextmanager
     def reopened(self) -> Iterator[None]:
@@ -117,7 +118,7 @@ class ZaberLink:
         :meth:`open`."""
         old, self._port = self._port, None
         try:
-            self._port = self._open_port()
+            self._port = self._open_or_raise()
             self._rx = b""
             self._broken = False
             self._heard = False
@@ -132,6 +133,15 @@ class ZaberLink:
         self._broken = False
         if port is not None:
             _close_quietly(port)
+
+    def _open_or_raise(self) -> serial.SerialBase:
+        try:
+            return self._open_port()
+        except (*_PORT_ERRORS, ValueError) as exc:
+            if _in_use(exc):
+                raise StagePortBusy(f"stage port {self.url} is in use by another program (Zaber Launcher, another "
+                                    "mbrig?): close it, then retry") from exc
+            raise StageConnectionError(f"cannot open stage port {self.url}: {exc}; check --port and the cable") from exc
 
     def _open_port(self) -> serial.SerialBase:
         # A device path is opened exclusively where pyserial supports it (POSIX: flock), so that
@@ -151,7 +161,7 @@ class ZaberLink:
         try:
             while port.in_waiting and len(stale) < 65536:
                 stale += port.read(4096)
-        except (serial.SerialException, OSError) as exc:
+        except _PORT_ERRORS as exc:
             _close_quietly(port)
             self._busy(exc)
         if _BRIDGE_BUSY.encode() in stale.lower():
@@ -204,7 +214,7 @@ class ZaberLink:
             assert self._port is not None
             self._port.write(data)
             self._port.flush()
-        except (serial.SerialException, OSError) as exc:
+        except _PORT_ERRORS as exc:
             self._broken = True
             self._raise_if_refused(exc)
             raise StageConnectionError(f"lost the stage on {self.url} while sending `{text or '(status)'}`: {exc}; "
@@ -272,7 +282,7 @@ class ZaberLink:
                 return None
             try:  # the port's own timeout (20 ms) bounds each read
                 chunk = self._port.read(max(1, self._port.in_waiting))
-            except (serial.SerialException, OSError) as exc:
+            except _PORT_ERRORS as exc:
                 self._broken = True
                 self._raise_if_refused(exc)
                 raise StageConnectionError(f"lost the stage on {self.url}: {exc}; check the cable and power, "
@@ -322,5 +332,5 @@ def _in_use(exc: BaseException) -> bool:
 def _close_quietly(port: serial.SerialBase) -> None:
     try:
         port.close()
-    except (serial.SerialException, OSError):
+    except _PORT_ERRORS:
         pass

@@ -6,11 +6,14 @@ Nothing in pyserial or the driver is patched: faults are injected in the simulat
 from __future__ import annotations
 
 import _thread
+import os
+import pty
 import signal
 import threading
 import time
 
 import pytest
+import serial
 
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.errors import (
@@ -24,6 +27,7 @@ from mbrig.capture.errors import (
 from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 from mbrig.capture.stage import Stage, TruePositionSource
 from mbrig.capture.zaber import A_LSQ600D, ZaberStage
+from mbrig.capture.zaber_link import ZaberLink
 
 TS = 20.0  # simulated motion runs 20x faster than real time
 RT = 2.0  # reply timeout where a test does not time replies out (2 shared cores can be slow)
@@ -252,6 +256,37 @@ def test_disconnect_over_pty_raises_connection_error():
             sim.inject("disconnect")
             with pytest.raises(StageConnectionError):
                 stage.move_to(300.0)
+
+
+class _PulledAfterWrite(serial.Serial):
+    """A real pty port whose far end closes just after a write lands, as a cable pulled between
+    the driver's write and its flush (tcdrain) would: the flush then raises termios.error, which
+    is no OSError. Only the moment of the disconnect is arranged; the port and the link are real."""
+
+    master_fd = -1
+
+    def write(self, data: bytes) -> int | None:
+        written = super().write(data)
+        os.close(self.master_fd)
+        return written
+
+
+def test_disconnect_between_write_and_flush_raises_connection_error():
+    master, slave = pty.openpty()
+    path = os.ttyname(slave)
+    link = ZaberLink(path, reply_timeout_s=RT)
+    link.open()
+    try:
+        link.close()
+        port = _PulledAfterWrite(path, baudrate=115200, timeout=0.02)
+        port.master_fd = master
+        link._port = port  # the link's own port, opened on the same pty, with the disconnect timed
+        with pytest.raises(StageConnectionError, match="lost the stage"):
+            link.command("get pos", axis=1)
+        assert link.broken
+    finally:
+        link.close()
+        os.close(slave)
 
 
 def test_rejections_carry_the_reason(homed_stage):
