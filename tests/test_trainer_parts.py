@@ -181,3 +181,26 @@ def test_cli_flags_map_onto_fields_and_the_dataclasses_hold_the_defaults(capsys)
     for text in ("(default 100)", "(default 8)", "(default 256x512)", "(default 0.0001)", "(default multi)",
                  "(default 10)", "(default 0.5)", "(default off)"):
         assert text in help_text, text
+
+
+def test_recipe_switch_flags_set_one_field_on_top_of_the_recipe(capsys):
+    from mbrig.tools import cmd_train
+    from mbrig.train.recipe import Recipe
+
+    parser = argparse.ArgumentParser()
+    cmd_train.register(parser)
+
+    def recipe_of(*argv: str) -> Recipe:
+        return cmd_train._replace_fields(TrainConfig(), cmd_train._given_fields(parser.parse_args(list(argv)))).recipe
+
+    assert recipe_of() == Recipe()
+    assert recipe_of("--recipe", "fast") == Recipe.fast()
+    assert recipe_of("--recipe", "fast", "--min-pairs", "off") == dataclasses.replace(Recipe.fast(), min_pairs=False)
+    assert recipe_of("--full-res-loss", "on", "--lr-mult", "3") == Recipe(full_res_loss=True, lr_mult=3.0)
+    assert recipe_of("--min-pairs", "off", "--recipe", "fast", "--warmup-steps", "0") == \
+        dataclasses.replace(Recipe.fast(), min_pairs=False, warmup_steps=0)  # the order of the flags does not matter
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--full-res-loss", "yes"])
+    assert "--full-res-loss" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="lr_mult"):
+        recipe_of("--lr-mult", "-1")

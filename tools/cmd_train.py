@@ -97,6 +97,17 @@ def _recipe_field(name: str) -> dict[str, Any]:
     return {"recipe": recipe_by_name(name)}
 
 
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give on or off")
+    return text == "on"
+
+
+def _recipe_switch(name: str) -> Callable[[Any], dict[str, Any]]:
+    """A flag that sets one switch of the recipe chosen by --recipe (paper when not given)."""
+    return lambda value: {f"recipe.{name}": value}
+
+
 def _config_flag(parser: argparse.ArgumentParser, flag: str, fields: str | Callable[[Any], dict[str, Any]],
                  help: str, *, default_text: str | None = None, **kw: Any) -> None:
     """Add ``flag`` (default None: not given) that sets the TrainConfig field ``fields`` (a dotted
@@ -158,6 +169,25 @@ def register(parser: argparse.ArgumentParser) -> None:
     flag("--recipe", _recipe_field, "training recipe: paper (the official code's) or fast (full-resolution multi-scale "
          "loss, heads started at 1 m, warm-up and a 3x rate, per-pixel pair minimum; mbrig.train.recipe)",
          choices=("paper", "fast"), default_text="paper")
+    switches = parser.add_argument_group(
+        "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe (so --recipe fast "
+        "--min-pairs off is the fast recipe without the pair minimum); the run's train_config.json and checkpoints keep "
+        "the result")
+    flag = functools.partial(_config_flag, switches)
+    flag("--full-res-loss", _recipe_switch("full_res_loss"), "monodepth2's multi-scale loss: every scale's "
+         "disparity upsampled to full resolution before the warp", type=_on_off, metavar="on|off",
+         default_text="the recipe's")
+    flag("--init-depth-m", _recipe_switch("init_depth_m"), "start every head at the disparity of this depth, at "
+         "most the middle of its range (0: off)", type=float, metavar="Z", default_text="the recipe's")
+    flag("--warmup-steps", _recipe_switch("warmup_steps"), "linear learning-rate warm-up over STEPS steps",
+         type=int, metavar="STEPS", default_text="the recipe's")
+    flag("--lr-mult", _recipe_switch("lr_mult"), "multiply the learning rate (and its schedule) by this factor",
+         type=float, metavar="F", default_text="the recipe's")
+    flag("--min-pairs", _recipe_switch("min_pairs"), "multi: per-pixel minimum of the two pairs' photometric "
+         "errors", type=_on_off, metavar="on|off", default_text="the recipe's")
+    flag("--presmooth-px", _recipe_switch("presmooth_px"), "blur the views by this sigma (px) before the "
+         "photometric loss (0: off)", type=float, metavar="PX", default_text="the recipe's")
+    flag = functools.partial(_config_flag, parser)
     flag("--graph", "graph", "training step: fast (batched losses, sub-pixel upconvs) or plain (the baseline)",
          choices=("fast", "plain"))
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")
@@ -196,8 +226,8 @@ def _replace_fields(config: Any, values: dict[str, Any]) -> Any:
             nested.setdefault(head, {})[rest] = value
         else:
             here[head] = value
-    for name, sub in nested.items():
-        here[name] = _replace_fields(getattr(config, name), sub)
+    for name, sub in nested.items():  # on top of a whole value given for it (--recipe, then its switches)
+        here[name] = _replace_fields(here.get(name, getattr(config, name)), sub)
     return dataclasses.replace(config, **here) if here else config
 
 

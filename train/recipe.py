@@ -1,8 +1,8 @@
 """Training-recipe switches on top of the paper's recipe: what makes the models learn within a
 small (CPU) budget. The default :class:`Recipe` is the paper's recipe unchanged; ``Recipe.fast()``
-(``--recipe fast``) turns on every switch measured to help (FINDINGS.md of branch exp12).
+(``--recipe fast``) turns on every switch measured to help (docs/bench/recipes-and-far-bias.md).
 
-Switches (each independent):
+Switches (each independent; ``mbrig train`` has a flag for each, set on top of ``--recipe``):
 
 * ``full_res_loss``: monodepth2's multi-scale loss. Each scale's disparity is upsampled
   (bilinear) to full resolution and the full-resolution views are warped and compared, instead of
@@ -71,7 +71,7 @@ class Recipe(DictConfig):
 
     @classmethod
     def fast(cls) -> "Recipe":
-        """Every switch that helped at the CPU budget (FINDINGS.md)."""
+        """Every switch that helped at the CPU budget (docs/bench/recipes-and-far-bias.md)."""
         return cls(full_res_loss=True, init_depth_m=1.0, warmup_steps=20, lr_mult=3.0, min_pairs=True)
 
     @property

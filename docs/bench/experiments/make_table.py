@@ -1,4 +1,4 @@
-"""Collect RESULT.json of the exp12 runs into the FINDINGS table (markdown)."""
+"""Collect RESULT.json of the exp12 runs into the table of docs/bench/recipes-and-far-bias.md (markdown)."""
 import json
 import sys
 from pathlib import Path
