@@ -43,7 +43,7 @@ def main() -> None:
     points = []
     for model, n, step in zip(models, seen, steps):
         ranges = {r.depth_range.label: {**r.metrics, "n_images": r.n_images}
-                  for r in res.rows if r.method == model.label and not r.pp}
+                  for r in res.rows if r.label == model.label and not r.pp}
         points.append({"step": step, "images_seen": n, "ranges": ranges})
     write_curves(Path(a.out), {a.name: points}, res, title=f"{a.name} (ResNet-18, 128x256): test split of 40 scenes")
     print(report.markdown)
