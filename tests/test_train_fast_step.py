@@ -52,6 +52,9 @@ FAST = Recipe.fast()
     ("multi", "resnet18", LossConfig(), Recipe(full_res_loss=True)),
     ("multi", "resnet18", LossConfig(num_scales=3), Recipe(min_pairs=True)),
     ("single", "resnet18", LossConfig(smooth_y=True), FAST),
+    # mix_per_scale: the mean of the full-resolution and the per-scale loss
+    ("multi", "resnet18", LossConfig(num_scales=3), dataclasses.replace(FAST, mix_per_scale=True)),
+    ("single", "resnet18", LossConfig(), Recipe(full_res_loss=True, mix_per_scale=True)),
 ])
 def test_fast_step_matches_plain(kind, encoder, loss_cfg, recipe):
     torch.manual_seed(0)

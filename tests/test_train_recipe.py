@@ -48,6 +48,25 @@ def test_paper_recipe_leaves_the_loss_unchanged() -> None:
     assert float(a) == float(c)
 
 
+@pytest.mark.parametrize("kind", ["multi", "single"])
+def test_mix_per_scale_is_the_mean_of_the_full_resolution_and_the_per_scale_loss(kind: str) -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(kind=kind, encoder="resnet18", max_disp_small=0.02, max_disp_wide=0.1)
+    model = build_model(cfg)
+    b = _batch(1.0)
+    out = model(b["L"])
+    full, logs_full = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe(full_res_loss=True))
+    per_scale, logs_per_scale = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe())
+    mixed, logs = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe(full_res_loss=True, mix_per_scale=True))
+    assert float(full) != pytest.approx(float(per_scale), rel=1e-3)  # the two losses differ here
+    assert float(mixed) == pytest.approx((float(full) + float(per_scale)) / 2, rel=1e-6)
+    assert logs.keys() == logs_full.keys()
+    for k in logs:
+        assert logs[k] == pytest.approx((logs_full[k] + logs_per_scale[k]) / 2, rel=1e-6, abs=1e-9)
+    with pytest.raises(ConfigError, match="full_res_loss"):
+        Recipe(mix_per_scale=True)
+
+
 @pytest.mark.parametrize("kind,pair", [("multi", "wide"), ("single", "small"), ("single", "wide")])
 def test_fast_recipe_loss_is_lowest_at_the_true_disparity(kind: str, pair: str) -> None:
     cfg = ModelConfig(kind=kind, pair=pair, encoder="resnet18", max_disp_small=0.05, max_disp_wide=0.2)

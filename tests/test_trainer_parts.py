@@ -202,5 +202,8 @@ def test_recipe_switch_flags_set_one_field_on_top_of_the_recipe(capsys):
     with pytest.raises(SystemExit):
         parser.parse_args(["--full-res-loss", "yes"])
     assert "--full-res-loss" in capsys.readouterr().err
+    assert recipe_of("--recipe", "fast", "--mix-per-scale", "on").mix_per_scale
     with pytest.raises(ConfigError, match="lr_mult"):
         recipe_of("--lr-mult", "-1")
+    with pytest.raises(ConfigError, match="full_res_loss"):
+        recipe_of("--mix-per-scale", "on")  # the paper recipe has no full-resolution loss to mix

@@ -177,6 +177,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     flag("--full-res-loss", _recipe_switch("full_res_loss"), "monodepth2's multi-scale loss: every scale's "
          "disparity upsampled to full resolution before the warp", type=_on_off, metavar="on|off",
          default_text="the recipe's")
+    flag("--mix-per-scale", _recipe_switch("mix_per_scale"), "with --full-res-loss on: the mean of that loss and "
+         "the paper's per-scale one, whose coarse terms pull near objects in", type=_on_off, metavar="on|off",
+         default_text="the recipe's")
     flag("--init-depth-m", _recipe_switch("init_depth_m"), "start every head at the disparity of this depth, at "
          "most the middle of its range (0: off)", type=float, metavar="Z", default_text="the recipe's")
     flag("--warmup-steps", _recipe_switch("warmup_steps"), "linear learning-rate warm-up over STEPS steps",

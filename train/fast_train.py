@@ -59,7 +59,8 @@ _KNOWN_LOSS_FIELDS = frozenset(
 
 
 # Recipe fields the fast loss computes (full_res_loss, min_pairs) or that do not touch the loss.
-_KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "min_pairs", "init_depth_m", "warmup_steps", "lr_mult"})
+_KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "mix_per_scale", "min_pairs", "init_depth_m", "warmup_steps",
+                                  "lr_mult"})
 
 
 def _only_known_changed(cfg: Any, known: frozenset[str]) -> bool:
@@ -252,6 +253,10 @@ def fast_compute_loss(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping
     rec = recipe if recipe is not None else Recipe()
     if not supports(loss_cfg, rec):
         raise ValueError("the fast loss does not compute this loss config or recipe; use compute_loss")
+    if rec.mix_per_scale:
+        from mbrig.train.losses import mean_of_losses
+
+        return mean_of_losses([fast_compute_loss(model_cfg, loss_cfg, out, batch, r) for r in rec.without_mix()])
     fn = _multi if model_cfg.kind == "multi" else _single
     total, terms = fn(model_cfg, loss_cfg, out, batch, rec)
     keys = list(terms)

@@ -43,6 +43,7 @@ __all__ = [
     "distill_loss",
     "lr_consistency_loss",
     "compute_loss",
+    "mean_of_losses",
     "MULTI_LOG_KEYS",
     "SINGLE_LOG_KEYS",
 ]
@@ -192,6 +193,8 @@ def compute_loss(
 
         return supervised_loss(model_cfg, loss_cfg, out, batch)
     rec = recipe if recipe is not None else Recipe()
+    if rec.mix_per_scale:
+        return mean_of_losses([compute_loss(model_cfg, loss_cfg, out, batch, r) for r in rec.without_mix()])
     n = loss_cfg.num_scales
     alpha = loss_cfg.ssim_weight
     left = _view(batch, "L", None)
@@ -219,6 +222,13 @@ def compute_loss(
     total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
     logs = _logs({"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr})
     return total, logs
+
+
+def mean_of_losses(losses: Sequence[tuple[Tensor, dict[str, float]]]) -> tuple[Tensor, dict[str, float]]:
+    """The mean of (loss, logged terms) pairs with the same keys (the recipe's ``mix_per_scale``)."""
+    total = sum(loss for loss, _ in losses) / len(losses)
+    keys = losses[0][1].keys()
+    return total, {k: sum(logs[k] for _, logs in losses) / len(losses) for k in keys}
 
 
 def _photo_pyramid(img: Tensor, pyr: list[Tensor], n: int, rec: Recipe) -> list[Tensor]:

@@ -8,6 +8,11 @@ Switches (each independent; ``mbrig train`` has a flag for each, set on top of `
   (bilinear) to full resolution and the full-resolution views are warped and compared, instead of
   comparing area-resized views at each scale (at coarse scales the per-scale loss is lower at a
   wrong disparity than at the true one).
+* ``mix_per_scale``: with ``full_res_loss``, the loss is the mean of the full-resolution loss and the
+  paper's per-scale one. The per-scale terms at the coarse scales give near objects their capture
+  range (from a far start the full-resolution loss barely falls toward their true disparity; the
+  1/8 scale's term falls 6x faster), which ``full_res_loss`` alone takes away; the full-resolution
+  terms fix the coarse scales' lower-than-the-truth minima.
 * ``init_depth_m``: > 0 sets the disparity heads' bias so that a fresh network predicts the
   disparity of a point at this depth (from the rig's focal length and baselines), instead of half
   the head range (sigmoid(0)).
@@ -53,6 +58,7 @@ class Recipe(DictConfig):
     CONFIG_NAME: ClassVar[str] = "recipe"
 
     full_res_loss: bool = False
+    mix_per_scale: bool = False
     init_depth_m: float = 0.0
     warmup_steps: int = 0
     lr_mult: float = 1.0
@@ -66,8 +72,16 @@ class Recipe(DictConfig):
             raise ConfigError(f"recipe warmup_steps {self.warmup_steps!r} must be >= 0")
         if not (self.lr_mult > 0 and math.isfinite(self.lr_mult)):
             raise ConfigError(f"recipe lr_mult {self.lr_mult!r} must be > 0")
+        if self.mix_per_scale and not self.full_res_loss:
+            raise ConfigError("recipe mix_per_scale mixes the full-resolution loss with the per-scale one: "
+                              "turn full_res_loss on too")
         if not (0.0 <= self.presmooth_px <= 5.0):
             raise ConfigError(f"recipe presmooth_px {self.presmooth_px!r} must be in [0, 5]")
+
+    def without_mix(self) -> tuple["Recipe", "Recipe"]:
+        """``mix_per_scale``'s two losses: (the full-resolution recipe, the per-scale one)."""
+        full = dataclasses.replace(self, mix_per_scale=False)
+        return full, dataclasses.replace(full, full_res_loss=False)
 
     @classmethod
     def fast(cls) -> "Recipe":
