@@ -34,12 +34,12 @@ import time
 from collections.abc import Iterator
 
 import serial
+from serial.urlhandler.protocol_socket import Serial as _PyserialSocket
 
 try:  # POSIX: pyserial's flush/tcdrain and tcflush raise termios.error (not an OSError) on a dead tty
     from termios import error as _TermiosError
 except ImportError:  # Windows
     _TermiosError = OSError
-from serial.urlhandler.protocol_socket import Serial as _PyserialSocket
 
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.errors import StageConnectionError, StageError, StagePortBusy, StageRejected, StageTimeout
@@ -154,7 +154,11 @@ class ZaberLink:
         else:
             port = serial.serial_for_url(self.url, **settings, **extra)
         if "://" not in self.url:
-            port.reset_input_buffer()
+            try:
+                port.reset_input_buffer()
+            except _PORT_ERRORS:
+                _close_quietly(port)  # not left open behind the error
+                raise
             return port
         # a bridge that refuses this client says so at once (and closes): read what is there, not just drop it
         stale = b""
