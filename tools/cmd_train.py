@@ -41,6 +41,7 @@ examples:
   mbrig train --data lab/session1 --model single --pair wide --size 128x256 --batch 4 --out runs/wide
   mbrig train --resume runs/multi
   mbrig train --data lab/session1 --model multi --near-m 0.15 --out runs/multi   # heads sized to a 2/10 mm rig
+  mbrig train --data lab/session1 --model multi --recipe fast --full-res-loss off --out runs/fast-per-scale
   torchrun --nproc-per-node 4 --no-python mbrig train --data lab/session1 --amp --out runs/multi4
 """
 

@@ -74,7 +74,7 @@ class Recipe(DictConfig):
             raise ConfigError(f"recipe lr_mult {self.lr_mult!r} must be > 0")
         if self.mix_per_scale and not self.full_res_loss:
             raise ConfigError("recipe mix_per_scale mixes the full-resolution loss with the per-scale one: "
-                              "turn full_res_loss on too")
+                              "turn full_res_loss on too (mbrig train --full-res-loss on)")
         if not (0.0 <= self.presmooth_px <= 5.0):
             raise ConfigError(f"recipe presmooth_px {self.presmooth_px!r} must be in [0, 5]")
 

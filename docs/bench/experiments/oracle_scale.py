@@ -17,7 +17,6 @@ from pathlib import Path
 import torch
 
 from mbrig.tools.depth_curves import write_curves
-from mbrig.train.checkpoint import read_checkpoint
 from mbrig.train.eval_report import evaluate_runs
 from mbrig.train.predict import load_model
 
@@ -31,12 +30,10 @@ def main() -> None:
     ap.add_argument("snapshots", nargs="+")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    meta = {p: read_checkpoint(Path(p)) for p in a.snapshots}
-    snaps = sorted(a.snapshots, key=lambda p: int(meta[p].get("images_seen", 0)))
-    seen = [int(meta[p].get("images_seen", 0)) for p in snaps]
-    steps = [int(meta[p].get("step", 0)) for p in snaps]
-    del meta
-    models = [dataclasses.replace(load_model(p), label=f"{a.name} @ {n}") for p, n in zip(snaps, seen)]
+    loaded = sorted((load_model(p) for p in a.snapshots), key=lambda m: int(m.extra["meta"].get("images_seen", 0)))
+    seen = [int(m.extra["meta"].get("images_seen", 0)) for m in loaded]
+    steps = [int(m.extra["meta"].get("step", 0)) for m in loaded]
+    models = [dataclasses.replace(m, label=f"{a.name} @ {n}") for m, n in zip(loaded, seen)]
     report = evaluate_runs(models, [a.data], a.out, split_file=a.split_file, figure_scenes=0, references=True,
                            title=f"{a.name}: abs_rel at each epoch end")
     res = report.result
