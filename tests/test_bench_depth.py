@@ -63,11 +63,42 @@ def test_split_file_holds_out_the_last_scenes_and_keeps_one_for_training(tmp_pat
     (["--models", "multi,single_huge"], "unknown"),
     (["--size", "64x100"], "divisible by 32"),
     (["--scenes", "4", "--test-scenes", "4"], "1 <= test < scenes"),
+    (["--mix-per-scale", "on"], "turn full_res_loss on"),
 ])
 def test_bad_options_are_one_line(tmp_path, capsys, argv, words):
     assert main(["bench", "depth", "--tiny", "--out", str(tmp_path / "b"), *argv]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
+
+
+def test_recipe_switches_reach_every_models_config_and_survive_the_saved_settings(tmp_path):
+    import argparse
+    import dataclasses
+    import json
+
+    from mbrig.tools.bench import bench_depth
+    from mbrig.tools.depth_experiment import TrainBudget, _train_config
+
+    parser = argparse.ArgumentParser()
+    bench_depth.register(parser)
+    args = parser.parse_args(["--tiny", "--recipe", "fast", "--min-pairs", "off", "--lr-mult", "2",
+                              "--out", str(tmp_path / "b")])
+    plan = bench_depth._settings(args)
+    assert dict(plan.budget.recipe_switches) == {"lr_mult": 2.0, "min_pairs": False}
+    saved = TrainBudget(**json.loads(json.dumps(plan.settings()))["budget_settings"])
+    assert saved == plan.budget
+    assert "--recipe fast --lr-mult 2 --min-pairs off" in bench_depth._command(plan)
+    data = tmp_path / "set"
+    from mbrig.train.virtual_sets import write_virtual_set
+
+    write_virtual_set(data, 1, preset="small-objects", size=(128, 64), seed=0, positions_mm=(0, 2, 10))
+    for spec in plan.models:
+        recipe = _train_config(spec, saved, [data]).recipe
+        assert recipe.min_pairs is False and recipe.lr_mult == 2.0 and recipe.full_res_loss is True, spec
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--min-pairs", "maybe"])
+    plain = dataclasses.replace(plan.budget, recipe_switches=())
+    assert _train_config(plan.models[0], plain, [data]).recipe.min_pairs is True
 
 
 def test_curve_steps_are_geometric_up_to_the_budget_with_at_least_six_points():
@@ -153,6 +184,8 @@ def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench
     out, _, _ = tiny_bench
     assert main(["bench", "depth", "--resume", str(out), "--models", "multi"]) == 2
     assert "saved settings" in capsys.readouterr().err
+    assert main(["bench", "depth", "--resume", str(out), "--lr-mult", "3"]) == 2
+    assert "--lr-mult cannot change" in capsys.readouterr().err
     assert main(["bench", "depth", "--resume", str(out), "--epochs", "0"]) == 2
     assert "only extend" in capsys.readouterr().err
 

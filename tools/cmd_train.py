@@ -13,6 +13,7 @@ from typing import Any
 
 from mbrig.errors import UsageError
 from mbrig.tools.args import image_size_arg
+from mbrig.tools.recipe_flags import add_switches
 
 HELP = "train the multi-baseline depth network (or a single-baseline baseline) on rectified sessions"
 DESCRIPTION = """\
@@ -98,12 +99,6 @@ def _recipe_field(name: str) -> dict[str, Any]:
     return {"recipe": recipe_by_name(name)}
 
 
-def _on_off(text: str) -> bool:
-    if text not in ("on", "off"):
-        raise argparse.ArgumentTypeError(f"{text!r}: give on or off")
-    return text == "on"
-
-
 def _recipe_switch(name: str) -> Callable[[Any], dict[str, Any]]:
     """A flag that sets one switch of the recipe chosen by --recipe (paper when not given)."""
     return lambda value: {f"recipe.{name}": value}
@@ -174,23 +169,9 @@ def register(parser: argparse.ArgumentParser) -> None:
         "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe (so --recipe fast "
         "--min-pairs off is the fast recipe without the pair minimum); the run's train_config.json and checkpoints keep "
         "the result")
-    flag = functools.partial(_config_flag, switches)
-    flag("--full-res-loss", _recipe_switch("full_res_loss"), "monodepth2's multi-scale loss: every scale's "
-         "disparity upsampled to full resolution before the warp", type=_on_off, metavar="on|off",
-         default_text="the recipe's")
-    flag("--mix-per-scale", _recipe_switch("mix_per_scale"), "with --full-res-loss on: the mean of that loss and "
-         "the paper's per-scale one, whose coarse terms pull near objects in", type=_on_off, metavar="on|off",
-         default_text="the recipe's")
-    flag("--init-depth-m", _recipe_switch("init_depth_m"), "start every head at the disparity of this depth, at "
-         "most the middle of its range (0: off)", type=float, metavar="Z", default_text="the recipe's")
-    flag("--warmup-steps", _recipe_switch("warmup_steps"), "linear learning-rate warm-up over STEPS steps",
-         type=int, metavar="STEPS", default_text="the recipe's")
-    flag("--lr-mult", _recipe_switch("lr_mult"), "multiply the learning rate (and its schedule) by this factor",
-         type=float, metavar="F", default_text="the recipe's")
-    flag("--min-pairs", _recipe_switch("min_pairs"), "multi: per-pixel minimum of the two pairs' photometric "
-         "errors", type=_on_off, metavar="on|off", default_text="the recipe's")
-    flag("--presmooth-px", _recipe_switch("presmooth_px"), "blur the views by this sigma (px) before the "
-         "photometric loss (0: off)", type=float, metavar="PX", default_text="the recipe's")
+    add_switches(switches, lambda group, sw: _config_flag(group, sw.flag, _recipe_switch(sw.field), sw.help,
+                                                          type=sw.type, metavar=sw.metavar,
+                                                          default_text="the recipe's"))
     flag = functools.partial(_config_flag, parser)
     flag("--graph", "graph", "training step: fast (batched losses, sub-pixel upconvs) or plain (the baseline)",
          choices=("fast", "plain"))

@@ -76,7 +76,9 @@ class TrainBudget:
     near_m: size the disparity heads to the rig for this nearest depth (``mbrig train --near-m``),
     None keeps the official ranges (0.08 / 0.3 of the width, set for street baselines);
     recipe: the training recipe of every model, ``"paper"`` (the official code's) or ``"fast"``
-    (:mod:`mbrig.train.recipe`; the supervised oracle takes its learning-rate switches only).
+    (:mod:`mbrig.train.recipe`; the supervised oracle takes its learning-rate switches only);
+    recipe_switches: (Recipe field, value) pairs set on top of it (``--full-res-loss on`` ...,
+    :mod:`mbrig.tools.recipe_flags`).
     """
 
     encoder: str = "resnet18"
@@ -92,13 +94,24 @@ class TrainBudget:
     seed: int = 0
     near_m: float | None = None
     recipe: str = "paper"
+    recipe_switches: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:  # pairs read back from JSON come as lists
+        object.__setattr__(self, "recipe_switches", tuple((str(k), v) for k, v in self.recipe_switches))
+
+    @property
+    def recipe_text(self) -> str:
+        """The recipe as flags: ``paper``, or ``fast --min-pairs off``."""
+        from mbrig.tools.recipe_flags import switches_text
+
+        return " ".join(filter(None, (self.recipe, switches_text(self.recipe_switches))))
 
     def describe(self, n_train: int) -> str:
         steps = self.epochs * math.ceil(n_train / self.batch)
         heads = "official head ranges" if self.near_m is None else f"heads sized to a nearest depth of {self.near_m:g} m"
         return (f"{self.encoder} encoder at {self.height}x{self.width}, batch {self.batch}, {self.epochs} epoch(s) of "
                 f"{n_train} training scenes = {steps} steps, about {steps * self.batch} images seen per model; {heads}; "
-                f"recipe {self.recipe}")
+                f"recipe {self.recipe_text}")
 
 
 @dataclass(frozen=True)
@@ -148,7 +161,7 @@ def write_split_file(path: str | Path, scene_ids: Sequence[str], n_test: int) ->
 def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]):
     from mbrig.train.config import ModelConfig
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-    from mbrig.train.recipe import recipe_by_name
+    from mbrig.tools.recipe_flags import recipe_with_switches
     from mbrig.train.trainer import config_for_data
 
     cfg = TrainConfig(
@@ -157,7 +170,7 @@ def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]
                         test_fraction=0.0),
         optim=OptimConfig(epochs=budget.epochs, batch_size=budget.batch, lr=budget.lr),
         seed=budget.seed, device=budget.device, amp=budget.amp, threads=budget.threads, log_every_steps=1,
-        recipe=recipe_by_name(budget.recipe),
+        recipe=recipe_with_switches(budget.recipe, budget.recipe_switches),
     )
     return config_for_data(cfg, [str(s) for s in sessions], near_m=budget.near_m)
 

@@ -48,6 +48,7 @@ from typing import Any
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
 from mbrig.tools.args import parse_size
+from mbrig.tools.recipe_flags import SWITCHES, add_switches, given_switches
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "BUDGETS", "PRESET_POSITIONS_MM", "PRESET_NEAR_M", "Plan"]
 
@@ -100,6 +101,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "0.15 m small-objects, 1.6 m street); 0 keeps the official 0.08 / 0.3 ranges")
     parser.add_argument("--recipe", choices=("paper", "fast"), default=None,
                         help="training recipe of every model (mbrig.train.recipe; default paper)")
+    add_switches(parser.add_argument_group(
+        "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe, for every model "
+        "(as in mbrig train)"))
     parser.add_argument("--seed", type=int, default=None, help="seed of the scenes and the training (default 0)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
@@ -148,10 +152,15 @@ def _models(text: str | None, supervised: bool) -> list[Any]:
 
 
 def _check_budget(budget: Any) -> None:
-    from mbrig.train.config import input_multiple
+    from mbrig.tools.recipe_flags import recipe_with_switches
+    from mbrig.train.config import ConfigError, input_multiple
 
     if budget.epochs < 1 or budget.batch < 1:
         raise UsageError("--epochs and --batch must be >= 1")
+    try:
+        recipe_with_switches(budget.recipe, budget.recipe_switches)
+    except ConfigError as exc:
+        raise UsageError(f"recipe {budget.recipe_text}: {exc}") from None
     multiple = input_multiple(budget.encoder)
     if not ImageSize(budget.height, budget.width).divisible_by(multiple):
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides "
@@ -177,7 +186,8 @@ def _settings(args: argparse.Namespace) -> Plan:
     near_m = PRESET_NEAR_M[preset] if args.near_m is None else args.near_m
     if near_m < 0:
         raise UsageError(f"--near-m {near_m}: give the nearest depth in m (> 0), or 0 for the official head ranges")
-    budget = dataclasses.replace(budget, near_m=near_m or None, recipe=args.recipe or "paper")
+    budget = dataclasses.replace(budget, near_m=near_m or None, recipe=args.recipe or "paper",
+                                 recipe_switches=tuple(given_switches(args).items()))
     _check_budget(budget)
     return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
                 tiny=bool(args.tiny))
@@ -192,6 +202,7 @@ def _resume_plan(args: argparse.Namespace) -> Plan:
     from mbrig.tools.depth_experiment import ModelSpec, TrainBudget, replace_budget
 
     given = [f"--{k.replace('_', '-')}" for k in _RESUME_FIXED if getattr(args, k) is not None]
+    given += [s.flag for s in SWITCHES if getattr(args, s.dest, None) is not None]
     given += [f for f, on in (("--tiny", args.tiny), ("--no-supervised", args.no_supervised), ("--amp", args.amp)) if on]
     if given:
         raise UsageError(f"--resume takes the benchmark's saved settings; {', '.join(given)} cannot change them "
@@ -321,7 +332,7 @@ def _command(plan: Plan) -> str:
     from mbrig.tools.depth_experiment import SUPERVISED
 
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe == "paper" else f" --recipe {plan.budget.recipe}")
+            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
             + ("" if SUPERVISED in plan.models else " --no-supervised")
             + (f" --threads {plan.budget.threads}" if plan.budget.threads else ""))
 

@@ -1,0 +1,96 @@
+"""The recipe-switch flags of ``mbrig train`` and ``mbrig bench depth``: one flag per field of
+:class:`mbrig.train.recipe.Recipe`, each set on top of ``--recipe`` (so ``--recipe fast --min-pairs
+off`` is the fast recipe without the pair minimum). One table, so both commands' flags, help and
+messages read the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["RecipeSwitch", "SWITCHES", "on_off", "add_switches", "given_switches", "recipe_with_switches",
+           "switches_text"]
+
+
+def on_off(text: str) -> bool:
+    """``on`` / ``off`` as a bool (an argparse type)."""
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give on or off")
+    return text == "on"
+
+
+@dataclass(frozen=True)
+class RecipeSwitch:
+    """One flag: ``flag`` sets the Recipe field ``field`` (parsed by ``type``)."""
+
+    flag: str
+    field: str
+    help: str
+    type: Callable[[str], Any]
+    metavar: str
+
+    @property
+    def dest(self) -> str:
+        return self.flag.lstrip("-").replace("-", "_")
+
+    def text(self, value: Any) -> str:
+        """The flag as it is typed for ``value``."""
+        shown = ("on" if value else "off") if self.type is on_off else f"{value:g}" if isinstance(value, float) else value
+        return f"{self.flag} {shown}"
+
+
+SWITCHES: tuple[RecipeSwitch, ...] = (
+    RecipeSwitch("--full-res-loss", "full_res_loss", "monodepth2's multi-scale loss: every scale's disparity "
+                 "upsampled to full resolution before the warp", on_off, "on|off"),
+    RecipeSwitch("--mix-per-scale", "mix_per_scale", "with --full-res-loss on: the mean of that loss and the "
+                 "paper's per-scale one, whose coarse terms pull near objects in", on_off, "on|off"),
+    RecipeSwitch("--init-depth-m", "init_depth_m", "start every head at the disparity of this depth, at most "
+                 "the middle of its range (0: off)", float, "Z"),
+    RecipeSwitch("--warmup-steps", "warmup_steps", "linear learning-rate warm-up over STEPS steps", int, "STEPS"),
+    RecipeSwitch("--lr-mult", "lr_mult", "multiply the learning rate (and its schedule) by this factor", float, "F"),
+    RecipeSwitch("--min-pairs", "min_pairs", "multi: per-pixel minimum of the two pairs' photometric errors",
+                 on_off, "on|off"),
+    RecipeSwitch("--presmooth-px", "presmooth_px", "blur the views by this sigma (px) before the photometric "
+                 "loss (0: off)", float, "PX"),
+)
+_BY_FIELD = {s.field: s for s in SWITCHES}
+
+
+def add_switches(group: Any, add: Callable[..., None] | None = None) -> None:
+    """Add every switch flag to ``group`` (default None: not given). ``add(group, switch)`` adds one
+    instead, for a parser that records its flags elsewhere (``mbrig train``)."""
+    for s in SWITCHES:
+        if add is not None:
+            add(group, s)
+        else:
+            group.add_argument(s.flag, dest=s.dest, default=None, type=s.type, metavar=s.metavar,
+                               help=f"{s.help} (default the recipe's)")
+
+
+def given_switches(args: argparse.Namespace) -> dict[str, Any]:
+    """{Recipe field: value} of the switch flags given."""
+    return {s.field: getattr(args, s.dest) for s in SWITCHES if getattr(args, s.dest, None) is not None}
+
+
+def recipe_with_switches(name: str, switches: Mapping[str, Any] | Iterable[tuple[str, Any]] = ()) -> Any:
+    """The recipe ``name`` (paper / fast) with ``switches`` set on it; raises ConfigError (naming the
+    flag where it can) for a value the Recipe refuses."""
+    from mbrig.train.recipe import recipe_by_name
+
+    values = dict(switches)
+    unknown = sorted(set(values) - set(_BY_FIELD))
+    if unknown:
+        from mbrig.train.config import ConfigError
+
+        raise ConfigError(f"recipe switch(es) {', '.join(unknown)} unknown; use {', '.join(_BY_FIELD)}")
+    return dataclasses.replace(recipe_by_name(name), **values) if values else recipe_by_name(name)
+
+
+def switches_text(switches: Mapping[str, Any] | Iterable[tuple[str, Any]]) -> str:
+    """The switch flags of ``switches`` as typed ("" for none), in the table's order."""
+    values = dict(switches)
+    return " ".join(s.text(values[s.field]) for s in SWITCHES if s.field in values)
