@@ -8,9 +8,9 @@ so the same images seen), evaluates them per depth range with and without +pp (t
 I) and draws the qualitative figure. The single models are the baseline measured in the same
 process.
 
-Budgets: ``cpu`` (about an hour on 2 idle cores, an estimate from the trainer's images/s):
-240 scenes (200 train, 40 test) at 128x256, ResNet-18 encoder, batch 4, 20 epochs = 4000 images
-per model. ``gpu``: the paper's settings, VGG encoder at 256x512, batch 8, Adam 1e-4 with the
+Budgets: ``cpu`` (about 1.5 h on 2 idle cores, measured: docs/bench/depth-small-objects-cpu-10k.md):
+1040 scenes (1000 train, 40 test) at 128x256, ResNet-18 encoder, batch 4, 10 epochs = 10000
+images per model. ``gpu``: the paper's settings, VGG encoder at 256x512, batch 8, Adam 1e-4 with the
 step schedule, colour augmentation, on 2000 scenes (1800 train, 200 test) for 30 epochs = 54000
 images per model (the paper: 70 epochs of 5800 scenes). ``--tiny`` is a smoke test of a few
 minutes; ``--scenes``, ``--epochs``, ``--size``, ``--encoder``, ``--batch`` override any budget.
@@ -59,7 +59,7 @@ DESCRIPTION = __doc__
 EPILOG = """\
 examples:
   mbrig bench depth --tiny                                # smoke test, a few minutes
-  mbrig bench depth --preset small-objects --budget cpu   # about an hour on 2 cores
+  mbrig bench depth --preset small-objects --budget cpu   # about 1.5 h on 2 cores
   mbrig bench depth --preset street --budget gpu --out bench-street
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
 """
@@ -70,9 +70,12 @@ PRESET_POSITIONS_MM: dict[str, tuple[float, float, float]] = {"small-objects": (
 #: name -> (scenes, test scenes, TrainBudget fields)
 BUDGETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "tiny": (8, 2, dict(encoder="resnet18", height=64, width=128, epochs=1, batch=2, workers=0)),
-    # 200 train scenes x 15 epochs = 3000 images per model: about 36 min for multi and 12 min for each
-    # single model at the rates measured on 2 idle cores (ResNet-18, 128x256: 1.4 and 4.2 images/s)
-    "cpu": (240, 40, dict(encoder="resnet18", height=128, width=256, epochs=15, batch=4, workers=0)),
+    # 1000 train scenes x 10 epochs = 10000 images per model, the "about 90 min of training" of issue 12:
+    # measured on 2 idle cores (AMD EPYC, ResNet-18 at 128x256, 2 threads), multi 2052 s, single(small)
+    # 1057 s, single(wide) 1208 s and the oracle 934 s; rendering 134 s. Fewer images do not reach the
+    # models' depth (docs/bench/depth-small-objects-cpu-10k.md: at 4000 images every model is at 0.7-0.8 of
+    # the best prior), and at 10000 images 200 scenes would be seen 50 times each.
+    "cpu": (1040, 40, dict(encoder="resnet18", height=128, width=256, epochs=10, batch=4, workers=0)),
     "gpu": (2000, 200, dict(encoder="vgg", height=256, width=512, epochs=30, batch=8, workers=4)),
 }
 #: the nearest depth each preset's scenes hold: the disparity heads are sized to it (--near-m)
@@ -84,7 +87,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
-                        help="cpu: about 1 h on 2 cores; gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+                        help="cpu: about 1.5 h on 2 cores; gpu: the paper's settings (default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set")
