@@ -71,7 +71,7 @@ PRESET_POSITIONS_MM: dict[str, tuple[float, float, float]] = {"small-objects": (
 BUDGETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "tiny": (8, 2, dict(encoder="resnet18", height=64, width=128, epochs=1, batch=2, workers=0)),
     # 1000 train scenes x 10 epochs = 10000 images per model, the "about 90 min of training" of issue 12:
-    # measured on 2 idle cores (AMD EPYC, ResNet-18 at 128x256, 2 threads), multi 2052 s, single(small)
+    # measured on 2 idle cores (AMD EPYC with AVX-512, ResNet-18 at 128x256, 2 threads), multi 2052 s, single(small)
     # 1057 s, single(wide) 1208 s and the oracle 934 s; rendering 134 s. Fewer images do not reach the
     # models' depth (docs/bench/depth-small-objects-cpu-10k.md: at 4000 images every model is at 0.7-0.8 of
     # the best prior), and at 10000 images 200 scenes would be seen 50 times each.
