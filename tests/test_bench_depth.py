@@ -88,6 +88,9 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     saved = TrainBudget(**json.loads(json.dumps(plan.settings()))["budget_settings"])
     assert saved == plan.budget
     assert "--recipe fast --lr-mult 2 --min-pairs off" in bench_depth._command(plan)
+    assert "--scenes" not in bench_depth._command(plan)
+    args.scenes, args.test_scenes = 6, 1
+    assert " --scenes 6 --test-scenes 1 " in bench_depth._command(bench_depth._settings(args))
     data = tmp_path / "set"
     from mbrig.train.virtual_sets import write_virtual_set
 

@@ -334,8 +334,10 @@ def _near_far(result: Any) -> list[str]:
 def _command(plan: Plan) -> str:
     from mbrig.tools.depth_experiment import SUPERVISED
 
+    scenes, test, _ = BUDGETS["tiny" if plan.tiny else plan.name]
+    counts = "" if (plan.scenes, plan.test) == (scenes, test) else f" --scenes {plan.scenes} --test-scenes {plan.test}"
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
+            + counts + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
             + ("" if SUPERVISED in plan.models else " --no-supervised")
             + (f" --threads {plan.budget.threads}" if plan.budget.threads else ""))
 
