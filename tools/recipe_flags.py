@@ -39,8 +39,9 @@ class RecipeSwitch:
 
     def text(self, value: Any) -> str:
         """The flag as it is typed for ``value``."""
-        shown = ("on" if value else "off") if self.type is on_off else f"{value:g}" if isinstance(value, float) else value
-        return f"{self.flag} {shown}"
+        if self.type is on_off:
+            return f"{self.flag} {'on' if value else 'off'}"
+        return f"{self.flag} {value:g}" if isinstance(value, float) else f"{self.flag} {value}"
 
 
 SWITCHES: tuple[RecipeSwitch, ...] = (
@@ -77,8 +78,8 @@ def given_switches(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def recipe_with_switches(name: str, switches: Mapping[str, Any] | Iterable[tuple[str, Any]] = ()) -> Any:
-    """The recipe ``name`` (paper / fast) with ``switches`` set on it; raises ConfigError (naming the
-    flag where it can) for a value the Recipe refuses."""
+    """The recipe ``name`` (paper / fast) with ``switches`` set on it; raises ConfigError for a field
+    that is not a switch or a value the Recipe refuses."""
     from mbrig.train.recipe import recipe_by_name
 
     values = dict(switches)
