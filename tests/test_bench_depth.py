@@ -107,7 +107,8 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
 def test_curve_steps_are_geometric_up_to_the_budget_with_at_least_six_points():
     from mbrig.tools.depth_curves import curve_steps
 
-    assert curve_steps(750) == [12, 23, 47, 94, 188, 375, 750]
+    assert curve_steps(750) == [12, 23, 47, 94, 188, 375, 562, 750]
+    assert curve_steps(2500)[-3:] == [1250, 1875, 2500]
     assert curve_steps(2) == [1, 2] and curve_steps(1) == [1]
     small = curve_steps(10)
     assert len(small) >= 6 and small[-1] == 10 and small == sorted(set(small))

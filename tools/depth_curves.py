@@ -43,12 +43,14 @@ Say = Callable[[str], None]
 
 def curve_steps(total_steps: int, n: int = 7) -> list[int]:
     """The optimiser steps at which a curve is evaluated: ``total, total/2, ... total/2^(n-1)``
-    (rounded, >= 1), completed by evenly spaced steps when that gives fewer than 6 distinct ones;
-    at most ``total_steps`` points. Ascending, the last one is ``total_steps``."""
+    (rounded, >= 1) and ``3/4 total``, which splits the last octave, where the learning-rate
+    schedule drops (at 3/5 and 4/5 of the steps); completed by evenly spaced steps when that gives
+    fewer than 6 distinct ones; at most ``total_steps`` points. Ascending, the last one is
+    ``total_steps``."""
     total = int(total_steps)
     if total < 1:
         raise ValueError(f"total_steps {total_steps} must be >= 1")
-    steps = {max(1, round(total / 2**k)) for k in range(n)}
+    steps = {max(1, round(total / 2**k)) for k in range(n)} | {max(1, round(total * 3 / 4))}
     if len(steps) < min(6, total):
         steps |= {max(1, round(total * (k + 1) / n)) for k in range(n)}
     return sorted(steps)
