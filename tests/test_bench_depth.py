@@ -95,9 +95,21 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     from mbrig.train.virtual_sets import write_virtual_set
 
     write_virtual_set(data, 1, preset="small-objects", size=(128, 64), seed=0, positions_mm=(0, 2, 10))
-    for spec in plan.models:
+    from mbrig.train.recipe import Recipe
+
+    assert [m.kind for m in plan.models] == ["multi", "single", "single", "supervised"]
+    for spec in plan.models[:3]:
         recipe = _train_config(spec, saved, [data]).recipe
         assert recipe.min_pairs is False and recipe.lr_mult == 2.0 and recipe.full_res_loss is True, spec
+    # the oracle trains with the fast recipe's rate whatever the models' recipe, unless told to follow them
+    assert _train_config(plan.models[3], saved, [data]).recipe == Recipe.fast()
+    same = dataclasses.replace(saved, oracle_recipe="same")
+    assert _train_config(plan.models[3], same, [data]).recipe.lr_mult == 2.0
+    paper = bench_depth._settings(parser.parse_args(["--tiny", "--out", str(tmp_path / "b")]))
+    assert _train_config(paper.models[3], paper.budget, [data]).recipe == Recipe.fast()
+    assert "--oracle-recipe" not in bench_depth._command(paper)
+    args.oracle_recipe = "same"
+    assert " --oracle-recipe same" in bench_depth._command(bench_depth._settings(args))
     with pytest.raises(SystemExit):
         parser.parse_args(["--min-pairs", "maybe"])
     plain = dataclasses.replace(plan.budget, recipe_switches=())
@@ -192,6 +204,25 @@ def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench
     assert "--lr-mult cannot change" in capsys.readouterr().err
     assert main(["bench", "depth", "--resume", str(out), "--epochs", "0"]) == 2
     assert "only extend" in capsys.readouterr().err
+    assert main(["bench", "depth", "--resume", str(out), "--oracle-recipe", "same"]) == 2
+    assert "--oracle-recipe cannot change" in capsys.readouterr().err
+
+
+def test_a_benchmark_saved_before_the_oracle_recipe_field_resumes_with_the_models_recipe(tiny_bench, tmp_path):
+    import argparse
+    import json
+
+    from mbrig.tools.bench import bench_depth
+
+    saved = json.loads((tiny_bench[0] / bench_depth.MARKER).read_text())
+    assert saved["settings"]["budget_settings"].pop("oracle_recipe") == "fast"
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / bench_depth.MARKER).write_text(json.dumps(saved))
+    parser = argparse.ArgumentParser()
+    bench_depth.register(parser)
+    plan = bench_depth._resume_plan(parser.parse_args(["--resume", str(old)]))
+    assert plan.budget.oracle_recipe == "same" and plan.budget.recipe_for("supervised") == ("paper", ())
 
 
 @pytest.mark.timeout(300)

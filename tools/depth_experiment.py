@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from mbrig.fileio import atomic_write_bytes, atomic_write_json
 
@@ -76,9 +76,14 @@ class TrainBudget:
     near_m: size the disparity heads to the rig for this nearest depth (``mbrig train --near-m``),
     None keeps the official ranges (0.08 / 0.3 of the width, set for street baselines);
     recipe: the training recipe of every model, ``"paper"`` (the official code's) or ``"fast"``
-    (:mod:`mbrig.train.recipe`; the supervised oracle takes its learning-rate switches only);
+    (:mod:`mbrig.train.recipe`);
     recipe_switches: (Recipe field, value) pairs set on top of it (``--full-res-loss on`` ...,
-    :mod:`mbrig.tools.recipe_flags`).
+    :mod:`mbrig.tools.recipe_flags`);
+    oracle_recipe: the supervised oracle's recipe. ``"fast"`` (default): ``Recipe.fast()``, whose
+    start, warm-up and 3x rate are what the oracle learns fastest with (its loss is the ground
+    truth's, so only those act), whatever the models' recipe, so the oracle row is the budget's
+    bound for both recipes; ``"same"``: the models' recipe and switches (benchmarks saved before
+    the field existed, whose oracle trained at the models' rate).
     """
 
     encoder: str = "resnet18"
@@ -95,9 +100,21 @@ class TrainBudget:
     near_m: float | None = None
     recipe: str = "paper"
     recipe_switches: tuple[tuple[str, Any], ...] = ()
+    oracle_recipe: str = "fast"
+
+    #: ``oracle_recipe`` of saved settings that predate the field (their oracle took the models' recipe)
+    ORACLE_RECIPE_BEFORE_FIELD: ClassVar[str] = "same"
 
     def __post_init__(self) -> None:  # pairs read back from JSON come as lists
         object.__setattr__(self, "recipe_switches", tuple((str(k), v) for k, v in self.recipe_switches))
+        if self.oracle_recipe not in ("fast", "same"):
+            raise ValueError(f"oracle_recipe {self.oracle_recipe!r}: use fast or same")
+
+    def recipe_for(self, kind: str) -> tuple[str, tuple[tuple[str, Any], ...]]:
+        """(recipe name, switches) a model of ``kind`` (multi|single|supervised) trains with."""
+        if kind == "supervised" and self.oracle_recipe == "fast":
+            return "fast", ()
+        return self.recipe, self.recipe_switches
 
     @property
     def recipe_text(self) -> str:
@@ -111,7 +128,8 @@ class TrainBudget:
         heads = "official head ranges" if self.near_m is None else f"heads sized to a nearest depth of {self.near_m:g} m"
         return (f"{self.encoder} encoder at {self.height}x{self.width}, batch {self.batch}, {self.epochs} epoch(s) of "
                 f"{n_train} training scenes = {steps} steps, about {steps * self.batch} images seen per model; {heads}; "
-                f"recipe {self.recipe_text}")
+                f"recipe {self.recipe_text}; supervised oracle: recipe "
+                f"{'fast' if self.oracle_recipe == 'fast' else self.recipe_text}")
 
 
 @dataclass(frozen=True)
@@ -170,7 +188,7 @@ def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]
                         test_fraction=0.0),
         optim=OptimConfig(epochs=budget.epochs, batch_size=budget.batch, lr=budget.lr),
         seed=budget.seed, device=budget.device, amp=budget.amp, threads=budget.threads, log_every_steps=1,
-        recipe=recipe_with_switches(budget.recipe, budget.recipe_switches),
+        recipe=recipe_with_switches(*budget.recipe_for(spec.kind)),
     )
     return config_for_data(cfg, [str(s) for s in sessions], near_m=budget.near_m)
 

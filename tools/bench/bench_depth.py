@@ -104,6 +104,10 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "0.15 m small-objects, 1.6 m street); 0 keeps the official 0.08 / 0.3 ranges")
     parser.add_argument("--recipe", choices=("paper", "fast"), default=None,
                         help="training recipe of every model (mbrig.train.recipe; default paper)")
+    parser.add_argument("--oracle-recipe", choices=("fast", "same"), default=None,
+                        help="the supervised oracle's recipe: fast (default: the start, warm-up and 3x rate it "
+                             "learns fastest with, whatever --recipe; the budget's bound for both recipes) or same "
+                             "(the models' recipe and switches)")
     add_switches(parser.add_argument_group(
         "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe, for every model "
         "(as in mbrig train)"))
@@ -190,14 +194,15 @@ def _settings(args: argparse.Namespace) -> Plan:
     if near_m < 0:
         raise UsageError(f"--near-m {near_m}: give the nearest depth in m (> 0), or 0 for the official head ranges")
     budget = dataclasses.replace(budget, near_m=near_m or None, recipe=args.recipe or "paper",
-                                 recipe_switches=tuple(given_switches(args).items()))
+                                 recipe_switches=tuple(given_switches(args).items()),
+                                 oracle_recipe=args.oracle_recipe or budget.oracle_recipe)
     _check_budget(budget)
     return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
                 tiny=bool(args.tiny))
 
 
 _RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "batch", "size", "encoder", "models", "near_m", "seed",
-                 "recipe")
+                 "recipe", "oracle_recipe")
 
 
 def _resume_plan(args: argparse.Namespace) -> Plan:
@@ -213,7 +218,7 @@ def _resume_plan(args: argparse.Namespace) -> Plan:
     out = Path(args.resume)
     try:
         saved = json.loads((out / MARKER).read_text(encoding="utf-8"))["settings"]
-        budget = TrainBudget(**saved["budget_settings"])
+        budget = TrainBudget(**{"oracle_recipe": TrainBudget.ORACLE_RECIPE_BEFORE_FIELD, **saved["budget_settings"]})
         models = [ModelSpec(**m) for m in saved["models"]]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"--resume {out}: no benchmark settings in {out / MARKER} ({type(exc).__name__}); "
@@ -339,6 +344,8 @@ def _command(plan: Plan) -> str:
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
             + counts + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
             + ("" if SUPERVISED in plan.models else " --no-supervised")
+            + ("" if SUPERVISED not in plan.models or plan.budget.oracle_recipe == "fast"
+               else f" --oracle-recipe {plan.budget.oracle_recipe}")
             + (f" --threads {plan.budget.threads}" if plan.budget.threads else ""))
 
 
