@@ -59,7 +59,7 @@ DESCRIPTION = __doc__
 EPILOG = """\
 examples:
   mbrig bench depth --tiny                                # smoke test, a few minutes
-  mbrig bench depth --preset small-objects --budget cpu   # about 1.5 h on 2 cores
+  mbrig bench depth --preset small-objects --budget cpu   # 1.5 h on 2 AVX-512 cores, about 4 h on 2 AVX2 ones
   mbrig bench depth --preset street --budget gpu --out bench-street
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
 """
@@ -87,7 +87,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
-                        help="cpu: about 1.5 h on 2 cores; gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 4 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set")
