@@ -87,7 +87,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
-                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 4 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 4 h on 2 AVX2 cores at "
+                             "2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set")
