@@ -11,14 +11,12 @@ bench's 200 training scenes, so the prior rows are those of its tables).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import torch
 
 from mbrig.tools.depth_curves import write_curves
-from mbrig.train.eval_report import evaluate_runs
-from mbrig.train.predict import load_model
+from snapshot_curve import score_snapshots  # this folder: the script's own directory is on sys.path
 
 
 def main() -> None:
@@ -30,19 +28,10 @@ def main() -> None:
     ap.add_argument("snapshots", nargs="+")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    loaded = sorted((load_model(p) for p in a.snapshots), key=lambda m: int(m.extra["meta"].get("images_seen", 0)))
-    seen = [int(m.extra["meta"].get("images_seen", 0)) for m in loaded]
-    steps = [int(m.extra["meta"].get("step", 0)) for m in loaded]
-    models = [dataclasses.replace(m, label=f"{a.name} @ {n}") for m, n in zip(loaded, seen)]
-    report = evaluate_runs(models, [a.data], a.out, split_file=a.split_file, figure_scenes=0, references=True,
-                           title=f"{a.name}: abs_rel at each epoch end")
-    res = report.result
-    points = []
-    for model, n, step in zip(models, seen, steps):
-        ranges = {r.depth_range.label: {**r.metrics, "n_images": r.n_images}
-                  for r in res.rows if r.label == model.label and not r.pp}
-        points.append({"step": step, "images_seen": n, "ranges": ranges})
-    write_curves(Path(a.out), {a.name: points}, res, title=f"{a.name} (ResNet-18, 128x256): test split of 40 scenes")
+    report, points = score_snapshots(a.snapshots, a.name, a.data, a.split_file, a.out,
+                                     title=f"{a.name}: abs_rel at each epoch end")
+    write_curves(Path(a.out), {a.name: points}, report.result,
+                 title=f"{a.name} (ResNet-18, 128x256): test split of 40 scenes")
     print(report.markdown)
     print(f"wrote {report.md_path} and {Path(a.out) / 'learning_curves.png'}")
 

@@ -35,6 +35,22 @@ def _beside(path: str | None, methods: str, suffix: str) -> tuple[dict[str, list
     return {f"{m}{suffix}": data["curves"][m] for m in names}, priors, full
 
 
+def score_snapshots(snapshots: list[str], name: str, data: str, split_file: str, out: str, *, title: str):
+    """Score the snapshots on the split's test scenes with the prior rows (``mbrig eval
+    --references``); returns (the report, the curve points in images-seen order)."""
+    loaded = sorted((load_model(p) for p in snapshots), key=lambda m: int(m.extra["meta"].get("images_seen", 0)))
+    seen = [int(m.extra["meta"].get("images_seen", 0)) for m in loaded]
+    steps = [int(m.extra["meta"].get("step", 0)) for m in loaded]
+    models = [dataclasses.replace(m, label=f"{name} @ {n}") for m, n in zip(loaded, seen)]
+    report = evaluate_runs(models, [data], out, split_file=split_file, figure_scenes=0, references=True, title=title)
+    points = []
+    for model, n, step in zip(models, seen, steps):
+        ranges = {r.depth_range.label: {**r.metrics, "n_images": r.n_images}
+                  for r in report.result.rows if r.label == model.label and not r.pp}
+        points.append({"step": step, "images_seen": n, "ranges": ranges})
+    return report, points
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", required=True)
@@ -47,18 +63,9 @@ def main() -> None:
     ap.add_argument("snapshots", nargs="+")
     a = ap.parse_args()
     torch.set_num_threads(2)
-    loaded = sorted((load_model(p) for p in a.snapshots), key=lambda m: int(m.extra["meta"].get("images_seen", 0)))
-    seen = [int(m.extra["meta"].get("images_seen", 0)) for m in loaded]
-    steps = [int(m.extra["meta"].get("step", 0)) for m in loaded]
-    models = [dataclasses.replace(m, label=f"{a.name} @ {n}") for m, n in zip(loaded, seen)]
-    report = evaluate_runs(models, [a.data], a.out, split_file=a.split_file, figure_scenes=0, references=True,
-                           title=f"{a.name}: abs_rel at each learning-curve point")
+    report, points = score_snapshots(a.snapshots, a.name, a.data, a.split_file, a.out,
+                                     title=f"{a.name}: abs_rel at each learning-curve point")
     res = report.result
-    points = []
-    for model, n, step in zip(models, seen, steps):
-        ranges = {r.depth_range.label: {**r.metrics, "n_images": r.n_images}
-                  for r in res.rows if r.label == model.label and not r.pp}
-        points.append({"step": step, "images_seen": n, "ranges": ranges})
     curves, earlier_priors, full = _beside(a.beside, a.beside_methods, a.beside_suffix)
     write_curves(Path(a.out), {a.name: points, **curves}, res,
                  title=f"{a.name} (ResNet-18, 128x256): test split of the benchmark")
