@@ -108,6 +108,10 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     paper = bench_depth._settings(parser.parse_args(["--tiny", "--out", str(tmp_path / "b")]))
     assert _train_config(paper.models[3], paper.budget, [data]).recipe == Recipe.fast()
     assert "--oracle-recipe" not in bench_depth._command(paper)
+    assert bench_depth._models_text(paper).endswith("supervised (oracle) (recipe fast)")
+    assert "oracle" not in paper.budget.describe(6)  # the demo's budget line: it trains no oracle
+    same_paper = dataclasses.replace(paper, budget=dataclasses.replace(paper.budget, oracle_recipe="same"))
+    assert bench_depth._models_text(same_paper).endswith("supervised (oracle) (recipe paper)")
     args.oracle_recipe = "same"
     assert " --oracle-recipe same" in bench_depth._command(bench_depth._settings(args))
     with pytest.raises(SystemExit):

@@ -66,6 +66,12 @@ MODELS_ALL: tuple[ModelSpec, ...] = (ModelSpec("multi"), ModelSpec("single", "sm
 SUPERVISED = ModelSpec("supervised")
 
 
+def _recipe_text(name: str, switches: Sequence[tuple[str, Any]]) -> str:
+    from mbrig.tools.recipe_flags import switches_text
+
+    return " ".join(filter(None, (name, switches_text(switches))))
+
+
 @dataclass(frozen=True)
 class TrainBudget:
     """What every model of a comparison is trained with (the same for all of them).
@@ -118,18 +124,20 @@ class TrainBudget:
 
     @property
     def recipe_text(self) -> str:
-        """The recipe as flags: ``paper``, or ``fast --min-pairs off``."""
-        from mbrig.tools.recipe_flags import switches_text
+        """The models' recipe as flags: ``paper``, or ``fast --min-pairs off``."""
+        return _recipe_text(self.recipe, self.recipe_switches)
 
-        return " ".join(filter(None, (self.recipe, switches_text(self.recipe_switches))))
+    @property
+    def oracle_recipe_text(self) -> str:
+        """The supervised oracle's recipe as flags (``fast``, or the models' with ``same``)."""
+        return _recipe_text(*self.recipe_for("supervised"))
 
     def describe(self, n_train: int) -> str:
         steps = self.epochs * math.ceil(n_train / self.batch)
         heads = "official head ranges" if self.near_m is None else f"heads sized to a nearest depth of {self.near_m:g} m"
         return (f"{self.encoder} encoder at {self.height}x{self.width}, batch {self.batch}, {self.epochs} epoch(s) of "
                 f"{n_train} training scenes = {steps} steps, about {steps * self.batch} images seen per model; {heads}; "
-                f"recipe {self.recipe_text}; supervised oracle: recipe "
-                f"{'fast' if self.oracle_recipe == 'fast' else self.recipe_text}")
+                f"recipe {self.recipe_text}")
 
 
 @dataclass(frozen=True)

@@ -337,6 +337,12 @@ def _near_far(result: Any) -> list[str]:
     return extra
 
 
+def _models_text(plan: Plan) -> str:
+    """The models' titles; the supervised oracle's with its own recipe."""
+    return ", ".join(f"{m.title} (recipe {plan.budget.oracle_recipe_text})" if m.kind == "supervised" else m.title
+                     for m in plan.models)
+
+
 def _command(plan: Plan) -> str:
     from mbrig.tools.depth_experiment import SUPERVISED
 
@@ -369,7 +375,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  data: {plan.scenes} virtual-rig scenes ({n_train} train, {plan.test} test, split by scene), rendered at "
           f"{budget.width}x{budget.height} with an ideal mount (rectified by construction) and exact depth")
     print(f"  training, the same for every model: {budget.describe(n_train)}")
-    print(f"  models: {', '.join(m.title for m in plan.models)}; device {budget.device}")
+    print(f"  models: {_models_text(plan)}; device {budget.device}")
     data, split, t_render = _data(plan, budget.seed, progress)
     priors = fit_references([data], split)
     print(f"  references: {', '.join(p.method for p in priors)} fitted on the {n_train} training depth maps "
@@ -417,7 +423,7 @@ def _report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: 
                "status": "done", "settings": plan.settings()}
     atomic_write_json(plan.out / MARKER, summary)
     md = (f"# bench depth: {plan.preset}, budget {plan.name}\n\nCommand: `{_command(plan)}`\n\n"
-          f"{n_train} train / {plan.test} test scenes; {plan.budget.describe(n_train)}.\n\n"
+          f"{n_train} train / {plan.test} test scenes; {plan.budget.describe(n_train)}; models: {_models_text(plan)}.\n\n"
           f"{outcome.table_md}\n" + "".join(f"- {n}\n" for n in outcome.notes + notes + extra)
           + "\nLearning curves: learning_curves.png (points in learning_curves.csv / .json).\n")
     atomic_write_text(plan.out / "eval" / "bench_depth.md", md)

@@ -10,23 +10,16 @@ bench's 200 training scenes, so the prior rows are those of its tables).
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import torch
 
 from mbrig.tools.depth_curves import write_curves
-from snapshot_curve import score_snapshots  # this folder: the script's own directory is on sys.path
+from snapshot_curve import score_parser, score_snapshots  # this folder: the script's own directory is on sys.path
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split-file", required=True)
-    ap.add_argument("--name", required=True)
-    ap.add_argument("--out", required=True)
-    ap.add_argument("snapshots", nargs="+")
-    a = ap.parse_args()
+    a = score_parser().parse_args()
     torch.set_num_threads(1)
     report, points = score_snapshots(a.snapshots, a.name, a.data, a.split_file, a.out,
                                      title=f"{a.name}: abs_rel at each epoch end")

@@ -51,16 +51,20 @@ def score_snapshots(snapshots: list[str], name: str, data: str, split_file: str,
     return report, points
 
 
-def main() -> None:
+def score_parser() -> argparse.ArgumentParser:
+    """The arguments of :func:`score_snapshots`: --data, --split-file, --name, --out, snapshots."""
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split-file", required=True)
-    ap.add_argument("--name", required=True)
-    ap.add_argument("--out", required=True)
+    for flag in ("--data", "--split-file", "--name", "--out"):
+        ap.add_argument(flag, required=True)
+    ap.add_argument("snapshots", nargs="+")
+    return ap
+
+
+def main() -> None:
+    ap = score_parser()
     ap.add_argument("--beside", help="an earlier benchmark's learning_curves.json")
     ap.add_argument("--beside-methods", default="", help="comma list of its methods to draw")
     ap.add_argument("--beside-suffix", default="", help="appended to their names")
-    ap.add_argument("snapshots", nargs="+")
     a = ap.parse_args()
     torch.set_num_threads(2)
     report, points = score_snapshots(a.snapshots, a.name, a.data, a.split_file, a.out,
