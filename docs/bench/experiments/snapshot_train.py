@@ -1,0 +1,87 @@
+"""Train one model of a benchmark outside `mbrig bench depth`, on the benchmark's rendered data and
+split and at its saved settings, keeping a copy of ``last.pt`` at each of its learning-curve points.
+Score the copies with snapshot_curve.py.
+
+    python docs/bench/experiments/snapshot_train.py --bench OUT/so-fast-10k --model multi \
+        --run OUT/mu-fast --snapshots OUT/snap/mu-fast
+    python docs/bench/experiments/snapshot_train.py --bench OUT/so-fast-10k --model single --pair small \
+        --run OUT/ss-fast --snapshots OUT/snap/ss-fast --dry-run     # print the commands only
+
+It runs `mbrig train` once per curve point: the first with --out and --max-steps, the others with
+--resume and --max-steps, so an interrupted run (a session that ended) goes on where its last.pt is.
+Points whose snapshot exists are skipped; a snapshot is written under a temporary name and renamed.
+Used when the whole benchmark is too long for one sitting on a slow machine: each model can then be
+trained on its own, with the same data, split and settings as the benchmark's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from mbrig.tools.depth_curves import curve_steps
+from mbrig.tools.depth_experiment import TrainBudget
+
+
+def _switch_flags(switches) -> list[str]:
+    """`mbrig train` flags of (Recipe field, value) pairs: ``--full-res-loss on``, ``--lr-mult 3.0``."""
+    out: list[str] = []
+    for field, value in switches:
+        out += [f"--{field.replace('_', '-')}", ("on" if value else "off") if isinstance(value, bool) else str(value)]
+    return out
+
+
+def train_flags(bench: Path, model: str, pair: str | None) -> tuple[list[str], int]:
+    """The `mbrig train` flags of one model at the saved settings of the benchmark in ``bench`` (the
+    oracle with its own recipe, as the benchmark trains it), and the run's total optimiser steps."""
+    saved = json.loads((bench / "bench_depth.json").read_text(encoding="utf-8"))["settings"]
+    b = TrainBudget(**{"oracle_recipe": TrainBudget.ORACLE_RECIPE_BEFORE_FIELD, **saved["budget_settings"]})
+    data = bench / "data" / f"{saved['preset']}-{b.width}x{b.height}-seed{b.seed}"
+    n_train = len(json.loads((bench / "split.json").read_text(encoding="utf-8"))["train"])
+    recipe, switches = b.recipe_for(model)
+    flags = ["--data", str(data), "--model", model, *(["--pair", pair] if pair else []),
+             "--encoder", b.encoder, "--size", f"{b.height}x{b.width}", "--batch", str(b.batch),
+             "--epochs", str(b.epochs), "--near-m", str(b.near_m), "--split", str(bench / "split.json"),
+             "--val-fraction", "0", "--test-fraction", "0", "--workers", str(b.workers), "--threads", str(b.threads),
+             "--recipe", recipe, *_switch_flags(switches), "--log-every", "1", "--seed", str(b.seed), "--no-progress"]
+    return flags, b.epochs * math.ceil(n_train / b.batch)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--bench", required=True, type=Path, help="the benchmark's folder (bench_depth.json, split.json, data/)")
+    ap.add_argument("--model", required=True, choices=("multi", "single", "supervised"))
+    ap.add_argument("--pair", choices=("small", "wide"))
+    ap.add_argument("--run", required=True, type=Path, help="the training run's folder")
+    ap.add_argument("--snapshots", required=True, help="snapshot prefix: PREFIX-stepN.pt")
+    ap.add_argument("--mbrig", default=str(Path(sys.executable).with_name("mbrig")))
+    ap.add_argument("--dry-run", action="store_true")
+    args = ap.parse_args(argv)
+    flags, total = train_flags(args.bench, args.model, args.pair)
+    Path(args.snapshots).parent.mkdir(parents=True, exist_ok=True)
+    for step in curve_steps(total):
+        snap = Path(f"{args.snapshots}-step{step}.pt")
+        if snap.exists():
+            continue
+        if (args.run / "last.pt").exists() or args.dry_run and step != curve_steps(total)[0]:
+            cmd = [args.mbrig, "train", "--data", flags[1], "--resume", str(args.run), "--max-steps", str(step),
+                   "--no-progress"]
+        else:
+            cmd = [args.mbrig, "train", *flags, "--max-steps", str(step), "--out", str(args.run)]
+        print(" ".join(cmd), flush=True)
+        if args.dry_run:
+            continue
+        subprocess.run(cmd, check=True)
+        tmp = snap.with_name(snap.name + ".tmp")
+        shutil.copyfile(args.run / "last.pt", tmp)
+        tmp.replace(snap)
+        print(f"step {step} of {total}: {snap}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
