@@ -242,3 +242,38 @@ def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
     assert summary.status == "finished" and summary.steps == 4 and summary.images_seen == 6
     lrs = [float(r["learning_rate"]) for r in csv.DictReader((run_dir / "log.csv").open())]
     assert lrs == [pytest.approx(1e-4), pytest.approx(1e-4), pytest.approx(2.5e-5), pytest.approx(2.5e-5)]
+
+
+def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_bench):
+    """docs/bench/experiments/snapshot_train.py trains one model outside the benchmark: the `mbrig
+    train` flags it derives from bench_depth.json give each run's saved TrainConfig back, the oracle's
+    own recipe included, and its dry run stops at the benchmark's curve points."""
+    import importlib.util
+    from pathlib import Path
+
+    from mbrig.tools.cli import build_parser
+    from mbrig.tools.cmd_train import _build_config, _read_rig
+    from mbrig.tools.depth_curves import run_epochs
+
+    script = Path(__file__).resolve().parents[1] / "docs" / "bench" / "experiments" / "snapshot_train.py"
+    spec = importlib.util.spec_from_file_location("snapshot_train", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, rc, _ = tiny_bench
+    assert rc == 0
+    for run, model, pair in (("multi", "multi", None), ("single_wide", "single", "wide"),
+                             ("supervised", "supervised", None)):
+        flags, total = mod.train_flags(out, model, pair)
+        args = build_parser().parse_args(["train", *flags, "--out", str(out / "unused")])
+        cfg = _build_config(args, _read_rig(args.data))
+        saved = json.loads((out / "runs" / run / "train_config.json").read_text())
+        assert cfg.to_dict() == saved, run
+        assert total == run_epochs(out / "runs" / run)[2] == 2  # 1 epoch of 3 training scenes, batch 2
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert mod.main(["--bench", str(out), "--model", "multi", "--run", str(out / "unused"),
+                         "--snapshots", str(out / "unused-snap" / "mu"), "--dry-run"]) == 0
+    lines = buf.getvalue().splitlines()
+    assert [line.split("--max-steps ")[1].split()[0] for line in lines] == ["1", "2"]  # the curve's points
+    assert "--out" in lines[0] and all("--resume" in line for line in lines[1:])
+    assert not (out / "unused").exists()
