@@ -230,20 +230,6 @@ def test_a_benchmark_saved_before_the_oracle_recipe_field_resumes_with_the_model
 
 
 @pytest.mark.timeout(300)
-def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
-    """The last test of the fixture's folder: it trains single(wide) on to 2 epochs."""
-    from mbrig.tools.depth_curves import extend_run, run_epochs
-
-    run_dir = out = tiny_bench[0] / "runs" / "single_wide"
-    assert extend_run(run_dir, 2) and run_epochs(run_dir) == (2, 2, 4)
-    from mbrig.train.trainer import resume
-
-    summary = resume(out, progress=False)
-    assert summary.status == "finished" and summary.steps == 4 and summary.images_seen == 6
-    lrs = [float(r["learning_rate"]) for r in csv.DictReader((run_dir / "log.csv").open())]
-    assert lrs == [pytest.approx(1e-4), pytest.approx(1e-4), pytest.approx(2.5e-5), pytest.approx(2.5e-5)]
-
-
 def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_bench):
     """docs/bench/experiments/snapshot_train.py trains one model outside the benchmark: the `mbrig
     train` flags it derives from bench_depth.json give each run's saved TrainConfig back, the oracle's
@@ -277,3 +263,17 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
     assert [line.split("--max-steps ")[1].split()[0] for line in lines] == ["1", "2"]  # the curve's points
     assert "--out" in lines[0] and all("--resume" in line for line in lines[1:])
     assert not (out / "unused").exists()
+
+
+def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
+    """The last test of the fixture's folder: it trains single(wide) on to 2 epochs."""
+    from mbrig.tools.depth_curves import extend_run, run_epochs
+
+    run_dir = out = tiny_bench[0] / "runs" / "single_wide"
+    assert extend_run(run_dir, 2) and run_epochs(run_dir) == (2, 2, 4)
+    from mbrig.train.trainer import resume
+
+    summary = resume(out, progress=False)
+    assert summary.status == "finished" and summary.steps == 4 and summary.images_seen == 6
+    lrs = [float(r["learning_rate"]) for r in csv.DictReader((run_dir / "log.csv").open())]
+    assert lrs == [pytest.approx(1e-4), pytest.approx(1e-4), pytest.approx(2.5e-5), pytest.approx(2.5e-5)]
