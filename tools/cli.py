@@ -137,8 +137,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    as_program = argv is None  # run as `mbrig ...`, not called by a test in its own process
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
+    if as_program and not debug:
+        from mbrig.interrupt import install_quiet_interrupts
+
+        install_quiet_interrupts()
     if not debug:  # OpenCV's own [ WARN ] lines (e.g. a camera that does not open) would hide mbrig's one line
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     parser = build_parser()

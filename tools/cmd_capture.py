@@ -136,6 +136,9 @@ def _resume_hint(args: argparse.Namespace) -> str:
 def _sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM (kill) ends a capture like Ctrl-C: stage stopped, unfinished scene discarded."""
     def handler(signum: int, frame: Any) -> None:
+        from mbrig.interrupt import note_interrupt
+
+        note_interrupt()
         raise KeyboardInterrupt
 
     try:
