@@ -116,6 +116,12 @@ class TrainBudget:
         if self.oracle_recipe not in ("fast", "same"):
             raise ValueError(f"oracle_recipe {self.oracle_recipe!r}: use fast or same")
 
+    @classmethod
+    def from_saved(cls, settings: dict[str, Any]) -> "TrainBudget":
+        """The budget of a saved ``budget_settings`` dict (bench_depth.json); one saved before the
+        ``oracle_recipe`` field gets :attr:`ORACLE_RECIPE_BEFORE_FIELD`."""
+        return cls(**{"oracle_recipe": cls.ORACLE_RECIPE_BEFORE_FIELD, **settings})
+
     def recipe_for(self, kind: str) -> tuple[str, tuple[tuple[str, Any], ...]]:
         """(recipe name, switches) a model of ``kind`` (multi|single|supervised) trains with."""
         if kind == "supervised" and self.oracle_recipe == "fast":

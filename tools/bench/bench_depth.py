@@ -219,7 +219,7 @@ def _resume_plan(args: argparse.Namespace) -> Plan:
     out = Path(args.resume)
     try:
         saved = json.loads((out / MARKER).read_text(encoding="utf-8"))["settings"]
-        budget = TrainBudget(**{"oracle_recipe": TrainBudget.ORACLE_RECIPE_BEFORE_FIELD, **saved["budget_settings"]})
+        budget = TrainBudget.from_saved(saved["budget_settings"])
         models = [ModelSpec(**m) for m in saved["models"]]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise UsageError(f"--resume {out}: no benchmark settings in {out / MARKER} ({type(exc).__name__}); "
@@ -258,7 +258,12 @@ def _range_value(result: Any, model_prefix: str, which: str, pp: bool = False) -
     return None
 
 
-def _data(plan: Plan, seed: int, progress: bool) -> tuple[Path, Path, float]:
+def data_dir(out: Path, preset: str, budget: Any) -> Path:
+    """The benchmark's rendered set in its folder ``out``."""
+    return Path(out) / "data" / f"{preset}-{budget.width}x{budget.height}-seed{budget.seed}"
+
+
+def _data(plan: Plan, progress: bool) -> tuple[Path, Path, float]:
     """Render (or reuse) the scenes and write the split: (data folder, split file, seconds)."""
     from mbrig.formats.rectified import RectifiedSet
     from mbrig.tools.depth_experiment import write_split_file
@@ -266,8 +271,8 @@ def _data(plan: Plan, seed: int, progress: bool) -> tuple[Path, Path, float]:
 
     t0 = time.perf_counter()
     b = plan.budget
-    data = plan.out / "data" / f"{plan.preset}-{b.width}x{b.height}-seed{seed}"
-    write_virtual_set(data, plan.scenes, preset=plan.preset, size=(b.width, b.height), seed=seed,
+    data = data_dir(plan.out, plan.preset, b)
+    write_virtual_set(data, plan.scenes, preset=plan.preset, size=(b.width, b.height), seed=b.seed,
                       positions_mm=PRESET_POSITIONS_MM[plan.preset], progress=progress)
     ids = RectifiedSet(data).scene_names(digits_only=True)[:plan.scenes]
     split = plan.out / "split.json"
@@ -376,7 +381,7 @@ def run(args: argparse.Namespace) -> int:
           f"{budget.width}x{budget.height} with an ideal mount (rectified by construction) and exact depth")
     print(f"  training, the same for every model: {budget.describe(n_train)}")
     print(f"  models: {_models_text(plan)}; device {budget.device}")
-    data, split, t_render = _data(plan, budget.seed, progress)
+    data, split, t_render = _data(plan, progress)
     priors = fit_references([data], split)
     print(f"  references: {', '.join(p.method for p in priors)} fitted on the {n_train} training depth maps "
           f"(best constant {priors[1].constant:.4g} m)")

@@ -6,6 +6,7 @@ Score the copies with snapshot_curve.py.
         --run OUT/mu-fast --snapshots OUT/snap/mu-fast
     python docs/bench/experiments/snapshot_train.py --bench OUT/so-fast-10k --model single --pair small \
         --run OUT/ss-fast --snapshots OUT/snap/ss-fast --dry-run     # print the commands only
+    # add --no-progress when the output goes to a log file
 
 It runs `mbrig train` once per curve point: the first with --out and --max-steps, the others with
 --resume and --max-steps, so an interrupted run (a session that ended) goes on where its last.pt is.
@@ -23,31 +24,24 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mbrig.tools.bench.bench_depth import data_dir
 from mbrig.tools.depth_curves import curve_steps
 from mbrig.tools.depth_experiment import TrainBudget
-
-
-def _switch_flags(switches) -> list[str]:
-    """`mbrig train` flags of (Recipe field, value) pairs: ``--full-res-loss on``, ``--lr-mult 3.0``."""
-    out: list[str] = []
-    for field, value in switches:
-        out += [f"--{field.replace('_', '-')}", ("on" if value else "off") if isinstance(value, bool) else str(value)]
-    return out
+from mbrig.tools.recipe_flags import switches_text
 
 
 def train_flags(bench: Path, model: str, pair: str | None) -> tuple[list[str], int]:
     """The `mbrig train` flags of one model at the saved settings of the benchmark in ``bench`` (the
     oracle with its own recipe, as the benchmark trains it), and the run's total optimiser steps."""
     saved = json.loads((bench / "bench_depth.json").read_text(encoding="utf-8"))["settings"]
-    b = TrainBudget(**{"oracle_recipe": TrainBudget.ORACLE_RECIPE_BEFORE_FIELD, **saved["budget_settings"]})
-    data = bench / "data" / f"{saved['preset']}-{b.width}x{b.height}-seed{b.seed}"
+    b = TrainBudget.from_saved(saved["budget_settings"])
     n_train = len(json.loads((bench / "split.json").read_text(encoding="utf-8"))["train"])
     recipe, switches = b.recipe_for(model)
-    flags = ["--data", str(data), "--model", model, *(["--pair", pair] if pair else []),
+    flags = ["--data", str(data_dir(bench, saved["preset"], b)), "--model", model, *(["--pair", pair] if pair else []),
              "--encoder", b.encoder, "--size", f"{b.height}x{b.width}", "--batch", str(b.batch),
              "--epochs", str(b.epochs), "--near-m", str(b.near_m), "--split", str(bench / "split.json"),
              "--val-fraction", "0", "--test-fraction", "0", "--workers", str(b.workers), "--threads", str(b.threads),
-             "--recipe", recipe, *_switch_flags(switches), "--log-every", "1", "--seed", str(b.seed), "--no-progress"]
+             "--recipe", recipe, *switches_text(switches).split(), "--log-every", "1", "--seed", str(b.seed)]
     return flags, b.epochs * math.ceil(n_train / b.batch)
 
 
@@ -59,20 +53,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", required=True, type=Path, help="the training run's folder")
     ap.add_argument("--snapshots", required=True, help="snapshot prefix: PREFIX-stepN.pt")
     ap.add_argument("--mbrig", default=str(Path(sys.executable).with_name("mbrig")))
-    ap.add_argument("--dry-run", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar (for a log file)")
+    ap.add_argument("--dry-run", action="store_true", help="print the `mbrig train` commands only")
     args = ap.parse_args(argv)
     flags, total = train_flags(args.bench, args.model, args.pair)
+    quiet = ["--no-progress"] if args.no_progress else []
     Path(args.snapshots).parent.mkdir(parents=True, exist_ok=True)
+    started = (args.run / "last.pt").exists()
     for step in curve_steps(total):
         snap = Path(f"{args.snapshots}-step{step}.pt")
         if snap.exists():
             continue
-        if (args.run / "last.pt").exists() or args.dry_run and step != curve_steps(total)[0]:
-            cmd = [args.mbrig, "train", "--data", flags[1], "--resume", str(args.run), "--max-steps", str(step),
-                   "--no-progress"]
+        if started:
+            cmd = [args.mbrig, "train", "--data", flags[1], "--resume", str(args.run), "--max-steps", str(step), *quiet]
         else:
-            cmd = [args.mbrig, "train", *flags, "--max-steps", str(step), "--out", str(args.run)]
+            cmd = [args.mbrig, "train", *flags, *quiet, "--max-steps", str(step), "--out", str(args.run)]
         print(" ".join(cmd), flush=True)
+        started = True
         if args.dry_run:
             continue
         subprocess.run(cmd, check=True)
