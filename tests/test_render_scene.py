@@ -168,6 +168,36 @@ def test_textures_are_linear_pyramids():
     assert get_texture(TextureSpec(kind="noise", seed=9)) is noise  # cached
 
 
+def test_texture_fast_paths_equal_their_formulas():
+    """The lookup table, OpenCV's pow and the one-transform noise give what the plain formulas give."""
+    from mbrig.sim.scene import textures as T
+
+    img = np.random.default_rng(1).integers(0, 256, (40, 30, 3), dtype=np.uint8)
+    assert np.array_equal(T._to_linear(img), np.power(img.astype(np.float32) / 255.0, T.TEXTURE_GAMMA).astype(np.float32))
+    assert T._to_linear(img[:, :, 0]).shape == (40, 30)
+    x = np.random.default_rng(2).random((50, 3))
+    np.testing.assert_allclose(T._gamma_to_linear(x), np.power(x, T.TEXTURE_GAMMA), rtol=1e-12, atol=1e-15)
+    size, octaves = 64, 4
+    rng = np.random.default_rng(5)
+    spec = np.fft.rfft2(np.random.default_rng(5).standard_normal((size, size)))
+    total = np.zeros((size, size))
+    for o in range(octaves):  # one inverse transform per octave, each layer normalised
+        layer = np.fft.irfft2(spec * T._octave_band(size, o), s=(size, size))
+        total += layer / (layer.std() + 1e-12) / (1.0 + 0.35 * o)
+    total = (total - total.mean()) / (total.std() + 1e-12)
+    reference = (0.5 + 0.22 * total).clip(0.0, 1.0).astype(np.float32)
+    np.testing.assert_allclose(T._periodic_noise(rng, size, octaves), reference, atol=1e-6)
+
+
+def test_bench_render_prints_both_rates(capsys):
+    assert main(["bench", "render", "--width", "48", "--height", "32", "--scenes", "1", "--baseline-scenes", "1",
+                 "--set-scenes", "2", "--set-workers", "2", "--set-size", "32x48"]) == 0
+    out = capsys.readouterr().out
+    assert "data set:    2 new scenes at 48x32" in out and "with 2 processes" in out
+    summary = [line for line in out.splitlines() if line.startswith("SUMMARY render:")]
+    assert len(summary) == 1 and "brute-force baseline" in summary[0] and "data set 48x32:" in summary[0] and "2 processes" in summary[0]
+
+
 def test_webcam_look_noise_vignetting_gain():
     plane = SceneObject("rect", center_m=(0, 0, 1.0), size_m=(10, 10), texture=TextureSpec(kind="solid", color=(0.5, 0.5, 0.5)))
     base = Scene(objects=(plane,), camera=CameraModel.from_hfov(160, 120, 60), realism=Realism.clean(1))

@@ -4,6 +4,7 @@ synthetic set makers."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 import torch
 
 from mbrig.train import data as D
-from mbrig.train.errors import DatasetError
+from mbrig.train.errors import DatasetError, TrainError
 from mbrig.formats.rectified import encode_depth_mm
 from mbrig.train.virtual_sets import write_layered_set
 
@@ -221,6 +222,28 @@ def test_virtual_rig_set_when_the_renderer_exists(tmp_path):
     inner = (slice(None), slice(int(np.ceil(disp.max())) + 2, None))
     assert np.abs(_warp_from_right(R2, disp) - L)[inner].mean() < 0.6 * np.abs(R2 - L)[inner].mean()
 
+
+
+def test_virtual_set_in_worker_processes_writes_the_same_files(tmp_path):
+    """Scenes rendered by 2 forked workers are byte for byte those of one process, and a rerun
+    with the set on disk makes nothing."""
+    pytest.importorskip("mbrig.sim.scene.render")
+    from mbrig.train.virtual_sets import render_workers, write_virtual_set
+
+    one = write_virtual_set(tmp_path / "one", 5, size=(64, 32), seed=7, workers=1)
+    two = write_virtual_set(tmp_path / "two", 5, size=(64, 32), seed=7, workers=2)
+    names = sorted(p.relative_to(one).as_posix() for p in one.rglob("*") if p.is_file())
+    assert len([n for n in names if n.endswith("depth.png")]) == 5
+    assert names == sorted(p.relative_to(two).as_posix() for p in two.rglob("*") if p.is_file())
+    for name in names:
+        if name.endswith(".png"):
+            assert (one / name).read_bytes() == (two / name).read_bytes(), name
+    before = {p: p.stat().st_mtime_ns for p in two.rglob("*.png")}
+    write_virtual_set(tmp_path / "two", 5, size=(64, 32), seed=7, workers=2)
+    assert {p: p.stat().st_mtime_ns for p in two.rglob("*.png")} == before
+    assert render_workers(4) == 1 and 1 <= render_workers(10_000) <= (os.cpu_count() or 1)
+    with pytest.raises(TrainError, match="workers"):
+        write_virtual_set(tmp_path / "bad", 2, size=(64, 32), workers=0)
 
 def test_set_makers_continue_where_they_stopped(tmp_path):
     sess = write_layered_set(tmp_path / "grow", 2, size=(64, 32), seed=1)

@@ -17,10 +17,14 @@ temporary name, then renamed), so an interrupted maker resumes where it stopped.
 
 from __future__ import annotations
 
+import collections
+import functools
+import importlib
+import itertools
 import logging
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -31,7 +35,7 @@ from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm
 from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import TrainError
 
-__all__ = ["write_virtual_set", "write_layered_set"]
+__all__ = ["write_virtual_set", "write_layered_set", "render_workers"]
 
 log = logging.getLogger(__name__)
 
@@ -56,19 +60,98 @@ def _write_session_files(out: Path, positions_mm: Sequence[float], K: np.ndarray
     folder.write_session_info({"rig": "synthetic", "generator": kind, **folder.positions_entry(positions_mm), **extra})
 
 
-def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], tuple[list[np.ndarray], np.ndarray]],
-                 progress: bool) -> None:
+_Triplet = tuple[list[np.ndarray], np.ndarray]
+
+
+def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], _Triplet], progress: bool,
+                 workers: int | None = 1) -> None:
+    """Make and write the scenes not on disk yet. With ``workers`` > 1 (None: :func:`render_workers`
+    of the scenes to make), ``make`` (then picklable) runs in that many processes; this process
+    writes every scene, in order."""
     rect = RectifiedSet(out)
     rect.path.mkdir(parents=True, exist_ok=True)
     todo = [i for i in range(start, start + n_scenes) if not rect.scene_dir(i).is_dir()]
-    it = todo
+    workers = render_workers(len(todo)) if workers is None else workers
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(todo, desc=f"writing {out.name}", unit="scene")
-    for i in it:
-        views, depth = make(i)
-        _write_scene(rect, i, views, depth)
+        bar = tqdm(total=len(todo), desc=f"writing {out.name}", unit="scene")
+    made = _made_in_workers(make, todo, workers) if workers > 1 and len(todo) > 1 else ((i, make(i)) for i in todo)
+    try:
+        for i, (views, depth) in made:
+            _write_scene(rect, i, views, depth)
+            if bar is not None:
+                bar.update()
+    finally:
+        made.close()  # stops the workers now, not when the generator is collected
+        if bar is not None:
+            bar.close()
+
+
+def _quiet_worker() -> None:
+    """A render worker: Ctrl-C is for the parent (which stops the pool); one thread each."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cv2.setNumThreads(1)
+    os.environ["MBRIG_RENDER_THREADS"] = "1"
+
+
+def _made_in_workers(make: Callable[[int], _Triplet], todo: Sequence[int], workers: int) -> Iterator[tuple[int, _Triplet]]:
+    """``(i, make(i))`` in the order of ``todo``, made by ``workers`` processes, at most two scenes
+    a worker ahead of the writer. Stopping early (an error, Ctrl-C) cancels the rest.
+
+    The processes are spawned, not forked: a child forked after OpenCV has run its thread pool
+    hangs in its first OpenCV call. So, as with any spawned process, a script that calls this
+    must guard its top-level code with ``if __name__ == "__main__":``."""
+    import multiprocessing
+    from concurrent.futures import Future, ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_worker)
+    try:
+        ahead: collections.deque[tuple[int, Future[_Triplet]]] = collections.deque()
+        queue = iter(todo)
+        for i in itertools.islice(queue, 2 * workers):
+            ahead.append((i, pool.submit(make, i)))
+        while ahead:
+            i, future = ahead.popleft()
+            nxt = next(queue, None)
+            if nxt is not None:
+                ahead.append((nxt, pool.submit(make, nxt)))
+            yield i, future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def render_workers(n_scenes: int) -> int:
+    """Processes worth starting to render ``n_scenes`` new scenes of a virtual set: one per CPU
+    with at least 8 scenes each, and one for fewer than 16 scenes (a worker's start, about a
+    second of imports, costs what a few scenes do)."""
+    if n_scenes < 16:
+        return 1
+    return max(1, min(os.cpu_count() or 1, n_scenes // 8))
+
+
+def _virtual_triplet(preset: str, seed: int, size: tuple[int, int], positions_mm: tuple[float, ...], i: int) -> _Triplet:
+    """Scene ``seed + i`` of ``preset`` with an ideal mount at ``size`` (width, height), rendered
+    at ``positions_mm``: the three views (RGB) and the depth of the first (module level, so that
+    a worker process can be handed it)."""
+    from mbrig.sim.scene.render import render
+
+    scene = _virtual_scene(preset, seed + i, size)
+    results = [render(scene, float(p)) for p in positions_mm]
+    return [r.image for r in results], results[0].depth
+
+
+def _virtual_scene(preset: str, seed: int, size: tuple[int, int]):
+    from mbrig.sim.scene.presets import make_scene
+
+    width, height = size
+    scene = make_scene(preset, seed=seed).with_ideal_mount()
+    # the sensor's noise, area-averaged as when a 720p capture is resized to (width, height)
+    area = max(1.0, scene.camera.width * scene.camera.height / float(width * height))
+    return scene.with_resolution(width, height).with_realism(noise_area_px=area)
 
 
 # ----------------------------------------------------------------------------------- virtual rig
@@ -76,16 +159,18 @@ def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], tup
 def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = "small-objects",
                       size: tuple[int, int] = (512, 256), seed: int = 0,
                       positions_mm: Sequence[float] = (0.0, 2.0, 10.0), start: int = 0,
-                      progress: bool = False) -> Path:
+                      progress: bool = False, workers: int | None = 1) -> Path:
     """Render ``n_scenes`` virtual-rig triplets as a rectified session at ``out``.
 
     Scene ``i`` is ``make_scene(preset, seed=seed + i)`` with an ideal mount at resolution
     ``size`` = (width, height), rendered at ``positions_mm`` (L, R1, R2). Scenes already on disk are
-    kept (resume). Returns the session folder.
+    kept (resume). ``workers``: render processes (``None``: :func:`render_workers` of the scenes to
+    make; they are spawned, so a script that passes more than 1 or None needs an
+    ``if __name__ == "__main__":`` guard); the files are the same for any number. Returns the
+    session folder.
     """
     try:
-        from mbrig.sim.scene.presets import make_scene
-        from mbrig.sim.scene.render import render
+        importlib.import_module("mbrig.sim.scene.render")
     except ImportError as exc:
         raise TrainError(f"the virtual-rig renderer is not available ({exc}); "
                          "use write_layered_set or install mbrig with its virtual rig (mbrig.sim)") from None
@@ -93,22 +178,13 @@ def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = 
         raise TrainError(f"positions_mm must be three stage positions (L, R1, R2), got {positions_mm}")
     out = Path(out)
     width, height = int(size[0]), int(size[1])
-
-    def scene_at(i: int):
-        scene = make_scene(preset, seed=seed + i).with_ideal_mount()
-        # the sensor's noise, area-averaged as when a 720p capture is resized to (width, height)
-        area = max(1.0, scene.camera.width * scene.camera.height / float(width * height))
-        return scene.with_resolution(width, height).with_realism(noise_area_px=area)
-
-    def make(i: int) -> tuple[list[np.ndarray], np.ndarray]:
-        scene = scene_at(i)
-        results = [render(scene, float(p)) for p in positions_mm]
-        return [r.image for r in results], results[0].depth
-
-    K = scene_at(start).camera.K
+    if workers is not None and int(workers) < 1:
+        raise TrainError(f"workers must be >= 1, got {workers}")
+    make = functools.partial(_virtual_triplet, preset, int(seed), (width, height), tuple(float(p) for p in positions_mm))
+    K = _virtual_scene(preset, int(seed) + start, (width, height)).camera.K
     _write_session_files(out, positions_mm, K, (width, height), f"virtual rig, preset {preset}",
                          {"preset": preset, "seed": seed})
-    _make_scenes(out, n_scenes, start, make, progress)
+    _make_scenes(out, n_scenes, start, make, progress, workers=workers)
     return out
 
 

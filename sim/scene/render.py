@@ -318,7 +318,7 @@ def finish_image(
     if blur_sigma_px > 0.05:
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
     np.clip(img, 0.0, 1.0, out=img)
-    dn = np.power(img, np.float32(1.0 / realism.gamma), out=img)
+    dn = cv2.pow(img, 1.0 / realism.gamma, dst=img)  # within an ulp of np.power; 6x faster without AVX-512
     dn *= np.float32(255.0)
     if realism.noise:
         rng = rng if rng is not None else np.random.default_rng()

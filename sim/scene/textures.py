@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -178,14 +179,31 @@ def _pyramid_wrap(img: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(levels)
 
 
+def _gamma_to_linear(img: np.ndarray) -> np.ndarray:
+    """``img ** TEXTURE_GAMMA`` for values in [0, 1] (OpenCV's pow: within an ulp of numpy's, and
+    several times faster where numpy has no vector pow, as on CPUs without AVX-512)."""
+    return cv2.pow(np.ascontiguousarray(img), TEXTURE_GAMMA)
+
+
+@functools.lru_cache(maxsize=1)
+def _u8_to_linear_table() -> np.ndarray:
+    """The 256 linear values of 8-bit display values (the same expression, once per value)."""
+    table = np.power(np.arange(256, dtype=np.uint8).astype(np.float32) / 255.0, TEXTURE_GAMMA).astype(np.float32)
+    table.setflags(write=False)
+    return table
+
+
 def _to_linear(img_u8: np.ndarray) -> np.ndarray:
     """8-bit display values -> linear float32 (grey stays 2-D)."""
     if img_u8.ndim == 3 and img_u8.shape[2] == 4:
         img_u8 = img_u8[:, :, :3]
-    return np.power(img_u8.astype(np.float32) / 255.0, TEXTURE_GAMMA).astype(np.float32)
+    return cv2.LUT(np.ascontiguousarray(img_u8, np.uint8), _u8_to_linear_table())
 
 
+@functools.lru_cache(maxsize=len(SKIMAGE_TEXTURES))
 def _skimage_image(name: str) -> np.ndarray:
+    """The bundled image ``name`` as uint8 (read-only: cached, as scikit-image decodes it again on
+    every call)."""
     import skimage.data
 
     if name not in SKIMAGE_TEXTURES:
@@ -196,23 +214,50 @@ def _skimage_image(name: str) -> np.ndarray:
         img = img.astype(np.uint8) * 255
     elif img.dtype != np.uint8:
         img = np.clip(img * 255.0 if img.max() <= 1.0 else img, 0, 255).astype(np.uint8)
+    img = np.ascontiguousarray(img)
+    img.setflags(write=False)
     return img
+
+
+@functools.lru_cache(maxsize=16)
+def _octave_band(size: int, octave: int) -> np.ndarray:
+    """The log-Gaussian band filter (half spectrum, float64) of one noise octave: centre
+    frequency 2**(octave+1)/size cycles per texel, half an octave wide."""
+    fy = np.fft.fftfreq(size)[:, None]
+    fx = np.fft.rfftfreq(size)[None, :]
+    fr = np.sqrt(fx * fx + fy * fy)
+    f0 = 2.0 ** (octave + 1) / size
+    band = np.exp(-0.5 * (np.log2(np.maximum(fr, 1e-9) / f0)) ** 2 / 0.5**2)
+    band.setflags(write=False)
+    return band
+
+
+@functools.lru_cache(maxsize=4)
+def _half_spectrum_counts(size: int) -> np.ndarray:
+    """How often each column of an ``rfft2`` half spectrum stands in the full one (1 for the DC
+    column and, for an even size, the Nyquist one; 2 for the others), (1, size // 2 + 1)."""
+    counts = np.full((1, size // 2 + 1), 2.0)
+    counts[0, 0] = 1.0
+    if size % 2 == 0:
+        counts[0, -1] = 1.0
+    counts.setflags(write=False)
+    return counts
 
 
 def _periodic_noise(rng: np.random.Generator, size: int, octaves: int) -> np.ndarray:
     """Tileable multi-scale noise in [0, 1], (size, size) float32: band-limited white noise
     at ``octaves`` scales (periods size/2 .. size/2**octaves), summed with 1/f weights."""
-    fy = np.fft.fftfreq(size)[:, None]
-    fx = np.fft.rfftfreq(size)[None, :]
-    fr = np.sqrt(fx * fx + fy * fy)
     spec = np.fft.rfft2(rng.standard_normal((size, size)))
-    total = np.zeros((size, size), np.float64)
+    # Each octave's layer irfft2(spec * band) has mean 0 (the band is 0 at DC) and, by
+    # Parseval, std sqrt(sum |spec * band|^2) / size^2 over the full spectrum. So the sum of
+    # the normalised, weighted layers is one inverse transform of a mixed filter.
+    power = (spec.real**2 + spec.imag**2) * _half_spectrum_counts(size)
+    mix = np.zeros(spec.shape, np.float64)
     for o in range(max(1, octaves)):
-        f0 = 2.0 ** (o + 1) / size
-        band = np.exp(-0.5 * (np.log2(np.maximum(fr, 1e-9) / f0)) ** 2 / 0.5**2)
-        layer = np.fft.irfft2(spec * band, s=(size, size))
-        layer /= layer.std() + 1e-12
-        total += layer / (1.0 + 0.35 * o)
+        band = _octave_band(size, o)
+        std = math.sqrt(float(np.sum(power * (band * band)))) / (size * size)
+        mix += band * (1.0 / ((std + 1e-12) * (1.0 + 0.35 * o)))
+    total = np.fft.irfft2(spec * mix, s=(size, size))
     total = (total - total.mean()) / (total.std() + 1e-12)
     return (0.5 + 0.22 * total).clip(0.0, 1.0).astype(np.float32)
 
@@ -225,7 +270,7 @@ def _noise_texture(seed: int, octaves: int) -> np.ndarray:
     t = a[:, :, None]
     img = c0 * (1 - t) + c1 * t
     img = img * (0.75 + 0.5 * b[:, :, None]) * 0.8 + 0.2 * c2 * b[:, :, None]
-    return np.power(np.clip(img, 0.0, 1.0), TEXTURE_GAMMA).astype(np.float32)
+    return _gamma_to_linear(np.clip(img, 0.0, 1.0)).astype(np.float32)
 
 
 def _checker_texture(seed: int) -> np.ndarray:

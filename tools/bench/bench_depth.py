@@ -273,7 +273,7 @@ def _data(plan: Plan, progress: bool) -> tuple[Path, Path, float]:
     b = plan.budget
     data = data_dir(plan.out, plan.preset, b)
     write_virtual_set(data, plan.scenes, preset=plan.preset, size=(b.width, b.height), seed=b.seed,
-                      positions_mm=PRESET_POSITIONS_MM[plan.preset], progress=progress)
+                      positions_mm=PRESET_POSITIONS_MM[plan.preset], progress=progress, workers=None)
     ids = RectifiedSet(data).scene_names(digits_only=True)[:plan.scenes]
     split = plan.out / "split.json"
     write_split_file(split, ids, plan.test)

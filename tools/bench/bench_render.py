@@ -5,15 +5,24 @@ supersampling, mip-mapped textures) on preset scenes at a given size, three view
 (0, 2, 10 mm) as a capture does, and, as the baseline in the same process, a brute-force
 render of the same scenes (every object against every ray, every pixel supersampled, the same
 shading code). The target (>= 10 renders/s at 640x480 on 2 cores) is a goal, not asserted.
+
+A second figure is what a data set costs (``--set-scenes``): new scenes written by
+``write_virtual_set`` as ``bench depth`` writes them, at ``--set-size``. Each one is made, its
+textures built (noise spectra, bundled images) and its three views rendered and written. It
+runs once in one process (the baseline) and once in ``--set-workers`` processes.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
+
+from mbrig.imagesize import ImageSize, parse_image_size
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -29,6 +38,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=8, help="scenes (seeds 0..N-1), three views each (default 8)")
     parser.add_argument("--baseline-scenes", type=int, default=2, help="scenes for the brute-force baseline (0: skip)")
     parser.add_argument("--clean", action="store_true", help="no noise/vignetting/JPEG (geometry and shading only)")
+    parser.add_argument("--set-scenes", type=int, default=32,
+                        help="new scenes written as bench depth writes a data set: textures built, three views, "
+                             "PNG files; once in one process, once in --set-workers (0: skip)")
+    parser.add_argument("--set-workers", type=int, default=os.cpu_count() or 1,
+                        help="render processes for the second pass (default: one per CPU)")
+    parser.add_argument("--set-size", type=parse_image_size, default=ImageSize(128, 256),
+                        help="their HxW, as mbrig train's --size (default 128x256, bench depth's)")
 
 
 def _brute_force(scene, position_mm: float) -> np.ndarray:
@@ -93,6 +109,35 @@ def run(args: argparse.Namespace) -> int:
         print(f"  brute force: {len(base_jobs)} renders in {bwall:.2f} s wall, {bcpu:.2f} s cpu: {brate:.3f} renders/s")
         summary += f", {rate / brate:.1f}x the brute-force baseline"
     minutes = 5000 * len(positions) / rate / 60
-    print(f"  a 5000-scene three-view set: about {minutes:.0f} min at this rate")
-    print(summary + f"; 5000 triplets in ~{minutes:.0f} min")
+    print(f"  a 5000-scene three-view set at {args.width}x{args.height}, textures ready: about {minutes:.0f} min at this rate")
+    summary += f"; 5000 triplets in ~{minutes:.0f} min"
+    if args.set_scenes > 0:
+        summary += "; " + _data_set_rate(args, positions)
+    print(summary)
     return 0
+
+
+def _data_set_rate(args: argparse.Namespace, positions: tuple[float, ...]) -> str:
+    """Write new scenes as ``bench depth`` does (``write_virtual_set``: scene, textures, views,
+    PNG files) in one process and then in ``--set-workers``; print a line and return the
+    SUMMARY's part."""
+    from mbrig.train.virtual_sets import write_virtual_set
+
+    height, width = args.set_size
+    workers = max(1, int(args.set_workers))
+    n = args.set_scenes
+    per_scene = {}
+    with tempfile.TemporaryDirectory(prefix="mbrig-bench-render-") as tmp:
+        write_virtual_set(Path(tmp) / "warm", 1, preset=args.preset, size=(width, height), seed=99_999,
+                          positions_mm=positions)  # imports and the bundled images, as in a long run
+        for w in dict.fromkeys((1, workers)):
+            t0 = time.perf_counter()
+            write_virtual_set(Path(tmp) / f"workers{w}", n, preset=args.preset, size=(width, height), seed=10_000,
+                              positions_mm=positions, workers=w)
+            per_scene[w] = (time.perf_counter() - t0) / n
+    parts = [f"{1000 * per_scene[w]:.0f} ms a scene with {w} process{'es' if w > 1 else ''}" for w in per_scene]
+    speedup = per_scene[1] / per_scene[workers]
+    print(f"  data set:    {n} new scenes at {width}x{height} written as bench depth does (scene, textures, "
+          f"{len(positions)} views, PNGs): {', '.join(parts)} ({speedup:.2f}x); 5000 scenes in about "
+          f"{5000 * per_scene[workers] / 60:.0f} min")
+    return f"data set {width}x{height}: {1000 * per_scene[workers]:.0f} ms a new scene ({workers} processes, {speedup:.2f}x one)"
