@@ -45,7 +45,7 @@ def test_paper_recipe_leaves_the_loss_unchanged() -> None:
     out = model(b["L"])
     a, _ = compute_loss(cfg, LossConfig(), out, b)
     c, _ = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe())
-    assert float(a) == float(c)
+    assert float(a.detach()) == float(c.detach())
 
 
 @pytest.mark.parametrize("kind", ["multi", "single"])
