@@ -58,8 +58,8 @@ def test_mix_per_scale_is_the_mean_of_the_full_resolution_and_the_per_scale_loss
     full, logs_full = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe(full_res_loss=True))
     per_scale, logs_per_scale = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe())
     mixed, logs = compute_loss(cfg, LossConfig(), out, b, recipe=Recipe(full_res_loss=True, mix_per_scale=True))
-    assert float(full) != pytest.approx(float(per_scale), rel=1e-3)  # the two losses differ here
-    assert float(mixed) == pytest.approx((float(full) + float(per_scale)) / 2, rel=1e-6)
+    assert float(full.detach()) != pytest.approx(float(per_scale.detach()), rel=1e-3)  # the two losses differ here
+    assert float(mixed.detach()) == pytest.approx((float(full.detach()) + float(per_scale.detach())) / 2, rel=1e-6)
     assert logs.keys() == logs_full.keys()
     for k in logs:
         assert logs[k] == pytest.approx((logs_full[k] + logs_per_scale[k]) / 2, rel=1e-6, abs=1e-9)
