@@ -241,7 +241,7 @@ def test_virtual_set_in_worker_processes_writes_the_same_files(tmp_path):
     before = {p: p.stat().st_mtime_ns for p in two.rglob("*.png")}
     write_virtual_set(tmp_path / "two", 5, size=(64, 32), seed=7, workers=2)
     assert {p: p.stat().st_mtime_ns for p in two.rglob("*.png")} == before
-    assert render_workers(4) == 1 and 1 <= render_workers(10_000) <= (os.cpu_count() or 1)
+    assert render_workers(31) == 1 and render_workers(10_000) == (os.cpu_count() or 1)
     with pytest.raises(TrainError, match="workers"):
         write_virtual_set(tmp_path / "bad", 2, size=(64, 32), workers=0)
 

@@ -126,11 +126,12 @@ def _made_in_workers(make: Callable[[int], _Triplet], todo: Sequence[int], worke
 
 def render_workers(n_scenes: int) -> int:
     """Processes worth starting to render ``n_scenes`` new scenes of a virtual set: one per CPU
-    with at least 8 scenes each, and one for fewer than 16 scenes (a worker's start, about a
-    second of imports, costs what a few scenes do)."""
-    if n_scenes < 16:
+    with at least 16 scenes each, and one for fewer than 32 scenes. Starting the workers (their
+    imports and first textures) took about 2.4 s on 2 AVX2 cores, where a scene takes 0.25 s in
+    one process and 0.13 s with two, so below about 20 scenes one process is faster."""
+    if n_scenes < 32:
         return 1
-    return max(1, min(os.cpu_count() or 1, n_scenes // 8))
+    return max(1, min(os.cpu_count() or 1, n_scenes // 16))
 
 
 def _virtual_triplet(preset: str, seed: int, size: tuple[int, int], positions_mm: tuple[float, ...], i: int) -> _Triplet:
