@@ -223,9 +223,8 @@ def test_virtual_rig_set_when_the_renderer_exists(tmp_path):
     assert np.abs(_warp_from_right(R2, disp) - L)[inner].mean() < 0.6 * np.abs(R2 - L)[inner].mean()
 
 
-
 def test_virtual_set_in_worker_processes_writes_the_same_files(tmp_path):
-    """Scenes rendered by 2 forked workers are byte for byte those of one process, and a rerun
+    """Scenes rendered by 2 spawned workers are byte for byte those of one process, and a rerun
     with the set on disk makes nothing."""
     pytest.importorskip("mbrig.sim.scene.render")
     from mbrig.train.virtual_sets import render_workers, write_virtual_set
@@ -244,6 +243,7 @@ def test_virtual_set_in_worker_processes_writes_the_same_files(tmp_path):
     assert render_workers(31) == 1 and render_workers(10_000) == (os.cpu_count() or 1)
     with pytest.raises(TrainError, match="workers"):
         write_virtual_set(tmp_path / "bad", 2, size=(64, 32), workers=0)
+
 
 def test_set_makers_continue_where_they_stopped(tmp_path):
     sess = write_layered_set(tmp_path / "grow", 2, size=(64, 32), seed=1)

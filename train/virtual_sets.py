@@ -26,6 +26,7 @@ import math
 import os
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -34,6 +35,9 @@ from mbrig.formats.rigfile import Rig, save_rig
 from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm
 from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import TrainError
+
+if TYPE_CHECKING:  # the virtual rig is optional at run time
+    from mbrig.sim.scene.model import Scene
 
 __all__ = ["write_virtual_set", "write_layered_set", "render_workers"]
 
@@ -145,7 +149,8 @@ def _virtual_triplet(preset: str, seed: int, size: tuple[int, int], positions_mm
     return [r.image for r in results], results[0].depth
 
 
-def _virtual_scene(preset: str, seed: int, size: tuple[int, int]):
+def _virtual_scene(preset: str, seed: int, size: tuple[int, int]) -> Scene:
+    """Scene ``seed`` of ``preset`` with an ideal mount at ``size`` (width, height)."""
     from mbrig.sim.scene.presets import make_scene
 
     width, height = size

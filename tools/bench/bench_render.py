@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenes < 1 or args.width < 16 or args.height < 16:
         raise UsageError("--scenes must be >= 1 and --width/--height >= 16")
+    if args.set_scenes < 0 or args.set_workers < 1:
+        raise UsageError("--set-scenes must be >= 0 (0: skip the data-set line) and --set-workers >= 1")
     overrides = {"width": args.width, "height": args.height}
     if args.clean:
         overrides["realism"] = Realism.clean()
@@ -124,7 +126,7 @@ def _data_set_rate(args: argparse.Namespace, positions: tuple[float, ...]) -> st
     from mbrig.train.virtual_sets import write_virtual_set
 
     height, width = args.set_size
-    workers = max(1, int(args.set_workers))
+    workers = int(args.set_workers)
     n = args.set_scenes
     per_scene = {}
     with tempfile.TemporaryDirectory(prefix="mbrig-bench-render-") as tmp:
