@@ -262,6 +262,13 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
     lines = buf.getvalue().splitlines()
     assert [line.split("--max-steps ")[1].split()[0] for line in lines] == ["1", "2"]  # the curve's points
     assert "--out" in lines[0] and all("--resume" in line for line in lines[1:])
+    assert " --seed 0 " in lines[0]  # the benchmark's seed
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):  # a second run on the same data: only the training seed differs
+        assert mod.main(["--bench", str(out), "--model", "multi", "--run", str(out / "unused"), "--train-seed", "7",
+                         "--snapshots", str(out / "unused-snap" / "mu"), "--dry-run"]) == 0
+    seeded = buf.getvalue().splitlines()[0]
+    assert " --seed 7 " in seeded and seeded.replace(" --seed 7 ", " --seed 0 ") == lines[0]
     assert not (out / "unused").exists()
 
 

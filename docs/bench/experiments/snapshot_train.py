@@ -6,7 +6,7 @@ Score the copies with snapshot_curve.py.
         --run OUT/mu-fast --snapshots OUT/snap/mu-fast
     python docs/bench/experiments/snapshot_train.py --bench OUT/so-fast-10k --model single --pair small \
         --run OUT/ss-fast --snapshots OUT/snap/ss-fast --dry-run     # print the commands only
-    # add --no-progress when the output goes to a log file
+    # add --no-progress when the output goes to a log file; --train-seed N for a second run on the same data
 
 It runs `mbrig train` once per curve point: the first with --out and --max-steps, the others with
 --resume and --max-steps, so an interrupted run (a session that ended) goes on where its last.pt is.
@@ -52,11 +52,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pair", choices=("small", "wide"))
     ap.add_argument("--run", required=True, type=Path, help="the training run's folder")
     ap.add_argument("--snapshots", required=True, help="snapshot prefix: PREFIX-stepN.pt")
+    ap.add_argument("--train-seed", type=int, default=None,
+                    help="the training's seed (initial weights, batch order, augmentation) instead of the benchmark's; "
+                         "the data and split stay the benchmark's (a second run, to measure the run-to-run spread)")
     ap.add_argument("--mbrig", default=str(Path(sys.executable).with_name("mbrig")))
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (for a log file)")
     ap.add_argument("--dry-run", action="store_true", help="print the `mbrig train` commands only")
     args = ap.parse_args(argv)
     flags, total = train_flags(args.bench, args.model, args.pair)
+    if args.train_seed is not None:
+        flags[flags.index("--seed") + 1] = str(args.train_seed)
     quiet = ["--no-progress"] if args.no_progress else []
     Path(args.snapshots).parent.mkdir(parents=True, exist_ok=True)
     started = (args.run / "last.pt").exists()
