@@ -151,6 +151,7 @@ def test_fast_loss_logs_keys():
 
 def test_presmooth_recipe_takes_the_plain_loss():
     assert supports(LossConfig(), Recipe.fast())
+    assert supports(LossConfig(), Recipe(lr_decay="cosine"))  # a rate schedule leaves the loss as it is
     assert not supports(LossConfig(), Recipe(presmooth_px=1.0))
     cfg = ModelConfig(kind="single", encoder="resnet18")
     with torch.no_grad():

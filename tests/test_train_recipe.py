@@ -129,6 +129,21 @@ def test_schedule_warmup_and_multiplier() -> None:
     assert all(plain(k) == step_lr_factor(k, 100, (0.6, 0.8), (0.5, 0.25)) for k in range(100))
 
 
+def test_cosine_decay_runs_from_the_base_rate_to_the_step_schedules_final_factor() -> None:
+    s = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), warmup_steps=10, lr_mult=2.0, decay="cosine")
+    assert math.isclose(s(0), 2.0 * 1 / 11) and math.isclose(s(10), 2.0)  # the warm-up, then the base rate
+    assert math.isclose(s(55), 2.0 * 0.625)  # halfway: the mean of 1 and 1/4
+    assert math.isclose(s(100), 0.5) and math.isclose(s(250), 0.5)  # the final factor, kept by an extended run
+    factors = [s(k) for k in range(10, 101)]
+    assert all(a > b for a, b in zip(factors, factors[1:]))  # falls at every step, with no cut
+    plain = RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), decay="cosine")
+    assert plain(0) == 1.0 and math.isclose(plain(100), 0.25) and plain(99) > 0.25
+    with pytest.raises(ValueError, match="linear"):
+        RecipeSchedule(100, (0.6, 0.8), (0.5, 0.25), decay="linear")
+    with pytest.raises(ConfigError, match="lr_decay"):
+        Recipe(lr_decay="linear")
+
+
 def test_presmooth_keeps_constants_and_shape() -> None:
     x = torch.full((2, 3, 16, 20), 0.4)
     y = presmooth(x, 1.0)

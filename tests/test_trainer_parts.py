@@ -89,6 +89,29 @@ def test_save_and_load_state_resume_bit_exactly(session, tmp_path):
         load_state(other, ckpt)
 
 
+def test_a_cosine_run_trains_at_the_cosine_rates_and_resumes_with_them(session, tmp_path):
+    """--lr-decay cosine reaches the optimiser: 4 steps at 1, (1 + 1/4)/2 + ..., and a resumed state
+    keeps the decay from its checkpoint."""
+    import math
+
+    from mbrig.train.recipe import Recipe
+
+    cfg = _cfg(recipe=Recipe(lr_decay="cosine"))
+    run = prepare_run(cfg, [session], INFO)
+    state = new_state(cfg, run.total_steps, INFO.device)
+    rates = []
+    for _ in range(run.total_steps):
+        rates.append(state.optimizer.param_groups[0]["lr"])
+        train_epoch(state.model, state, run, cfg, INFO, max_steps=state.step + 1)
+    want = [1e-4 * (0.25 + 0.75 * 0.5 * (1 + math.cos(math.pi * k / 4))) for k in range(4)]
+    assert rates == pytest.approx(want, rel=1e-9) and rates[1] < 1e-4  # the step schedule would still be at 1e-4
+    save_state(tmp_path / "last.pt", cfg, state, run.rig_meta, run.data_meta, INFO)
+    resumed = new_state(cfg, run.total_steps, INFO.device)
+    load_state(resumed, read_checkpoint(tmp_path / "last.pt"))
+    assert resumed.optimizer.param_groups[0]["lr"] == pytest.approx(2.5e-5)  # the final factor after the last step
+    assert resumed.scheduler.lr_lambdas[0].decay == "cosine"
+
+
 def test_one_payload_builder_for_both_kinds(session):
     cfg = _cfg()
     run = prepare_run(cfg, [session], INFO)
@@ -203,6 +226,10 @@ def test_recipe_switch_flags_set_one_field_on_top_of_the_recipe(capsys):
         parser.parse_args(["--full-res-loss", "yes"])
     assert "--full-res-loss" in capsys.readouterr().err
     assert recipe_of("--recipe", "fast", "--mix-per-scale", "on").mix_per_scale
+    assert recipe_of("--recipe", "fast", "--lr-decay", "cosine") == dataclasses.replace(Recipe.fast(), lr_decay="cosine")
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--lr-decay", "linear"])
+    assert "--lr-decay" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="lr_mult"):
         recipe_of("--lr-mult", "-1")
     with pytest.raises(ConfigError, match="full_res_loss"):

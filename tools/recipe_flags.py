@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["RecipeSwitch", "SWITCHES", "on_off", "add_switches", "given_switches", "recipe_with_switches",
+__all__ = ["RecipeSwitch", "SWITCHES", "on_off", "lr_decay", "add_switches", "given_switches", "recipe_with_switches",
            "switches_text"]
 
 
@@ -21,6 +21,15 @@ def on_off(text: str) -> bool:
     if text not in ("on", "off"):
         raise argparse.ArgumentTypeError(f"{text!r}: give on or off")
     return text == "on"
+
+
+def lr_decay(text: str) -> str:
+    """``step`` / ``cosine`` (an argparse type)."""
+    from mbrig.train.recipe import LR_DECAYS
+
+    if text not in LR_DECAYS:
+        raise argparse.ArgumentTypeError(f"{text!r}: give {' or '.join(LR_DECAYS)}")
+    return text
 
 
 @dataclass(frozen=True)
@@ -53,6 +62,8 @@ SWITCHES: tuple[RecipeSwitch, ...] = (
                  "the middle of its range (0: off)", float, "Z"),
     RecipeSwitch("--warmup-steps", "warmup_steps", "linear learning-rate warm-up over STEPS steps", int, "STEPS"),
     RecipeSwitch("--lr-mult", "lr_mult", "multiply the learning rate (and its schedule) by this factor", float, "F"),
+    RecipeSwitch("--lr-decay", "lr_decay", "step (the paper's: halved at 3/5, quartered at 4/5 of the steps) or "
+                 "cosine (from the base rate down to 1/4 at the last step)", lr_decay, "step|cosine"),
     RecipeSwitch("--min-pairs", "min_pairs", "multi: per-pixel minimum of the two pairs' photometric errors",
                  on_off, "on|off"),
     RecipeSwitch("--presmooth-px", "presmooth_px", "blur the views by this sigma (px) before the photometric "

@@ -60,7 +60,7 @@ _KNOWN_LOSS_FIELDS = frozenset(
 
 # Recipe fields the fast loss computes (full_res_loss, min_pairs) or that do not touch the loss.
 _KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "mix_per_scale", "min_pairs", "init_depth_m", "warmup_steps",
-                                  "lr_mult"})
+                                  "lr_mult", "lr_decay"})
 
 
 def _only_known_changed(cfg: Any, known: frozenset[str]) -> bool:

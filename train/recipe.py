@@ -18,6 +18,12 @@ Switches (each independent; ``mbrig train`` has a flag for each, set on top of `
   the head range (sigmoid(0)).
 * ``warmup_steps``: linear learning-rate warm-up over the first steps; ``lr_mult`` scales the base
   rate (both act through the step schedule's factor).
+* ``lr_decay``: ``step`` (the paper's: the rate halved at 3/5 and quartered at 4/5 of all steps) or
+  ``cosine``: after the warm-up, a half cosine from the base rate down to the step schedule's final
+  factor (1/4) at the last step, and that factor after it (so a run extended with ``--resume``
+  goes on at the same final rate with either). At the CPU budget most of the learning came after
+  the step schedule's cuts (docs/bench/depth-small-objects-cpu-10k.md); the cosine lowers the rate
+  from the start.
 * ``min_pairs``: multi only. Decoder 3's photometric term is the per-pixel minimum of the errors of
   R2 warped by d_m and of R1 warped by d_m / r (occluded in one pair, visible in the other), on all
   pixels instead of the non-occluded ones.
@@ -48,7 +54,11 @@ from mbrig.train.config import ConfigError, DictConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Recipe", "RECIPES", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth", "upsample_disp"]
+__all__ = ["Recipe", "RECIPES", "LR_DECAYS", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth", "upsample_disp"]
+
+
+#: The learning-rate decays of :attr:`Recipe.lr_decay`.
+LR_DECAYS: tuple[str, ...] = ("step", "cosine")
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,7 @@ class Recipe(DictConfig):
     lr_mult: float = 1.0
     min_pairs: bool = False
     presmooth_px: float = 0.0
+    lr_decay: str = "step"
 
     def __post_init__(self) -> None:
         if not (self.init_depth_m >= 0 and math.isfinite(self.init_depth_m)):
@@ -77,6 +88,8 @@ class Recipe(DictConfig):
                               "turn full_res_loss on too (mbrig train --full-res-loss on)")
         if not (0.0 <= self.presmooth_px <= 5.0):
             raise ConfigError(f"recipe presmooth_px {self.presmooth_px!r} must be in [0, 5]")
+        if self.lr_decay not in LR_DECAYS:
+            raise ConfigError(f"recipe lr_decay {self.lr_decay!r} is unknown; use {' or '.join(LR_DECAYS)}")
 
     def without_mix(self) -> tuple["Recipe", "Recipe"]:
         """``mix_per_scale``'s two losses: (the full-resolution recipe, the per-scale one)."""
@@ -147,23 +160,35 @@ def init_heads(model: nn.Module, recipe: Recipe, focal_frac: float | None, basel
 
 
 class RecipeSchedule:
-    """LambdaLR factor: the paper's step schedule times ``lr_mult``, with a linear warm-up over
-    ``warmup_steps`` (plain attributes only, so the scheduler's state dict loads with weights_only)."""
+    """LambdaLR factor: the paper's step schedule (or, with ``decay="cosine"``, a half cosine from 1
+    at the end of the warm-up to the step schedule's final factor at ``total_steps``) times
+    ``lr_mult``, with a linear warm-up over ``warmup_steps`` (plain attributes only, so the
+    scheduler's state dict loads with weights_only)."""
 
     def __init__(self, total_steps: int, milestones: Sequence[float], factors: Sequence[float],
-                 warmup_steps: int = 0, lr_mult: float = 1.0) -> None:
+                 warmup_steps: int = 0, lr_mult: float = 1.0, decay: str = "step") -> None:
+        if decay not in LR_DECAYS:
+            raise ValueError(f"learning-rate decay {decay!r}: use {' or '.join(LR_DECAYS)}")
         self.total_steps = int(total_steps)
         self.milestones = [float(m) for m in milestones]
         self.factors = [float(f) for f in factors]
         self.warmup_steps = int(warmup_steps)
         self.lr_mult = float(lr_mult)
+        self.decay = decay
 
-    def __call__(self, step: int) -> float:
+    def _decay(self, step: int) -> float:
+        if self.decay == "cosine":
+            end = self.factors[1]
+            span = max(1, self.total_steps - self.warmup_steps)
+            t = min(max((step - self.warmup_steps) / span, 0.0), 1.0)
+            return end + (1.0 - end) * 0.5 * (1.0 + math.cos(math.pi * t))
         # the paper's step schedule (mbrig.train.train_config.step_lr_factor; not imported: that
         # module imports this one)
         m0, m1 = self.milestones
-        f = 1.0 if step < m0 * self.total_steps else self.factors[0] if step < m1 * self.total_steps else self.factors[1]
-        f *= self.lr_mult
+        return 1.0 if step < m0 * self.total_steps else self.factors[0] if step < m1 * self.total_steps else self.factors[1]
+
+    def __call__(self, step: int) -> float:
+        f = self._decay(step) * self.lr_mult
         if step < self.warmup_steps:
             f *= (step + 1) / (self.warmup_steps + 1)
         return f

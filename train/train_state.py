@@ -70,7 +70,7 @@ def new_state(cfg: TrainConfig, total_steps: int, device: torch.device, rig: Any
     """A fresh state: torch seeded with ``cfg.seed``, the model built on ``device`` (channels_last
     when asked; its heads started where ``cfg.recipe`` says, from ``rig``'s focal length and
     baselines, a :class:`~mbrig.train.geometry.RigInfo`), Adam and the step schedule over
-    ``total_steps`` (with the recipe's warm-up and rate multiplier); AMP only on CUDA."""
+    ``total_steps`` (with the recipe's warm-up, rate multiplier and decay); AMP only on CUDA."""
     from mbrig.train.models import build_model
     from mbrig.train.recipe import RecipeSchedule, init_heads
 
@@ -84,9 +84,9 @@ def new_state(cfg: TrainConfig, total_steps: int, device: torch.device, rig: Any
         model = model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, betas=cfg.optim.betas, eps=cfg.optim.eps)
     schedule: Any = StepSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors)
-    if cfg.recipe.warmup_steps or cfg.recipe.lr_mult != 1.0:
+    if cfg.recipe.warmup_steps or cfg.recipe.lr_mult != 1.0 or cfg.recipe.lr_decay != "step":
         schedule = RecipeSchedule(total_steps, cfg.optim.lr_milestones, cfg.optim.lr_factors,
-                                  cfg.recipe.warmup_steps, cfg.recipe.lr_mult)
+                                  cfg.recipe.warmup_steps, cfg.recipe.lr_mult, cfg.recipe.lr_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     return TrainState(model, optimizer, scheduler, scaler, amp=amp, total_steps=int(total_steps))
