@@ -8,7 +8,8 @@ so the same images seen), evaluates them per depth range with and without +pp (t
 I) and draws the qualitative figure. The single models are the baseline measured in the same
 process.
 
-Budgets: ``cpu`` (about 1.5 h on 2 idle cores, measured: docs/bench/depth-small-objects-cpu-10k.md):
+Budgets: ``cpu`` (about 1.5 h on 2 idle AVX-512 cores, 3 h on Zen 3 AVX2 ones, from the times measured per
+model in docs/bench/depth-small-objects-cpu-10k.md):
 1040 scenes (1000 train, 40 test) at 128x256, ResNet-18 encoder, batch 4, 10 epochs = 10000
 images per model. ``gpu``: the paper's settings, VGG encoder at 256x512, batch 8, Adam 1e-4 with the
 step schedule, colour augmentation, on 2000 scenes (1800 train, 200 test) for 30 epochs = 54000
@@ -59,7 +60,7 @@ DESCRIPTION = __doc__
 EPILOG = """\
 examples:
   mbrig bench depth --tiny                                # smoke test, a few minutes
-  mbrig bench depth --preset small-objects --budget cpu   # 1.5 h on 2 AVX-512 cores, about 4 h on 2 AVX2 ones
+  mbrig bench depth --preset small-objects --budget cpu   # 1.5 h on 2 AVX-512 cores, about 3 h on 2 Zen 3 ones
   mbrig bench depth --preset street --budget gpu --out bench-street
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
 """
@@ -87,8 +88,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
-                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 4 h on 2 AVX2 cores at "
-                             "2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 3 h on 2 Zen 3 AVX2 "
+                             "cores, 6-7 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set")
