@@ -226,7 +226,8 @@ def test_recipe_switch_flags_set_one_field_on_top_of_the_recipe(capsys):
         parser.parse_args(["--full-res-loss", "yes"])
     assert "--full-res-loss" in capsys.readouterr().err
     assert recipe_of("--recipe", "fast", "--mix-per-scale", "on").mix_per_scale
-    assert recipe_of("--recipe", "fast", "--lr-decay", "cosine") == dataclasses.replace(Recipe.fast(), lr_decay="cosine")
+    assert recipe_of("--recipe", "fast", "--lr-decay", "cosine") == \
+        dataclasses.replace(Recipe.fast(), lr_decay="cosine")
     with pytest.raises(SystemExit):
         parser.parse_args(["--lr-decay", "linear"])
     assert "--lr-decay" in capsys.readouterr().err

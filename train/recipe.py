@@ -54,7 +54,8 @@ from mbrig.train.config import ConfigError, DictConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Recipe", "RECIPES", "LR_DECAYS", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth", "upsample_disp"]
+__all__ = ["Recipe", "RECIPES", "LR_DECAYS", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth",
+           "upsample_disp"]
 
 
 #: The learning-rate decays of :attr:`Recipe.lr_decay`.
@@ -185,7 +186,9 @@ class RecipeSchedule:
         # the paper's step schedule (mbrig.train.train_config.step_lr_factor; not imported: that
         # module imports this one)
         m0, m1 = self.milestones
-        return 1.0 if step < m0 * self.total_steps else self.factors[0] if step < m1 * self.total_steps else self.factors[1]
+        if step < m0 * self.total_steps:
+            return 1.0
+        return self.factors[0] if step < m1 * self.total_steps else self.factors[1]
 
     def __call__(self, step: int) -> float:
         f = self._decay(step) * self.lr_mult

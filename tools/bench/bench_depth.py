@@ -89,7 +89,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
                         help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 3 h on 2 Zen 3 AVX2 "
-                             "cores, 6-7 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+                             "cores, 6-7 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings "
+                             "(default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set")
