@@ -20,8 +20,11 @@ import torch
 from mbrig.train.checkpoint import load_checkpoint
 from mbrig.train.data import read_depth_m, read_rgb
 from mbrig.train.evaluate import select_scenes, session_geometry
-from mbrig.train.references import GT_SATURATED_M
+from mbrig.train.metrics import depth_to_disp
+from mbrig.train.references import valid_depth
 from mbrig.train.warp import occlusion_mask
+
+from depth_bins import parse_edges  # this folder's script: run as python docs/bench/experiments/decoder_ratios.py
 
 __all__ = ["OUTPUTS", "decoder_ratios"]
 
@@ -42,9 +45,9 @@ def decoder_ratios(run: str, data: str, split_file: str, edges: Sequence[float])
     for scene in select_scenes([data], "test", split_file):
         image = read_rgb(scene.L)
         gt = read_depth_m(scene.depth)
-        gt[gt >= GT_SATURATED_M] = 0.0
+        valid = valid_depth(gt)
         geo = geometry.at_width(gt.shape[1])
-        true = np.where(gt > 0, geo.fx_px * geo.baselines_mm[1] / 1000.0 / np.maximum(gt, 1e-6) / gt.shape[1], 0.0)
+        true = depth_to_disp(np.where(valid, gt, 1.0), geo.fx_px, geo.baselines_mm[1] / 1000.0, gt.shape[1])
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         with torch.no_grad():
             out = model(x)
@@ -53,7 +56,7 @@ def decoder_ratios(run: str, data: str, split_file: str, edges: Sequence[float])
                   "d_r": out["d_r"][0][0, 0].numpy(), "d_m": out["d_m"][0][0, 0].numpy()}
         which = np.digitize(gt, edges) - 1
         for b in range(len(edges) - 1):
-            sel = (gt > 0) & (which == b)
+            sel = valid & (which == b)
             if not sel.any():
                 continue
             for k, v in values.items():
@@ -71,14 +74,14 @@ def decoder_ratios(run: str, data: str, split_file: str, edges: Sequence[float])
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split-file", required=True)
     ap.add_argument("--bins", default="1.6,3,5,10,20,40,80", help="bin edges in m, ascending")
     ap.add_argument("run")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    edges = [float(x) for x in args.bins.split(",")]
+    edges = parse_edges(args.bins)
     print("| true depth (m) | pixels | " + " | ".join(f"{k} / true" if k != "M=1" else "M = 1" for k in OUTPUTS) + " |")
     print("|---|---:|" + "---:|" * len(OUTPUTS))
     for r in decoder_ratios(args.run, args.data, args.split_file, edges):

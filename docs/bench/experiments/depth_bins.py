@@ -19,18 +19,18 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from mbrig.train.data import read_depth_m, read_rgb
+from mbrig.train.eval_report import fit_references
 from mbrig.train.evaluate import select_scenes, session_geometry
 from mbrig.train.metrics import parse_ranges
 from mbrig.train.predict import infer_disparity, load_model
-from mbrig.train.references import GT_SATURATED_M, fit_priors
+from mbrig.train.references import valid_depth
 
-__all__ = ["BinTable", "best_of", "bin_errors"]
+__all__ = ["BinTable", "best_of", "bin_errors", "parse_edges"]
 
 
 class BinTable:
@@ -46,8 +46,8 @@ class BinTable:
         self.ratios: list[list[np.ndarray]] = [[] for _ in range(n)]
 
     def add(self, pred_m: np.ndarray, gt_m: np.ndarray) -> None:
-        """One image: ``pred_m`` already clamped to the full range; ``gt_m`` 0 where invalid."""
-        valid = np.isfinite(gt_m) & (gt_m > 0)
+        """One image: ``pred_m`` already clamped to the full range; invalid ``gt_m`` (0, saturated) is skipped."""
+        valid = valid_depth(gt_m)
         which = np.digitize(gt_m, self.edges) - 1
         for b in range(len(self.count)):
             m = valid & (which == b)
@@ -85,19 +85,12 @@ def bin_errors(runs: Sequence[str], data: str, split_file: str, full: str, edges
     (full_range,) = parse_ranges(full)
     models = [load_model(r) for r in runs]
     test = select_scenes([data], "test", split_file)
-    train = select_scenes([data], "train", split_file)
-    train_depths = []
-    for s in train:
-        d = read_depth_m(s.depth)
-        d[d >= GT_SATURATED_M] = 0.0
-        train_depths.append(d)
-    priors = fit_priors(train_depths)
+    priors = fit_references([data], split_file)
     tables = {m.label: BinTable(edges) for m in models} | {p.method: BinTable(edges) for p in priors}
     geometry = session_geometry(data)
     for scene in test:
         image = read_rgb(scene.L)
         gt = read_depth_m(scene.depth)
-        gt[gt >= GT_SATURATED_M] = 0.0
         geo = geometry.at_width(gt.shape[1])
         for m in models:
             depth = geo.depth(infer_disparity(m, image), m.depth_pair)
@@ -120,8 +113,19 @@ def _markdown(tables: dict[str, BinTable]) -> str:
     return "\n".join(lines)
 
 
+def parse_edges(text: str) -> list[float]:
+    """``"1.6,3,5"`` -> ascending bin edges in m; one clear line (SystemExit) on bad input."""
+    try:
+        edges = [float(x) for x in text.split(",")]
+    except ValueError:
+        edges = []
+    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
+        raise SystemExit(f"--bins {text}: give two or more ascending edges in m, e.g. 1.6,3,5,10")
+    return edges
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split-file", required=True)
     ap.add_argument("--full", default="0.1-80", help="the full range the predictions are clamped to (m)")
@@ -131,9 +135,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("runs", nargs="+")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    edges = [float(x) for x in args.bins.split(",")]
-    if len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:])):
-        raise SystemExit(f"--bins {args.bins}: give two or more ascending edges in m")
+    edges = parse_edges(args.bins)
     tables = bin_errors(args.runs, args.data, args.split_file, args.full, edges)
     print(_markdown(tables))
     names = [n.strip() for n in args.best_of.split(",") if n.strip()]

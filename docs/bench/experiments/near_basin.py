@@ -75,7 +75,7 @@ def capture_table(data: str, split_file: str, near: str, pair: str = "wide", sce
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
     ap.add_argument("--split-file", required=True)
     ap.add_argument("--near", default="0.15-0.5", help="the near range in m")
