@@ -91,6 +91,10 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     assert "--scenes" not in bench_depth._command(plan)
     args.scenes, args.test_scenes = 6, 1
     assert " --scenes 6 --test-scenes 1 " in bench_depth._command(bench_depth._settings(args))
+    assert "--models" not in bench_depth._command(plan)
+    args.models = "multi,single_wide"
+    assert " --models multi,single_wide --epochs 1 " in bench_depth._command(bench_depth._settings(args))
+    args.models = None
     data = tmp_path / "set"
     from mbrig.train.virtual_sets import write_virtual_set
 

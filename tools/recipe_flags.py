@@ -68,6 +68,8 @@ SWITCHES: tuple[RecipeSwitch, ...] = (
                  on_off, "on|off"),
     RecipeSwitch("--presmooth-px", "presmooth_px", "blur the views by this sigma (px) before the photometric "
                  "loss (0: off)", float, "PX"),
+    RecipeSwitch("--coarse-scales", "coarse_scales", "the per-scale photometric terms also at N pyramid levels "
+                 "below the coarsest output (1/16, 1/32 for 2), for far-off disparities (0: off)", int, "N"),
 )
 _BY_FIELD = {s.field: s for s in SWITCHES}
 

@@ -15,6 +15,9 @@ multi, summed over scales:
   L_da = mean(M (alpha (1 - SSIM(r sg(d_s), d_m)) / 2 + (1 - alpha) |r sg(d_s) - d_m|)),
   sg = stop-gradient (no gradient reaches decoder 1 through L_da).
 
+The recipe's ``coarse_scales`` adds the photometric, L_da and L_lr terms at that many levels below
+the coarsest (views and the coarsest disparities area-resized), with no smoothness term.
+
 single (Monodepth, pair (L, R) with R = R1 for pair small, R2 for wide), summed over scales:
   L_a(L, L') + L_a(R, R') + w_s (L_s(d_l, L) + L_s(d_r, R)) + w_lr L_lr,
   L_lr = mean|d_r(x - d_l W) - d_l| + mean|d_l(x + d_r W) - d_r| (Monodepth's left-right term).
@@ -219,6 +222,14 @@ def compute_loss(
         smooth = smooth + s / 2**i
         if loss_cfg.lr_weight > 0.0:
             lr = lr + lr_consistency_loss(dl, dr)
+    if rec.coarse_scales:
+        views_l, views_r = (_coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r))
+        coarse_l, coarse_r = (_coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_l, d_r))
+        for li, ri, dl, dr in zip(views_l, views_r, coarse_l, coarse_r):
+            ap_l = ap_l + appearance_loss(li, reconstruct_left(ri, dl), alpha)
+            ap_r = ap_r + appearance_loss(ri, reconstruct_right(li, dr), alpha)
+            if loss_cfg.lr_weight > 0.0:
+                lr = lr + lr_consistency_loss(dl, dr)
     total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
     logs = _logs({"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr})
     return total, logs
@@ -254,7 +265,6 @@ def _multi_loss(
     rec: Recipe,
 ) -> tuple[Tensor, dict[str, float]]:
     n = loss_cfg.num_scales
-    alpha = loss_cfg.ssim_weight
     left = pyr_l[0]
     r1_full, r2_full = _view(batch, "R1", left), _view(batch, "R2", left)
     pyr_r1 = scale_pyramid(r1_full, n)
@@ -271,21 +281,11 @@ def _multi_loss(
     ap_s, ap_wl, ap_wr, ap_m, da, smooth = zero, zero, zero, zero, zero, zero
     occluded = zero
     for i in range(n):
-        li, r1, r2 = ph_l[i], ph_r1[i], ph_r2[i]
         ds, dl, dr, dm = (_photo_disp(d[i], rec, left) for d in (d_s, d_l, d_r, d_m))
-        ap_s = ap_s + appearance_loss(li, reconstruct_left(r1, ds), alpha)
-        ap_wl = ap_wl + appearance_loss(li, reconstruct_left(r2, dl), alpha)
-        ap_wr = ap_wr + appearance_loss(r2, reconstruct_right(li, dr), alpha)
-        mask = occlusion_mask(dl, dr, width_px, loss_cfg.occlusion_threshold_px)
+        terms = _multi_photometric(ph_l[i], ph_r1[i], ph_r2[i], (ds, dl, dr, dm), model_cfg, loss_cfg, rec, width_px)
+        ap_s, ap_wl, ap_wr, ap_m, da = (a + t for a, t in zip((ap_s, ap_wl, ap_wr, ap_m, da), terms[:5]))
         if i == 0:
-            occluded = mask.mean()
-        err_m = appearance_map(li, reconstruct_left(r2, dm), alpha)
-        if rec.min_pairs:  # per pixel, the pair that sees it: R2 by d_m or R1 by d_m / r
-            err_1 = appearance_map(li, reconstruct_left(r1, dm / model_cfg.baseline_ratio), alpha)
-            ap_m = ap_m + torch.minimum(err_m.mean(1, keepdim=True), err_1.mean(1, keepdim=True)).mean()
-        else:
-            ap_m = ap_m + ((1.0 - mask) * err_m).mean()
-        da = da + distill_loss(dm, ds, mask, model_cfg.baseline_ratio, alpha)
+            occluded = terms[5].mean()
         s = (
             smoothness_loss(d_s[i], pyr_l[i], sy)
             + smoothness_loss(d_l[i], pyr_l[i], sy)
@@ -293,6 +293,13 @@ def _multi_loss(
             + smoothness_loss(d_m[i], pyr_l[i], sy)
         )
         smooth = smooth + s / 2**i
+    if rec.coarse_scales:
+        views = [_coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r1, pyr_r2)]
+        coarse_d = [_coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_s, d_l, d_r, d_m)]
+        for k in range(rec.coarse_scales):
+            terms = _multi_photometric(*(v[k] for v in views), tuple(d[k] for d in coarse_d), model_cfg, loss_cfg,
+                                       rec, width_px)
+            ap_s, ap_wl, ap_wr, ap_m, da = (a + t for a, t in zip((ap_s, ap_wl, ap_wr, ap_m, da), terms[:5]))
     total = ap_s + ap_wl + ap_wr + ap_m + da + loss_cfg.smooth_weight * smooth
     logs = _logs(
         {
@@ -307,3 +314,42 @@ def _multi_loss(
         }
     )
     return total, logs
+
+
+def _multi_photometric(li: Tensor, r1: Tensor, r2: Tensor, disps: tuple[Tensor, Tensor, Tensor, Tensor],
+                       model_cfg: ModelConfig, loss_cfg: LossConfig, rec: Recipe,
+                       width_px: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One scale's photometric and distillation terms of multi: (ap_s, ap_wl, ap_wr, ap_m, L_da, M).
+
+    li, r1, r2: (B,3,h,w) views of the scale; disps: d_s, d_l, d_r, d_m, each (B,1,h,w) in
+    fractions of the width; width_px: the full-resolution width (the occlusion threshold's unit).
+    """
+    ds, dl, dr, dm = disps
+    alpha = loss_cfg.ssim_weight
+    ap_s = appearance_loss(li, reconstruct_left(r1, ds), alpha)
+    ap_wl = appearance_loss(li, reconstruct_left(r2, dl), alpha)
+    ap_wr = appearance_loss(r2, reconstruct_right(li, dr), alpha)
+    mask = occlusion_mask(dl, dr, width_px, loss_cfg.occlusion_threshold_px)
+    err_m = appearance_map(li, reconstruct_left(r2, dm), alpha)
+    if rec.min_pairs:  # per pixel, the pair that sees it: R2 by d_m or R1 by d_m / r
+        err_1 = appearance_map(li, reconstruct_left(r1, dm / model_cfg.baseline_ratio), alpha)
+        ap_m = torch.minimum(err_m.mean(1, keepdim=True), err_1.mean(1, keepdim=True)).mean()
+    else:
+        ap_m = ((1.0 - mask) * err_m).mean()
+    da = distill_loss(dm, ds, mask, model_cfg.baseline_ratio, alpha)
+    return ap_s, ap_wl, ap_wr, ap_m, da, mask
+
+
+def _coarse_pyramid(img: Tensor, level: int, count: int) -> list[Tensor]:
+    """The recipe's ``coarse_scales``: ``img`` (B,C,h,w), at pyramid level ``level``, area-resized
+    to the ``count`` levels below it, (h // 2^k, w // 2^k) for k = 1..count. Raises ValueError when
+    a level would be under 2 px high or wide."""
+    h, w = img.shape[-2:]
+    out = []
+    for k in range(1, count + 1):
+        size = (h // 2**k, w // 2**k)
+        if min(size) < 2:
+            raise ValueError(f"recipe coarse_scales {count}: the pyramid's level {level + k} would be "
+                             f"{size[0]}x{size[1]} px (level {level} is {h}x{w}); use fewer coarse scales or a larger size")
+        out.append(F.interpolate(img, size=size, mode="area"))
+    return out

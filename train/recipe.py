@@ -31,6 +31,11 @@ Switches (each independent; ``mbrig train`` has a flag for each, set on top of `
   photometric loss. Sensor noise makes linear interpolation at half-pixel offsets look better than
   at the true one (the interpolated view is less noisy); blurring both views first removes that
   bias (the far-pixel bias of issue 12).
+* ``coarse_scales``: the paper's per-scale photometric terms also at this many pyramid levels
+  below the coarsest output (1/16 and 1/32 for 2, with 4 scales), each with the coarsest output's
+  disparity area-downsampled (no smoothness term there). A disparity far from the truth (40-75 px
+  on the street preset's wide pair) has no capture range at the paper's four scales; at 1/16 and
+  1/32 the loss still falls towards it (docs/bench/depth-street-cpu.md).
 
 Hooks: :func:`init_heads` (after ``build_model``), :class:`RecipeSchedule` (the LambdaLR factor),
 and ``compute_loss(..., recipe=)`` in :mod:`mbrig.train.losses`.
@@ -54,9 +59,12 @@ from mbrig.train.config import ConfigError, DictConfig
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Recipe", "RECIPES", "LR_DECAYS", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth",
+__all__ = ["Recipe", "RECIPES", "LR_DECAYS", "MAX_COARSE_SCALES", "recipe_by_name", "init_heads", "RecipeSchedule", "presmooth",
            "upsample_disp"]
 
+
+#: The most extra pyramid levels of :attr:`Recipe.coarse_scales`.
+MAX_COARSE_SCALES = 3
 
 #: The learning-rate decays of :attr:`Recipe.lr_decay`.
 LR_DECAYS: tuple[str, ...] = ("step", "cosine")
@@ -76,6 +84,7 @@ class Recipe(DictConfig):
     min_pairs: bool = False
     presmooth_px: float = 0.0
     lr_decay: str = "step"
+    coarse_scales: int = 0
 
     def __post_init__(self) -> None:
         if not (self.init_depth_m >= 0 and math.isfinite(self.init_depth_m)):
@@ -91,6 +100,9 @@ class Recipe(DictConfig):
             raise ConfigError(f"recipe presmooth_px {self.presmooth_px!r} must be in [0, 5]")
         if self.lr_decay not in LR_DECAYS:
             raise ConfigError(f"recipe lr_decay {self.lr_decay!r} is unknown; use {' or '.join(LR_DECAYS)}")
+        if not 0 <= self.coarse_scales <= MAX_COARSE_SCALES:
+            raise ConfigError(f"recipe coarse_scales {self.coarse_scales!r} must be an integer in "
+                              f"0-{MAX_COARSE_SCALES} (0: off)")
 
     def without_mix(self) -> tuple["Recipe", "Recipe"]:
         """``mix_per_scale``'s two losses: (the full-resolution recipe, the per-scale one)."""

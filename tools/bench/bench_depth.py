@@ -351,12 +351,14 @@ def _models_text(plan: Plan) -> str:
 
 
 def _command(plan: Plan) -> str:
-    from mbrig.tools.depth_experiment import SUPERVISED
+    from mbrig.tools.depth_experiment import MODELS_ALL, SUPERVISED
 
     scenes, test, _ = BUDGETS["tiny" if plan.tiny else plan.name]
     counts = "" if (plan.scenes, plan.test) == (scenes, test) else f" --scenes {plan.scenes} --test-scenes {plan.test}"
+    trained = [m for m in plan.models if m != SUPERVISED]
+    models = "" if trained == list(MODELS_ALL) else " --models " + ",".join(m.name for m in trained)
     return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + counts + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
+            + counts + models + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
             + ("" if SUPERVISED in plan.models else " --no-supervised")
             + ("" if SUPERVISED not in plan.models or plan.budget.oracle_recipe == "fast"
                else f" --oracle-recipe {plan.budget.oracle_recipe}")
