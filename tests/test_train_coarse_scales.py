@@ -116,3 +116,12 @@ def test_too_small_an_input_is_refused_in_one_line() -> None:
     batch = {k: torch.rand(1, 3, 16, 32) for k in ("L", "R2")}
     with pytest.raises(ValueError, match=r"coarse_scales 2: the pyramid's level 4 would be 1x2 px \(level 3 is 2x4\)"):
         compute_loss(cfg, LossConfig(), out, batch, Recipe(coarse_scales=2))
+
+
+def test_training_config_refuses_a_size_too_small_for_the_coarse_levels() -> None:
+    from mbrig.train.errors import TrainError
+    from mbrig.train.train_config import DataConfig, TrainConfig
+
+    TrainConfig(data=DataConfig(height=128, width=256), recipe=Recipe(coarse_scales=3))  # 1/64: 2x4 px
+    with pytest.raises(TrainError, match=r"coarse_scales 3: at 64x128 the pyramid's level 6 would be under 2 px"):
+        TrainConfig(data=DataConfig(height=64, width=128), recipe=Recipe(coarse_scales=3))

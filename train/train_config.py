@@ -163,3 +163,7 @@ class TrainConfig(DictConfig):
             raise TrainError("checkpoint_every_steps must be >= 0 and log_every_steps >= 1")
         if self.threads < 0:
             raise TrainError(f"threads must be >= 0, got {self.threads}")
+        levels = self.loss.num_scales - 1 + self.recipe.coarse_scales
+        if self.recipe.coarse_scales and min(self.data.height, self.data.width) // 2**levels < 2:
+            raise TrainError(f"recipe coarse_scales {self.recipe.coarse_scales}: at {self.data.height}x{self.data.width} "
+                             f"the pyramid's level {levels} would be under 2 px; use fewer coarse scales or a larger size")

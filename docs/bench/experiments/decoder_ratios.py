@@ -24,7 +24,7 @@ from mbrig.train.metrics import depth_to_disp
 from mbrig.train.references import valid_depth
 from mbrig.train.warp import occlusion_mask
 
-from depth_bins import parse_edges  # this folder's script: run as python docs/bench/experiments/decoder_ratios.py
+from depth_bins import add_set_args, parse_edges  # this folder's script: run as python docs/bench/experiments/decoder_ratios.py
 
 __all__ = ["OUTPUTS", "decoder_ratios"]
 
@@ -75,9 +75,7 @@ def decoder_ratios(run: str, data: str, split_file: str, edges: Sequence[float])
 
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split-file", required=True)
-    ap.add_argument("--bins", default="1.6,3,5,10,20,40,80", help="bin edges in m, ascending")
+    add_set_args(ap)
     ap.add_argument("run")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

@@ -30,7 +30,7 @@ from mbrig.train.metrics import parse_ranges
 from mbrig.train.predict import infer_disparity, load_model
 from mbrig.train.references import valid_depth
 
-__all__ = ["BinTable", "best_of", "bin_errors", "parse_edges"]
+__all__ = ["BinTable", "add_set_args", "best_of", "bin_errors", "parse_edges"]
 
 
 class BinTable:
@@ -124,12 +124,17 @@ def parse_edges(text: str) -> list[float]:
     return edges
 
 
+def add_set_args(ap: argparse.ArgumentParser) -> None:
+    """The benchmark set's flags of the per-bin scripts: --data, --split-file, --bins."""
+    ap.add_argument("--data", required=True, help="the benchmark's rendered set (OUT/data/...)")
+    ap.add_argument("--split-file", required=True, help="the benchmark's split.json")
+    ap.add_argument("--bins", default="1.6,3,5,10,20,40,80", help="bin edges in m, ascending")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
-    ap.add_argument("--split-file", required=True)
+    add_set_args(ap)
     ap.add_argument("--full", default="0.1-80", help="the full range the predictions are clamped to (m)")
-    ap.add_argument("--bins", default="1.6,3,5,10,20,40,80", help="bin edges in m, ascending")
     ap.add_argument("--best-of", default="", help="comma-separated run labels (folder names) to combine per bin")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("runs", nargs="+")
