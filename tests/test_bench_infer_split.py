@@ -68,3 +68,14 @@ def test_bench_infer_prints_the_split_of_both_graphs(capsys):
     rows = [line.split() for line in out.splitlines() if line.startswith("    decoder full")]
     assert len(rows) == 2 and all(r[-1].endswith("%") for r in rows)  # GFLOP/s as % of the limit
     assert out.rstrip().splitlines()[-1].startswith("SUMMARY infer:")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--size", "64x128"], "--size 64x128: both sides must be divisible by 128 for the vgg encoder"),
+    (["--encoders", "resnet18", "--train-size", "100x128"],
+     "--train-size 100x128: both sides must be divisible by 32 for the resnet18 encoder"),
+])
+def test_a_size_the_encoder_cannot_take_is_one_line_and_exit_2(argv, needle, capsys):
+    assert main(["bench", "infer", "--iters", "1", "--no-split", *argv]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -7,15 +7,24 @@
 # 3. mbrig bench infer on CUDA, batch 1 (goal >= 200 fps);
 # 4. a 2-process NCCL DDP training step when the machine has 2 GPUs (else skipped).
 # Each part writes OUTDIR/<part>.txt and its exit status to OUTDIR/status.txt; a failed part does
-# not stop the others. The script exits non-zero if any part failed.
+# not stop the others. The script exits non-zero if any part failed (2 without a CUDA device).
+#
+#   bash tools/gpu_check.sh --cpu-dry-run OUTDIR
+# runs the same four parts, with the same flags, on the CPU at toy sizes (128x128, 1 step, 1 iteration;
+# the DDP part with 2 gloo processes): it proves the script and its command lines, not the GPU path
+# (the CUDA tests skip, --amp falls back to float32). tests/test_gpu_check.py runs it. About a minute.
 set -u
-OUT="${1:?usage: bash tools/gpu_check.sh OUTDIR}"
+DRY=0
+if [ "${1:-}" = "--cpu-dry-run" ]; then DRY=1; shift; fi
+OUT="${1:?usage: bash tools/gpu_check.sh [--cpu-dry-run] OUTDIR}"
 mkdir -p "$OUT"
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-.venv/bin/python}"
 [ -x "$PY" ] || PY=python
+BIN="$(dirname "$PY")"
 FAILED=0
 : > "$OUT/status.txt"
+rm -f "$OUT/summary.txt"
 
 part() {  # part NAME TIMEOUT_S COMMAND...
   local name="$1" limit="$2"; shift 2
@@ -33,23 +42,36 @@ for i in range(torch.cuda.device_count()):
     print(i, torch.cuda.get_device_name(i), torch.cuda.get_device_properties(i).total_memory // 2**20, "MiB")
 PYEOF
 cat "$OUT/device.txt"
-NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())" 2>/dev/null || echo 0)
-if [ "$NGPU" -lt 1 ]; then
-  echo "no CUDA device: nothing to check" | tee -a "$OUT/status.txt"
-  exit 2
+if [ "$DRY" -eq 1 ]; then
+  echo "cpu dry run: the parts run on the CPU at toy sizes (no GPU figures)" | tee -a "$OUT/status.txt"
+  DEV=cpu NGPU=2 SIZE=128x128 DDP_WH="(128, 128)"
+  TRAIN=(--batch 2 --steps 1 --workers 0 --scenes 2 --source-size 128x256 --threads 2)
+  INFER=(--size 128x128 --train-size 128x128 --iters 1 --warmup 0 --threads 2)
+  DDP=(--workers 0 --threads 1)
+else
+  NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())" 2>/dev/null || echo 0)
+  if [ "$NGPU" -lt 1 ]; then
+    echo "no CUDA device: nothing to check (--cpu-dry-run checks the script on the CPU)" | tee -a "$OUT/status.txt"
+    exit 2
+  fi
+  DEV=cuda SIZE=256x512 DDP_WH="(512, 256)"
+  TRAIN=(--batch 8 --steps 20 --workers 8)
+  INFER=(--iters 50 --warmup 5)
+  DDP=(--workers 2)
 fi
 
-part cuda_tests 150 "$PY" -m pytest -q -m cuda tests/test_cuda.py
-part bench_train 240 "$PY" -m mbrig bench train --device cuda --models multi --encoder vgg --sizes 256x512 \
-  --batch 8 --steps 20 --workers 8 --amp --channels-last
-part bench_infer 120 "$PY" -m mbrig bench infer --device cuda --backends eager,channels_last,fast,torchscript \
-  --iters 50 --warmup 5
+part cuda_tests 150 "$PY" -m pytest -q -p no:cacheprovider -m cuda tests/test_cuda.py
+part bench_train 240 "$PY" -m mbrig bench train --device "$DEV" --models multi --encoder vgg --sizes "$SIZE" \
+  "${TRAIN[@]}" --amp --channels-last
+part bench_infer 120 "$PY" -m mbrig bench infer --device "$DEV" --backends eager,channels_last,fast,torchscript \
+  "${INFER[@]}"
 if [ "$NGPU" -ge 2 ]; then
   DATA="$OUT/ddp_set"
-  "$PY" -c "from mbrig.train.virtual_sets import write_layered_set; write_layered_set('$DATA', 8, size=(512, 256), seed=0)"
-  part ddp_nccl 120 "$(dirname "$PY")/torchrun" --standalone --nproc-per-node 2 --no-python mbrig train \
-    --data "$DATA" --out "$OUT/ddp_run" --model multi --size 256x512 --batch 2 --epochs 1 --workers 2 \
-    --device cuda --amp --channels-last --max-steps 2 --no-progress
+  rm -rf "$DATA" "$OUT/ddp_run"
+  "$PY" -c "from mbrig.train.virtual_sets import write_layered_set; write_layered_set('$DATA', 8, size=$DDP_WH, seed=0)"
+  part ddp_nccl 120 "$BIN/torchrun" --standalone --nproc-per-node 2 --no-python "$BIN/mbrig" train \
+    --data "$DATA" --out "$OUT/ddp_run" --model multi --size "$SIZE" --batch 2 --epochs 1 "${DDP[@]}" \
+    --device "$DEV" --amp --channels-last --max-steps 2 --no-progress
 else
   echo "ddp_nccl skipped: $NGPU GPU (needs 2)" | tee -a "$OUT/status.txt"
 fi

@@ -94,6 +94,16 @@ def _parse_hw(text: str, flag: str) -> ImageSize:
         raise UsageError(f"{flag} {text!r}: give HxW, e.g. 256x512") from None
 
 
+def _check_divisible(encoder: str, hw: tuple[int, int], flag: str) -> None:
+    """A UsageError (one line) when ``hw`` cannot go through ``encoder``."""
+    from mbrig.train.config import input_multiple
+
+    m = input_multiple(encoder)
+    if hw[0] % m or hw[1] % m:
+        raise UsageError(f"{flag} {hw[0]}x{hw[1]}: both sides must be divisible by {m} for the {encoder} encoder, "
+                         "e.g. 256x512")
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -288,6 +298,9 @@ def _run(args: argparse.Namespace) -> int:
             model = build_model(ModelConfig(kind="multi", encoder=enc))
             cases.append((enc, model.inference_module().to(device).eval(), train_size))
 
+    for enc, _, tsize in cases:
+        _check_divisible(enc, ref_size, "--size")
+        _check_divisible(enc, tsize, "--train-size")
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     cores = os.cpu_count() or 1
     probe_fns, probe_gflop = conv3x3_probe(device)

@@ -1,0 +1,55 @@
+"""tools/gpu_check.sh, the one prepared GPU check: its CPU dry run runs all four parts (the CUDA tests,
+`bench train`, `bench infer`, the 2-process DDP run) with the script's own command lines at toy sizes,
+so a broken flag or path shows here and not in the few minutes a GPU is lent. The CUDA path itself
+is only checked on a GPU (tests/test_cuda.py)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "gpu_check.sh"
+
+
+def _run(args: list[str], timeout: int) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
+    return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.timeout(400)
+def test_cpu_dry_run_runs_every_part_of_the_gpu_check(tmp_path):
+    out = tmp_path / "gpu"
+    (out).mkdir()
+    (out / "summary.txt").write_text("SUMMARY stale: from an earlier run\n")
+    done = _run(["--cpu-dry-run", str(out)], timeout=380)
+    assert done.returncode == 0, done.stdout[-3000:]
+    status = (out / "status.txt").read_text().splitlines()
+    assert status[0].startswith("cpu dry run")
+    parts = dict(line.split(" ", 1) for line in status[1:])
+    assert sorted(parts) == ["bench_infer", "bench_train", "cuda_tests", "ddp_nccl"]
+    assert all(v.startswith("rc=0 ") for v in parts.values()), status
+    summary = (out / "summary.txt").read_text()
+    assert "stale" not in summary
+    assert summary.count("SUMMARY train: multi 128x128 fast") == 1 and "speed-up" in summary
+    assert "SUMMARY infer: vgg 128x128 eager" in summary and "; resnet18 128x128 eager" in summary
+    assert "skipped" in (out / "cuda_tests.txt").read_text()  # the CUDA tests ran and skipped: no GPU
+    assert "step 2/2" in (out / "ddp_nccl.txt").read_text()
+    assert (out / "ddp_run" / "log.csv").is_file()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
+def test_without_a_gpu_the_check_says_so_and_exits_2(tmp_path):
+    done = _run([str(tmp_path / "gpu")], timeout=60)
+    assert done.returncode == 2
+    assert "no CUDA device" in done.stdout and "--cpu-dry-run" in done.stdout
+    assert not (tmp_path / "gpu" / "bench_train.txt").exists()
+
+
+def test_usage_without_an_out_dir():
+    done = _run([], timeout=30)
+    assert done.returncode != 0 and "usage: bash tools/gpu_check.sh [--cpu-dry-run] OUTDIR" in done.stderr
