@@ -1,4 +1,4 @@
-"""Experiment (not product code; docs/training.md, "What else was tried for the 2x"): three ways to
+"""Experiment (not product code; docs/training.md, "What else was tried for the 2x"): ways to
 speed up the multi ResNet-18 128x256 training step on the CPU, each computing the same thing, timed
 in turns against mbrig's fast step in the same process. The fused and threads probes were rerun on the final code;
 the compile probe ran before the fast step's shifted-sum SSIM (which changes the loss part only).
@@ -8,6 +8,9 @@ the compile probe ran before the fast step's shifted-sum SSIM (which changes the
                                            #   for all three decoders, split from the decoder's own input
     python train_step_probes.py threads    # 1 vs 2 torch threads, and the decoders in 3 Python threads
     python train_step_probes.py compile    # torch.compile (inductor) of forward + loss, then backward
+    python train_step_probes.py channels_last  # whole steps, fast and plain, NCHW and channels-last, in turns
+    python train_step_probes.py ops        # one fast step under torch.profiler: convolutions against the rest,
+                                           #   and the largest other ops by shape
 Options: --threads N (default 2), --rounds R (default 8). Prints median and best seconds per variant.
 """
 from __future__ import annotations
@@ -139,14 +142,63 @@ def probe_compile(rounds: int) -> None:
     _in_turns({"fast step, eager": step(loss_fn), "fast step, compiled": step(compiled)}, rounds)
 
 
+def _steps(variants: tuple[tuple[str, str, bool], ...]) -> dict[str, Callable[[], float]]:
+    """Whole training steps (multi ResNet-18, batch 4, 128x256, paper loss), one model copy each:
+    (name, graph, channels_last) -> step function."""
+    import copy
+
+    from mbrig.tools.bench.train_split import make_step
+
+    torch.manual_seed(0)
+    mc = ModelConfig(kind="multi", encoder="resnet18")
+    base = build_model(mc).train()
+    g = torch.Generator().manual_seed(0)
+    batch = {k: torch.rand(4, 3, 128, 256, generator=g) for k in ("L", "R1", "R2")}
+    steps = {}
+    for name, graph, nhwc in variants:
+        net = copy.deepcopy(base)
+        b = batch
+        if nhwc:
+            net = net.to(memory_format=torch.channels_last)
+            b = {k: v.contiguous(memory_format=torch.channels_last) for k, v in batch.items()}
+        steps[name] = make_step(net, torch.optim.Adam(net.parameters(), lr=1e-4), graph, mc, LossConfig(), b)
+    return steps
+
+
+def probe_channels_last(rounds: int) -> None:
+    steps = _steps((("plain", "plain", False), ("fast", "fast", False), ("fast, channels-last", "fast", True),
+                    ("plain, channels-last", "plain", True)))
+    print("whole steps, multi ResNet-18, batch 4, 128x256:")
+    _in_turns({k: (lambda f=f: f() and None) for k, f in steps.items()}, rounds)
+
+
+def probe_ops(rounds: int) -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    step = _steps((("fast", "fast", False),))["fast"]
+    for _ in range(max(rounds, 2)):
+        step()
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        step()
+    events = prof.key_averages(group_by_input_shape=True)
+    total = sum(e.self_cpu_time_total for e in events) / 1e3
+    conv = sum(e.self_cpu_time_total for e in events if "conv" in e.key) / 1e3
+    print(f"one fast step under the profiler: {total:.0f} ms of op self time; convolutions (forward and backward) "
+          f"{conv:.0f} ms = {100 * conv / total:.0f} %, the rest {total - conv:.0f} ms")
+    rest = sorted((e for e in events if "conv" not in e.key), key=lambda e: -e.self_cpu_time_total)
+    for e in rest[:15]:
+        print(f"  {e.self_cpu_time_total / 1e3:6.1f} ms {e.count:4d} calls  {e.key:28s} {str(e.input_shapes)[:70]}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("probe", choices=("fused", "threads", "compile"))
+    ap.add_argument("probe", choices=("fused", "threads", "compile", "channels_last", "ops"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=8)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    {"fused": probe_fused, "threads": probe_threads, "compile": probe_compile}[args.probe](args.rounds)
+    {"fused": probe_fused, "threads": probe_threads, "compile": probe_compile, "channels_last": probe_channels_last,
+     "ops": probe_ops}[args.probe](args.rounds)
 
 
 if __name__ == "__main__":
