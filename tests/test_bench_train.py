@@ -19,3 +19,14 @@ def test_bench_train_fast_recipe_prints_split_and_speed_up(capsys):
     assert len(shares) == 6 and 97 <= sum(shares) <= 103  # six sections, rounded to whole percent
     summary = [line for line in out.splitlines() if line.startswith("SUMMARY train:")]
     assert len(summary) == 1 and re.search(r"single 64x64 fast [\d.]+ img/s \(speed-up \d+\.\d\dx over plain", summary[0])
+
+
+def test_bench_train_takes_the_recipe_switches_and_names_them(capsys):
+    rc = main(["bench", "train", "--models", "multi", "--encoder", "resnet18", "--sizes", "64x64", "--batch", "1",
+               "--steps", "1", "--scenes", "1", "--source-size", "64x128", "--workers", "0", "--graph", "fast",
+               "--no-split", "--coarse-scales", "1"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "recipe paper --coarse-scales 1," in out
+    assert main(["bench", "train", "--coarse-scales", "9"]) == 2
+    err = capsys.readouterr().err
+    assert "coarse_scales 9" in err and len(err.strip().splitlines()) == 1

@@ -91,13 +91,13 @@ def test_coarse_terms_fall_towards_a_far_off_true_disparity() -> None:
     assert all(a > b for a, b in zip(added, added[1:])), added
 
 
-def test_gradient_reaches_the_coarsest_head_and_the_fast_graph_takes_the_plain_loss() -> None:
+def test_gradient_reaches_the_coarsest_head_and_the_fast_graph_computes_the_same_loss() -> None:
     torch.manual_seed(0)
     cfg = ModelConfig(kind="multi", encoder="resnet18", max_disp_small=0.02, max_disp_wide=0.1)
     model = build_model(cfg)
     batch = _views()
     rec = Recipe(coarse_scales=2)
-    assert not supports(LossConfig(), rec)
+    assert supports(LossConfig(), rec)  # the fast loss computes the extra levels (gradients: test_train_fast_step.py)
     fast, _ = training_loss("fast", model, cfg, LossConfig(), batch, recipe=rec)
     plain, _ = compute_loss(cfg, LossConfig(), model(batch["L"]), batch, rec)
     assert float(fast.detach()) == pytest.approx(float(plain.detach()), rel=1e-5)

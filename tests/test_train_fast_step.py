@@ -55,6 +55,10 @@ FAST = Recipe.fast()
     # mix_per_scale: the mean of the full-resolution and the per-scale loss
     ("multi", "resnet18", LossConfig(num_scales=3), dataclasses.replace(FAST, mix_per_scale=True)),
     ("single", "resnet18", LossConfig(), Recipe(full_res_loss=True, mix_per_scale=True)),
+    # coarse_scales: the terms at extra levels below the coarsest output, alone and with the fast recipe's switches
+    ("multi", "resnet18", LossConfig(), Recipe(coarse_scales=2)),
+    ("multi", "resnet18", LossConfig(num_scales=3), dataclasses.replace(FAST, coarse_scales=1)),
+    ("single", "resnet18", LossConfig(), Recipe(coarse_scales=2)),
 ])
 def test_fast_step_matches_plain(kind, encoder, loss_cfg, recipe):
     torch.manual_seed(0)

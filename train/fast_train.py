@@ -23,6 +23,8 @@ gradients within 1e-4 relative):
 * the recipe's ``full_res_loss`` (:mod:`mbrig.train.recipe`): every scale's disparity, upsampled,
   is compared at full resolution, one stack per scale; ``min_pairs`` adds the R1-by-d_m/r warp
   to that stack;
+* the recipe's ``coarse_scales``: the views' and disparities' coarsest level area-resized in one
+  call each, and each extra level's terms computed as a scale's are;
 * SSIM's 3x3 means are shifted sums with a hand-written backward on maps of 4096 pixels or more
   (:func:`mbrig.train.ssim.ssim_dissimilarity_fused`), 5x faster than ``avg_pool2d`` there.
 
@@ -58,9 +60,9 @@ _KNOWN_LOSS_FIELDS = frozenset(
     {"ssim_weight", "smooth_weight", "num_scales", "occlusion_threshold_px", "lr_weight", "smooth_y"})
 
 
-# Recipe fields the fast loss computes (full_res_loss, min_pairs) or that do not touch the loss.
-_KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "mix_per_scale", "min_pairs", "init_depth_m", "warmup_steps",
-                                  "lr_mult", "lr_decay"})
+# Recipe fields the fast loss computes (full_res_loss, min_pairs, coarse_scales) or that do not touch the loss.
+_KNOWN_RECIPE_FIELDS = frozenset({"full_res_loss", "mix_per_scale", "min_pairs", "coarse_scales", "init_depth_m",
+                                  "warmup_steps", "lr_mult", "lr_decay"})
 
 
 def _only_known_changed(cfg: Any, known: frozenset[str]) -> bool:
@@ -197,6 +199,18 @@ def _at_scale(pyramids: Sequence[list[Tensor]], disps: Sequence[list[Tensor]], i
     return [p[0] for p in pyramids], [upsample_disp(d[i], size) for d in disps]
 
 
+def _coarse(pyramids: Sequence[list[Tensor]], disps: Sequence[list[Tensor]], n: int,
+            count: int) -> list[tuple[list[Tensor], list[Tensor]]]:
+    """The recipe's ``coarse_scales``: the views' and the disparities' coarsest level (``n - 1``),
+    area-resized together (views in one call, disparities in another) to the ``count`` levels
+    below it: per level, (views, disparities). Raises ValueError when a level is under 2 px."""
+    from mbrig.train.losses import coarse_pyramid
+
+    views = coarse_pyramid(torch.cat([p[n - 1] for p in pyramids]), n - 1, count)
+    ds = coarse_pyramid(torch.cat([d[n - 1] for d in disps]), n - 1, count)
+    return [(list(v.chunk(len(pyramids))), list(d.chunk(len(disps)))) for v, d in zip(views, ds)]
+
+
 def _multi(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequence[Tensor]],
            batch: Mapping[str, Tensor], rec: Recipe) -> tuple[Tensor, dict[str, Tensor]]:
     n = loss_cfg.num_scales
@@ -207,6 +221,9 @@ def _multi(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Seque
     for i in range(n):  # one stack per scale: one of all four full-resolution scales was slower than plain
         views, di = _at_scale((pl, p1, p2), ds, i, rec)
         parts.append(_photometric(*views, di, loss_cfg, model_cfg, width, rec.min_pairs))
+    if rec.coarse_scales:  # the photometric and distillation terms only: no smoothness there
+        for views, di in _coarse((pl, p1, p2), ds, n, rec.coarse_scales):
+            parts.append(_photometric(*views, di, loss_cfg, model_cfg, width, rec.min_pairs))
     terms, occluded = torch.stack([t for t, _ in parts]).sum(0), parts[0][1]
     smooth = sum(_multi_smooth(pl[i], p2[i], [d[i] for d in ds], loss_cfg.smooth_y) / 2**i for i in range(n))
     assert isinstance(smooth, Tensor)
@@ -235,6 +252,9 @@ def _single(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping[str, Sequ
     for i in range(n):
         (li, ri), (dl, dr) = _at_scale((pl, pr), (d_l, d_r), i, rec)
         parts.append(_single_photometric(li, ri, dl, dr, loss_cfg))
+    if rec.coarse_scales:  # the photometric and left-right terms only: no smoothness there
+        for (li, ri), (dl, dr) in _coarse((pl, pr), (d_l, d_r), n, rec.coarse_scales):
+            parts.append(_single_photometric(li, ri, dl, dr, loss_cfg))
     terms = torch.stack(parts).sum(0)
     smooth = sum(_smooth(torch.cat([d_l[i], d_r[i]]), torch.cat([_edge_weight(pl[i]), _edge_weight(pr[i])]),
                          torch.cat([pl[i], pr[i]]) if loss_cfg.smooth_y else None, pl[i].shape[0]) / 2**i
@@ -268,7 +288,7 @@ def training_loss(graph: str, net: nn.Module, model_cfg: ModelConfig, loss_cfg: 
                   batch: Mapping[str, Tensor], amp: bool = False, recipe: Any = None) -> tuple[Tensor, dict[str, float]]:
     """Forward (under autocast when ``amp``) and loss (float32) of one training step on ``batch``
     by ``graph`` ("fast" or "plain"). ``recipe``: :class:`mbrig.train.recipe.Recipe` switches; the
-    fast loss computes the ones that change the loss (``full_res_loss``, ``min_pairs``) but not
+    fast loss computes the ones that change the loss (``full_res_loss``, ``min_pairs``, ``coarse_scales``) but not
     ``presmooth_px``, which takes the plain loss (after the fast forward). Returns (scalar loss,
     {term: float})."""
     if graph not in GRAPHS:

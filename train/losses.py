@@ -40,6 +40,7 @@ from mbrig.train.warp import occlusion_mask, reconstruct_left, reconstruct_right
 
 __all__ = [
     "scale_pyramid",
+    "coarse_pyramid",
     "appearance_map",
     "appearance_loss",
     "smoothness_loss",
@@ -223,8 +224,8 @@ def compute_loss(
         if loss_cfg.lr_weight > 0.0:
             lr = lr + lr_consistency_loss(dl, dr)
     if rec.coarse_scales:
-        views_l, views_r = (_coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r))
-        coarse_l, coarse_r = (_coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_l, d_r))
+        views_l, views_r = (coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r))
+        coarse_l, coarse_r = (coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_l, d_r))
         for li, ri, dl, dr in zip(views_l, views_r, coarse_l, coarse_r):
             ap_l = ap_l + appearance_loss(li, reconstruct_left(ri, dl), alpha)
             ap_r = ap_r + appearance_loss(ri, reconstruct_right(li, dr), alpha)
@@ -294,8 +295,8 @@ def _multi_loss(
         )
         smooth = smooth + s / 2**i
     if rec.coarse_scales:
-        views = [_coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r1, pyr_r2)]
-        coarse_d = [_coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_s, d_l, d_r, d_m)]
+        views = [coarse_pyramid(p[n - 1], n - 1, rec.coarse_scales) for p in (pyr_l, pyr_r1, pyr_r2)]
+        coarse_d = [coarse_pyramid(d[n - 1], n - 1, rec.coarse_scales) for d in (d_s, d_l, d_r, d_m)]
         for k in range(rec.coarse_scales):
             terms = _multi_photometric(*(v[k] for v in views), tuple(d[k] for d in coarse_d), model_cfg, loss_cfg,
                                        rec, width_px)
@@ -340,7 +341,7 @@ def _multi_photometric(li: Tensor, r1: Tensor, r2: Tensor, disps: tuple[Tensor, 
     return ap_s, ap_wl, ap_wr, ap_m, da, mask
 
 
-def _coarse_pyramid(img: Tensor, level: int, count: int) -> list[Tensor]:
+def coarse_pyramid(img: Tensor, level: int, count: int) -> list[Tensor]:
     """The recipe's ``coarse_scales``: ``img`` (B,C,h,w), at pyramid level ``level``, area-resized
     to the ``count`` levels below it, (h // 2^k, w // 2^k) for k = 1..count. Raises ValueError when
     a level would be under 2 px high or wide."""

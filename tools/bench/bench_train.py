@@ -35,6 +35,7 @@ import torch
 
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
+from mbrig.tools.recipe_flags import add_switches, given_switches, recipe_with_switches, switches_text
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -50,6 +51,7 @@ examples:
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4   # the issue-13 case
   mbrig bench train --graph plain --no-split          # today's step only, no analysis
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4 --recipe fast   # the fast recipe's loss
+  mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4 --coarse-scales 2   # plus a switch
 """
 
 DATA_SHARE_TARGET = 0.10
@@ -82,6 +84,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="training step(s) to run: both (default: fast and plain, and the speed-up), fast, plain")
     parser.add_argument("--recipe", choices=("paper", "fast"), default="paper",
                         help="the training recipe whose loss the steps compute (default paper; see mbrig train --recipe)")
+    add_switches(parser.add_argument_group(
+        "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe (as in mbrig train)"))
     parser.add_argument("--no-split", action="store_true", help="skip the FLOPs, the time split and the conv limit")
 
 
@@ -135,7 +139,6 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.train.config import ModelConfig
     from mbrig.train.data import discover_scenes
     from mbrig.train.distributed import pick_device
-    from mbrig.train.recipe import recipe_by_name
     from mbrig.train.virtual_sets import write_layered_set, write_virtual_set
     from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
     from mbrig.train.trainer import train
@@ -153,7 +156,9 @@ def run(args: argparse.Namespace) -> int:
     device = pick_device(args.device)
     batch = args.batch or (8 if device.type == "cuda" else 2)
     graphs = ("fast", "plain") if args.graph == "both" else (args.graph,)
-    recipe = recipe_by_name(args.recipe)
+    switches = given_switches(args)
+    recipe = recipe_with_switches(args.recipe, switches)
+    recipe_text = " ".join(filter(None, (args.recipe, switches_text(switches))))
     src_h, src_w = _hw(args.source_size)
     with tempfile.TemporaryDirectory(prefix="mbrig-bench-train-") as tmp:
         root = Path(args.keep) if args.keep else Path(tmp)
@@ -169,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"set: {args.scenes} {args.source} scenes stored at {src_w}x{src_h} in {session} "
               f"({time.perf_counter() - t0:.1f} s to make), hard-linked to {len(scenes)} samples")
         print(f"device: {device}, torch threads {torch.get_num_threads()}, batch {batch}, workers {args.workers}, "
-              f"encoder {args.encoder}, recipe {args.recipe}, {args.steps} timed steps after 1 warm-up; {_load()}")
+              f"encoder {args.encoder}, recipe {recipe_text}, {args.steps} timed steps after 1 warm-up; {_load()}")
         results = []
         speedups: dict[tuple[str, int, int], float | None] = {}
         for h, w in sizes:

@@ -11,6 +11,8 @@ the compile probe ran before the fast step's shifted-sum SSIM (which changes the
     python train_step_probes.py channels_last  # whole steps, fast and plain, NCHW and channels-last, in turns
     python train_step_probes.py ops        # one fast step under torch.profiler: convolutions against the rest,
                                            #   and the largest other ops by shape
+    python train_step_probes.py coarse     # --coarse-scales 2: plain step; fast forward + plain loss (what the
+                                           #   fast graph ran before it computed coarse_scales); the fast step
 Options: --threads N (default 2), --rounds R (default 8). Prints median and best seconds per variant.
 """
 from __future__ import annotations
@@ -190,15 +192,44 @@ def probe_ops(rounds: int) -> None:
         print(f"  {e.self_cpu_time_total / 1e3:6.1f} ms {e.count:4d} calls  {e.key:28s} {str(e.input_shapes)[:70]}")
 
 
+def probe_coarse(rounds: int) -> None:
+    import copy
+
+    from mbrig.train.fast_train import fast_compute_loss
+    from mbrig.train.losses import compute_loss
+
+    torch.manual_seed(0)
+    mc, lc, rec = ModelConfig(kind="multi", encoder="resnet18"), LossConfig(), Recipe(coarse_scales=2)
+    base = build_model(mc).train()
+    g = torch.Generator().manual_seed(0)
+    batch = {k: torch.rand(4, 3, 128, 256, generator=g) for k in ("L", "R1", "R2")}
+
+    def step(fast_forward: bool, loss_fn: Callable[..., tuple[torch.Tensor, dict[str, float]]]) -> Callable[[], None]:
+        net = copy.deepcopy(base)
+        opt = torch.optim.Adam(net.parameters(), lr=1e-4)
+
+        def run() -> None:
+            out = model_forward(net, batch["L"]) if fast_forward else net(batch["L"])
+            loss, _ = loss_fn(mc, lc, out, batch, rec)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        return run
+
+    print("whole steps with --coarse-scales 2, multi ResNet-18, batch 4, 128x256:")
+    _in_turns({"plain": step(False, compute_loss), "fast forward, plain loss": step(True, compute_loss),
+               "fast step": step(True, fast_compute_loss)}, rounds)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("probe", choices=("fused", "threads", "compile", "channels_last", "ops"))
+    ap.add_argument("probe", choices=("fused", "threads", "compile", "channels_last", "ops", "coarse"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=8)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     {"fused": probe_fused, "threads": probe_threads, "compile": probe_compile, "channels_last": probe_channels_last,
-     "ops": probe_ops}[args.probe](args.rounds)
+     "ops": probe_ops, "coarse": probe_coarse}[args.probe](args.rounds)
 
 
 if __name__ == "__main__":
