@@ -1,6 +1,7 @@
 """tools/gpu_check.sh, the one prepared GPU check: its CPU dry run runs all four parts (the CUDA tests,
 `bench train`, `bench infer`, the 2-process DDP run) with the script's own command lines at toy sizes,
-so a broken flag or path shows here and not in the few minutes a GPU is lent. The CUDA path itself
+on mbrig installed from this tree into a temporary folder (as on a GPU machine whose Python has torch
+but not mbrig), so a broken flag or path shows here and not in the few minutes a GPU is lent. The CUDA path itself
 is only checked on a GPU (tests/test_cuda.py)."""
 
 from __future__ import annotations
@@ -16,8 +17,10 @@ import torch
 SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "gpu_check.sh"
 
 
-def _run(args: list[str], timeout: int) -> subprocess.CompletedProcess[str]:
+def _run(args: list[str], timeout: int, tmpdir: Path | None = None) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}
+    if tmpdir is not None:
+        env["TMPDIR"] = str(tmpdir)
     return subprocess.run(["bash", str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -26,12 +29,19 @@ def test_cpu_dry_run_runs_every_part_of_the_gpu_check(tmp_path):
     out = tmp_path / "gpu"
     (out).mkdir()
     (out / "summary.txt").write_text("SUMMARY stale: from an earlier run\n")
-    done = _run(["--cpu-dry-run", str(out)], timeout=380)
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    done = _run(["--cpu-dry-run", str(out)], timeout=380, tmpdir=tmp)
     assert done.returncode == 0, done.stdout[-3000:]
     status = (out / "status.txt").read_text().splitlines()
     assert status[0].startswith("cpu dry run")
     parts = dict(line.split(" ", 1) for line in status[1:])
-    assert sorted(parts) == ["bench_infer", "bench_train", "cuda_tests", "ddp_nccl"]
+    assert sorted(parts) == ["bench_infer", "bench_train", "cuda_tests", "ddp_nccl", "install"]
+    # the parts ran on mbrig installed from this tree into a temporary folder, as on a GPU machine
+    # whose Python lacks mbrig, and the folder is gone
+    device = (out / "device.txt").read_text()
+    assert f"mbrig from {tmp}" in device and "/site/mbrig/__init__.py" in device, device
+    assert not list(tmp.glob("mbrig-gpu-check*"))
     assert all(v.startswith("rc=0 ") for v in parts.values()), status
     summary = (out / "summary.txt").read_text()
     assert "stale" not in summary
@@ -47,7 +57,7 @@ def test_without_a_gpu_the_check_says_so_and_exits_2(tmp_path):
     done = _run([str(tmp_path / "gpu")], timeout=60)
     assert done.returncode == 2
     assert "no CUDA device" in done.stdout and "--cpu-dry-run" in done.stdout
-    assert not (tmp_path / "gpu" / "bench_train.txt").exists()
+    assert not (tmp_path / "gpu" / "bench_train.txt").exists() and "install" not in done.stdout
 
 
 def test_usage_without_an_out_dir():

@@ -13,6 +13,12 @@
 # runs the same four parts, with the same flags, on the CPU at toy sizes (128x128, 1 step, 1 iteration;
 # the DDP part with 2 gloo processes): it proves the script and its command lines, not the GPU path
 # (the CUDA tests skip, --amp falls back to float32). tests/test_gpu_check.py runs it. About a minute.
+#
+# The GPU machine's Python (PYTHON, else .venv/bin/python, else python3) has torch, numpy, OpenCV,
+# scikit-image and pytest but not mbrig, and no network: the script then installs this tree's mbrig
+# (no dependencies, no index) into a temporary folder put first on PYTHONPATH, and sets PYTHONSAFEPATH so
+# that the repository root (whose mbrig/ holds only part of the package) stays off sys.path. The dry
+# run always does, so that this path is tested too. The folder is removed on exit.
 set -u
 DRY=0
 if [ "${1:-}" = "--cpu-dry-run" ]; then DRY=1; shift; fi
@@ -20,11 +26,12 @@ OUT="${1:?usage: bash tools/gpu_check.sh [--cpu-dry-run] OUTDIR}"
 mkdir -p "$OUT"
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-.venv/bin/python}"
-[ -x "$PY" ] || PY=python
-BIN="$(dirname "$PY")"
+[ -x "$PY" ] || PY=python3
 FAILED=0
 : > "$OUT/status.txt"
 rm -f "$OUT/summary.txt"
+SITE_DIR="$(mktemp -d "${TMPDIR:-/tmp}/mbrig-gpu-check.XXXXXX")"
+trap 'rm -rf "$SITE_DIR"' EXIT
 
 part() {  # part NAME TIMEOUT_S COMMAND...
   local name="$1" limit="$2"; shift 2
@@ -35,13 +42,6 @@ part() {  # part NAME TIMEOUT_S COMMAND...
   [ "$rc" -eq 0 ] || FAILED=1
 }
 
-"$PY" - > "$OUT/device.txt" 2>&1 <<'PYEOF'
-import torch
-print("torch", torch.__version__, "cuda", torch.version.cuda, "available", torch.cuda.is_available())
-for i in range(torch.cuda.device_count()):
-    print(i, torch.cuda.get_device_name(i), torch.cuda.get_device_properties(i).total_memory // 2**20, "MiB")
-PYEOF
-cat "$OUT/device.txt"
 if [ "$DRY" -eq 1 ]; then
   echo "cpu dry run: the parts run on the CPU at toy sizes (no GPU figures)" | tee -a "$OUT/status.txt"
   DEV=cpu NGPU=2 SIZE=128x128 DDP_WH="(128, 128)"
@@ -60,16 +60,37 @@ else
   DDP=(--workers 2)
 fi
 
-part cuda_tests 150 "$PY" -m pytest -q -p no:cacheprovider -m cuda tests/test_cuda.py
-part bench_train 240 "$PY" -m mbrig bench train --device "$DEV" --models multi --encoder vgg --sizes "$SIZE" \
+if [ "$DRY" -eq 1 ] || ! PYTHONSAFEPATH=1 "$PY" -c "import mbrig.train.trainer" > /dev/null 2>&1; then
+  t0=$(date +%s)
+  mkdir -p "$SITE_DIR/src"
+  cp -r pyproject.toml README.md mbrig capture calibrate train tools sim "$SITE_DIR/src/"
+  "$PY" -m pip install -q --no-deps --no-build-isolation --no-index --target "$SITE_DIR/site" "$SITE_DIR/src" \
+    > "$OUT/install.txt" 2>&1
+  rc=$?
+  echo "install rc=$rc seconds=$(( $(date +%s) - t0 ))" | tee -a "$OUT/status.txt"
+  if [ "$rc" -ne 0 ]; then tail -n 5 "$OUT/install.txt"; exit 1; fi
+  export PYTHONPATH="$SITE_DIR/site${PYTHONPATH:+:$PYTHONPATH}" PYTHONSAFEPATH=1
+fi
+
+"$PY" - > "$OUT/device.txt" 2>&1 <<'PYEOF'
+import mbrig, torch
+print("mbrig from", mbrig.__file__)
+print("torch", torch.__version__, "cuda", torch.version.cuda, "available", torch.cuda.is_available())
+for i in range(torch.cuda.device_count()):
+    print(i, torch.cuda.get_device_name(i), torch.cuda.get_device_properties(i).total_memory // 2**20, "MiB")
+PYEOF
+cat "$OUT/device.txt"
+
+part cuda_tests 120 "$PY" -m pytest -q -p no:cacheprovider -m cuda tests/test_cuda.py
+part bench_train 200 "$PY" -m mbrig bench train --device "$DEV" --models multi --encoder vgg --sizes "$SIZE" \
   "${TRAIN[@]}" --amp --channels-last
-part bench_infer 120 "$PY" -m mbrig bench infer --device "$DEV" --backends eager,channels_last,fast,torchscript \
+part bench_infer 100 "$PY" -m mbrig bench infer --device "$DEV" --backends eager,channels_last,fast,torchscript \
   "${INFER[@]}"
 if [ "$NGPU" -ge 2 ]; then
   DATA="$OUT/ddp_set"
   rm -rf "$DATA" "$OUT/ddp_run"
   "$PY" -c "from mbrig.train.virtual_sets import write_layered_set; write_layered_set('$DATA', 8, size=$DDP_WH, seed=0)"
-  part ddp_nccl 120 "$BIN/torchrun" --standalone --nproc-per-node 2 --no-python "$BIN/mbrig" train \
+  part ddp_nccl 100 "$PY" -m torch.distributed.run --standalone --nproc-per-node 2 -m mbrig train \
     --data "$DATA" --out "$OUT/ddp_run" --model multi --size "$SIZE" --batch 2 --epochs 1 "${DDP[@]}" \
     --device "$DEV" --amp --channels-last --max-steps 2 --no-progress
 else
