@@ -188,8 +188,16 @@ def probe_ops(rounds: int) -> None:
     print(f"one fast step under the profiler: {total:.0f} ms of op self time; convolutions (forward and backward) "
           f"{conv:.0f} ms = {100 * conv / total:.0f} %, the rest {total - conv:.0f} ms")
     rest = sorted((e for e in events if "conv" not in e.key), key=lambda e: -e.self_cpu_time_total)
+    print("the largest other ops, by shape:")
     for e in rest[:15]:
         print(f"  {e.self_cpu_time_total / 1e3:6.1f} ms {e.count:4d} calls  {e.key:28s} {str(e.input_shapes)[:70]}")
+    by_name = sorted((e for e in prof.key_averages() if "conv" not in e.key), key=lambda e: -e.self_cpu_time_total)
+    print("the largest other ops, by name (all shapes):")
+    for e in by_name[:12]:
+        print(f"  {e.self_cpu_time_total / 1e3:6.1f} ms {e.count:4d} calls  {e.key}")
+    elu = sum(e.self_cpu_time_total for e in prof.key_averages() if e.key.startswith("aten::elu")) / 1e3
+    print(f"ELU forward and backward (what a fused conv + ELU could save at most): {elu:.0f} ms = "
+          f"{100 * elu / total:.1f} %")
 
 
 def probe_coarse(rounds: int) -> None:
