@@ -99,7 +99,7 @@ def _check_divisible(encoder: str, hw: tuple[int, int], flag: str) -> None:
     from mbrig.train.config import input_multiple
 
     m = input_multiple(encoder)
-    if hw[0] % m or hw[1] % m:
+    if not ImageSize(*hw).divisible_by(m):
         raise UsageError(f"{flag} {hw[0]}x{hw[1]}: both sides must be divisible by {m} for the {encoder} encoder, "
                          "e.g. 256x512")
 

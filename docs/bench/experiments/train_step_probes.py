@@ -144,6 +144,15 @@ def probe_compile(rounds: int) -> None:
     _in_turns({"fast step, eager": step(loss_fn), "fast step, compiled": step(compiled)}, rounds)
 
 
+def _multi_setup() -> tuple[ModelConfig, torch.nn.Module, dict[str, torch.Tensor]]:
+    """The probes' multi ResNet-18 (seed 0, train mode) and a seeded random batch of 4 at 128x256."""
+    torch.manual_seed(0)
+    mc = ModelConfig(kind="multi", encoder="resnet18")
+    base = build_model(mc).train()
+    g = torch.Generator().manual_seed(0)
+    return mc, base, {k: torch.rand(4, 3, 128, 256, generator=g) for k in ("L", "R1", "R2")}
+
+
 def _steps(variants: tuple[tuple[str, str, bool], ...]) -> dict[str, Callable[[], float]]:
     """Whole training steps (multi ResNet-18, batch 4, 128x256, paper loss), one model copy each:
     (name, graph, channels_last) -> step function."""
@@ -151,11 +160,7 @@ def _steps(variants: tuple[tuple[str, str, bool], ...]) -> dict[str, Callable[[]
 
     from mbrig.tools.bench.train_split import make_step
 
-    torch.manual_seed(0)
-    mc = ModelConfig(kind="multi", encoder="resnet18")
-    base = build_model(mc).train()
-    g = torch.Generator().manual_seed(0)
-    batch = {k: torch.rand(4, 3, 128, 256, generator=g) for k in ("L", "R1", "R2")}
+    mc, base, batch = _multi_setup()
     steps = {}
     for name, graph, nhwc in variants:
         net = copy.deepcopy(base)
@@ -206,11 +211,8 @@ def probe_coarse(rounds: int) -> None:
     from mbrig.train.fast_train import fast_compute_loss
     from mbrig.train.losses import compute_loss
 
-    torch.manual_seed(0)
-    mc, lc, rec = ModelConfig(kind="multi", encoder="resnet18"), LossConfig(), Recipe(coarse_scales=2)
-    base = build_model(mc).train()
-    g = torch.Generator().manual_seed(0)
-    batch = {k: torch.rand(4, 3, 128, 256, generator=g) for k in ("L", "R1", "R2")}
+    mc, base, batch = _multi_setup()
+    lc, rec = LossConfig(), Recipe(coarse_scales=2)
 
     def step(fast_forward: bool, loss_fn: Callable[..., tuple[torch.Tensor, dict[str, float]]]) -> Callable[[], None]:
         net = copy.deepcopy(base)
