@@ -30,7 +30,6 @@ from typing import Any
 import numpy as np
 
 from mbrig.errors import UsageError
-from mbrig.train.geometry import depth_from_disparity, disparity_from_depth
 
 __all__ = [
     "METRIC_NAMES",
@@ -39,8 +38,6 @@ __all__ = [
     "PRESET_RANGES",
     "ranges_for_preset",
     "parse_ranges",
-    "disp_to_depth",
-    "depth_to_disp",
     "compute_depth_errors",
     "image_metrics",
     "MetricAccumulator",
@@ -86,6 +83,7 @@ class DepthRange:
 #: The paper's Table I ranges per scene preset.
 PRESET_RANGES: dict[str, tuple[DepthRange, ...]] = {
     "small-objects": (DepthRange(0.1, 0.5), DepthRange(0.5, 2.0), DepthRange(0.1, 2.0)),
+    "cluttered": (DepthRange(0.1, 0.5), DepthRange(0.5, 2.0), DepthRange(0.1, 2.0)),  # small-objects' room
     "street": (DepthRange(0.1, 10.0), DepthRange(10.0, 80.0), DepthRange(0.1, 80.0)),
 }
 
@@ -124,25 +122,6 @@ def _np(a: Any) -> np.ndarray:
     if hasattr(a, "detach"):
         a = a.detach().cpu().numpy()
     return np.asarray(a, dtype=np.float64)
-
-
-def disp_to_depth(disp_frac: Any, f_px: float, baseline_m: float, width_px: int, min_disp_frac: float = 1e-6) -> np.ndarray:
-    """Metric depth (m, float64) from disparity as a fraction of width.
-
-    ``disp_frac``: any shape; ``f_px``: focal length in px at width ``width_px``; ``baseline_m``:
-    the baseline the disparity belongs to. :func:`mbrig.train.geometry.depth_from_disparity` with
-    its cap at the depth of a disparity of ``min_disp_frac`` (so depth is finite; the range cap
-    clamps it afterwards).
-    """
-    if f_px <= 0 or baseline_m <= 0 or width_px <= 0:
-        raise UsageError(f"disparity to depth needs f_px > 0, baseline > 0, width > 0 (got {f_px}, {baseline_m}, {width_px})")
-    return depth_from_disparity(_np(disp_frac), f_px, width_px, baseline_m,
-                                max_depth_m=f_px * baseline_m / (min_disp_frac * width_px))
-
-
-def depth_to_disp(depth_m: Any, f_px: float, baseline_m: float, width_px: int) -> np.ndarray:
-    """Inverse of :func:`disp_to_depth`: disparity as a fraction of width (0 where depth <= 0)."""
-    return disparity_from_depth(_np(depth_m), f_px, width_px, baseline_m)
 
 
 def compute_depth_errors(gt: Any, pred: Any) -> dict[str, float]:

@@ -168,7 +168,9 @@ def write_virtual_set(out: str | os.PathLike[str], n_scenes: int, preset: str = 
                       progress: bool = False, workers: int | None = 1) -> Path:
     """Render ``n_scenes`` virtual-rig triplets as a rectified session at ``out``.
 
-    Scene ``i`` is ``make_scene(preset, seed=seed + i)`` with an ideal mount at resolution
+    ``preset``: ``small-objects``, ``cluttered`` (more occlusion: ``mbrig sim stats``) or ``street``
+    (any name of ``mbrig.sim.scene.presets.PRESETS``). Scene ``i`` is
+    ``make_scene(preset, seed=seed + i)`` with an ideal mount at resolution
     ``size`` = (width, height), rendered at ``positions_mm`` (L, R1, R2). Scenes already on disk are
     kept (resume). ``workers``: render processes (``None``: :func:`render_workers` of the scenes to
     make; they are spawned, so a script that passes more than 1 or None needs an

@@ -1,4 +1,4 @@
-"""Scenes generated from a seed: ``small-objects``, ``street`` and ``charuco``.
+"""Scenes generated from a seed: ``small-objects``, ``cluttered``, ``street`` and ``charuco``.
 
 All presets share one virtual rig (camera :data:`RIG_CAMERA` on mount :data:`RIG_MOUNT`), so
 a calibration from ``charuco`` scenes applies to the other scenes of the same rig.
@@ -8,6 +8,11 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
   the table between 0.15 and 1.4 m, with strong occlusion boundaries. Sizes and texture scales are
   physical (they do not grow with the distance), so the image holds the cues a monocular network
   learns from: apparent size, texture density, and where an object meets the table.
+* ``cluttered``: small-objects' room with more objects, nearer ones and objects behind each
+  other, for more occlusion: 2-5 slender objects (bottles, pens, cards on edge, 10-30 cm tall)
+  at 0.11-0.35 m (no surface nearer than 0.1 m), then 8-20 of small-objects' objects at
+  0.3-1.4 m, some just behind another; footprints never overlap. At 256x128 about 7 % of L's
+  pixels are hidden in the 10 mm view (small-objects: about 1.3 %; ``mbrig sim stats``).
 * ``street``: a CARLA-like set: ground, facades, car-sized boxes, poles, 1.6-80 m (every pixel within the 0.3 W wide head of a 54 cm pair at 256x128), for
   10 cm / 54 cm baselines.
 * ``charuco``: the ChArUco board at a random pose that keeps it in view, with the tilt and
@@ -17,7 +22,8 @@ a calibration from ``charuco`` scenes applies to the other scenes of the same ri
 
 ``make_scene(name, seed, **overrides)``; overrides: ``width``/``height`` (intrinsics scaled),
 ``camera``, ``mount``, ``lights``, ``realism``, ``ideal`` (no mount rotation, no distortion),
-``board`` (charuco), ``n_objects`` (small-objects), ``backdrop_depth_m``.
+``board`` (charuco), ``n_objects`` (small-objects; cluttered: the objects after the slender
+ones), ``backdrop_depth_m``.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ __all__ = [
     "PRESETS",
     "RIG_CAMERA",
     "SMALL_OBJECTS_NEAREST_M",
+    "CLUTTERED_NEAREST_M",
     "SMALL_OBJECTS_CAMERA_HEIGHT_M",
     "STREET_CAMERA_HEIGHT_M",
     "RIG_MOUNT",
@@ -127,7 +134,9 @@ def _resting_object(rng: np.random.Generator, name: str, kind: str, z: float, x:
     return SceneObject("rect", name=name, center_m=(x, table_y - size / 2, z), rotation_rvec=rv, size_m=(w, size), texture=tex), w / 2
 
 
-def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | None = None) -> tuple[list[SceneObject], dict[str, Any]]:
+def _lab_room(rng: np.random.Generator, cam: CameraModel) -> tuple[list[SceneObject], float, float]:
+    """The wall at 1.5-2 m and the table the rig stands on (``table_y``, m below the camera):
+    the objects, the wall's depth and ``table_y``."""
     tan_x = (cam.width / 2) / cam.fx
     tan_y = (cam.height / 2) / cam.fy
     z_wall = float(rng.uniform(1.5, 2.0))
@@ -138,6 +147,12 @@ def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | 
         SceneObject("rect", name="table", center_m=(0.0, table_y, z_wall / 2), rotation_rvec=(math.pi / 2, 0.0, 0.0),
                     size_m=(4 * z_wall * tan_x, z_wall), texture=_random_texture(rng, 0.05, 0.3, _GROUNDS + _NATURAL)),
     ]
+    return objs, z_wall, table_y
+
+
+def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | None = None) -> tuple[list[SceneObject], dict[str, Any]]:
+    tan_x = (cam.width / 2) / cam.fx
+    objs, z_wall, table_y = _lab_room(rng, cam)
     n = int(rng.integers(3, 13)) if n_objects is None else int(n_objects)
     for i in range(n):
         z = float(math.exp(rng.uniform(math.log(0.2), math.log(1.4))))
@@ -149,6 +164,72 @@ def _small_objects(rng: np.random.Generator, cam: CameraModel, n_objects: int | 
             obj = dataclasses.replace(obj, center_m=(obj.center_m[0], obj.center_m[1], SMALL_OBJECTS_NEAREST_M + extent))
         objs.append(obj)
     return objs, {"wall_depth_m": z_wall, "table_y_m": table_y}
+
+
+#: The nearest surface (m) of a cluttered scene: the near range's lower end (0.1-0.5 m).
+CLUTTERED_NEAREST_M = 0.1
+
+
+def _clear_of(x: float, z: float, extent: float, placed: list[tuple[float, float, float]]) -> bool:
+    """Whether a footprint (centre x, z and half-extent, m) keeps 5 mm from every placed one."""
+    return all(math.hypot(x - px, z - pz) >= extent + pe + 0.005 for px, pz, pe in placed)
+
+
+def _slender_object(rng: np.random.Generator, name: str, z: float, x: float, table_y: float) -> tuple[SceneObject, float]:
+    """A bottle, pen or rod (an upright cylinder of 0.5-3 cm radius) or a card or book standing
+    on edge (1-6 cm wide, 0.5-3 cm thick), 10-30 cm tall, standing on the table at depth ``z``;
+    with its half-extent (m)."""
+    tex = _random_texture(rng, 0.02, 0.12)
+    h = float(math.exp(rng.uniform(math.log(0.1), math.log(0.3))))
+    half = float(math.exp(rng.uniform(math.log(0.005), math.log(0.03))))
+    centre = (x, table_y - h / 2, z)
+    if rng.random() < 0.6:
+        return SceneObject("cylinder", name=name, center_m=centre, rotation_rvec=(math.pi / 2, 0.0, 0.0), radius_m=half,
+                           height_m=h, texture=tex), half
+    depth = float(rng.uniform(0.005, 0.03))
+    yaw = float(rng.uniform(-0.6, 0.6))
+    return SceneObject("box", name=name, center_m=centre, rotation_rvec=(0.0, yaw, 0.0), size_m=(2 * half, h, depth),
+                       texture=tex), 0.5 * math.hypot(2 * half, depth)
+
+
+def _cluttered(rng: np.random.Generator, cam: CameraModel, n_objects: int | None = None) -> tuple[list[SceneObject], dict[str, Any]]:
+    """small-objects' room, cluttered: 2-5 slender objects 0.11-0.35 m from the camera (no
+    surface nearer than 0.1 m), then 8-20 (``n_objects``) of small-objects' kinds and sizes at
+    0.3-1.4 m, three in ten of them just behind an object already there (partly hidden by it).
+    Footprints never overlap: every object stands on the table on a spot of its own."""
+    tan_x = (cam.width / 2) / cam.fx
+    objs, z_wall, table_y = _lab_room(rng, cam)
+    placed: list[tuple[float, float, float]] = []  # footprints: x, z, half-extent (m)
+
+    def put(obj: SceneObject, extent: float) -> bool:
+        x, z = obj.center_m[0], obj.center_m[2]
+        if z - extent < CLUTTERED_NEAREST_M or z + extent > z_wall - 0.02 or not _clear_of(x, z, extent, placed):
+            return False
+        objs.append(obj)
+        placed.append((x, z, extent))
+        return True
+
+    n_near = int(rng.integers(2, 6))
+    for i in range(n_near):
+        for _ in range(20):  # tries for a free spot
+            z = float(math.exp(rng.uniform(math.log(0.11), math.log(0.35))))
+            if put(*_slender_object(rng, f"slender{i}", z, float(rng.uniform(-0.9, 0.9)) * tan_x * z, table_y)):
+                break
+    n = int(rng.integers(8, 21)) if n_objects is None else int(n_objects)
+    for i in range(n):
+        size = float(math.exp(rng.uniform(math.log(0.04), math.log(0.25))))  # 4-25 cm tall, as small-objects
+        kind = str(rng.choice(["box", "box", "sphere", "cylinder", "rect"]))
+        for _ in range(20):
+            if placed and rng.random() < 0.3:  # behind an object already there, on the same bearing
+                px, pz, pe = placed[int(rng.integers(len(placed)))]
+                z = pz + pe + float(rng.uniform(0.05, 0.5))
+                x = px * z / pz + float(rng.uniform(-1.5, 1.5)) * pe
+            else:
+                z = float(math.exp(rng.uniform(math.log(0.3), math.log(1.4))))
+                x = float(rng.uniform(-0.95, 0.95)) * tan_x * z
+            if put(*_resting_object(rng, f"{kind}{i}", kind, z, x, table_y, size)):
+                break
+    return objs, {"wall_depth_m": z_wall, "table_y_m": table_y, "slender_objects": n_near}
 
 
 #: The nearest depth (m) of a street scene's objects: the disparity of a 54 cm baseline at 256x128 (the
@@ -300,7 +381,8 @@ def board_pose_in_camera(scene: Scene, position_mm: float = 0.0) -> tuple[np.nda
     return rvec.ravel(), t_cb
 
 
-PRESETS: dict[str, Callable[..., Any]] = {"small-objects": _small_objects, "street": _street, "charuco": _charuco}
+PRESETS: dict[str, Callable[..., Any]] = {"small-objects": _small_objects, "cluttered": _cluttered, "street": _street,
+                                          "charuco": _charuco}
 
 _OVERRIDES = ("width", "height", "camera", "mount", "lights", "realism", "ideal", "board", "n_objects", "backdrop_depth_m")
 
@@ -316,8 +398,8 @@ def make_scene(name: str, seed: int = 0, **overrides: Any) -> Scene:
     if "width" in overrides or "height" in overrides:
         cam = cam.scaled(int(overrides.get("width", cam.width)), int(overrides.get("height", cam.height)))
     rng = np.random.default_rng([int(seed), sum(map(ord, name))])
-    if name == "small-objects":
-        objs, meta = _small_objects(rng, cam, overrides.get("n_objects"))
+    if name in ("small-objects", "cluttered"):
+        objs, meta = PRESETS[name](rng, cam, overrides.get("n_objects"))
         backdrop = 10.0
     elif name == "street":
         objs, meta = _street(rng, cam)

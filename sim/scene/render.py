@@ -17,6 +17,7 @@ The depth map is the depth of the ray through each pixel centre: exact, finite e
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import math
@@ -31,14 +32,16 @@ import numpy as np
 
 from mbrig.sim.scene.primitives import PRIMITIVES, Primitive, make_primitive
 from mbrig.sim.scene.rays import camera_rays, subsample_rays
-from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError
+from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError, TextureSpec
 from mbrig.sim.scene.textures import TEXTURE_GAMMA
 
-__all__ = ["RenderResult", "render", "render_linear", "finish_image", "camera_rays", "subsample_rays", "project_points", "render_threads"]
+__all__ = ["RenderResult", "render", "render_linear", "render_depth", "cast_depth", "finish_image", "camera_rays", "subsample_rays",
+           "project_points", "render_threads"]
 
 log = logging.getLogger(__name__)
 
 _FACES_PER_OBJECT = 8
+_GEOMETRY_TEXTURE = TextureSpec(kind="solid")  # what the depth-only passes give each object (no texture is read)
 _PRIMS = PRIMITIVES  # for the render bench's brute-force baseline
 
 
@@ -148,6 +151,18 @@ def _cast_band(prims: Sequence[Primitive], cam: CameraModel, shader: _Shader, ba
     then deferred shading. Fills the row band's ``color`` (h, W, 3), ``zbuf`` and ``fid``."""
     xn, yn = camera_rays(cam)
     xn, yn = xn[r_lo:r_hi], yn[r_lo:r_hi]
+    _zbuffer_band(prims, cam, backdrop_depth, r_lo, r_hi, zbuf, fid)
+    flat_color = color.reshape(-1, 3)
+    flat_color[:] = backdrop
+    _shade_visible(prims, xn.reshape(-1), yn.reshape(-1), zbuf.reshape(-1), fid.reshape(-1), shader, flat_color, 1)
+
+
+def _zbuffer_band(prims: Sequence[Primitive], cam: CameraModel, backdrop_depth: float, r_lo: int, r_hi: int,
+                  zbuf: np.ndarray, fid: np.ndarray) -> None:
+    """The z-buffer pass of the pixel-centre rays of rows r_lo..r_hi, each object over its screen
+    box: fills the band's ``zbuf`` (h, W) float32 depth (m) and ``fid`` (h, W) int32 face ids."""
+    xn, yn = camera_rays(cam)
+    xn, yn = xn[r_lo:r_hi], yn[r_lo:r_hi]
     h, w = xn.shape
     rmin_y, rmax_y, cmin_x, cmax_x = _band_extents(cam, r_lo, r_hi)
     zbuf[:] = np.float32(backdrop_depth)
@@ -167,9 +182,6 @@ def _cast_band(prims: Sequence[Primitive], cam: CameraModel, shader: _Shader, ba
         m = t < zb
         np.copyto(zb, t, where=m)
         np.copyto(fid[r0:r1, c0:c1], face.astype(np.int32) + p.index * _FACES_PER_OBJECT, where=m)
-    flat_color = color.reshape(-1, 3)
-    flat_color[:] = backdrop
-    _shade_visible(prims, xn.reshape(-1), yn.reshape(-1), zbuf.reshape(-1), fid.reshape(-1), shader, flat_color, 1)
 
 
 _POOL: ThreadPoolExecutor | None = None
@@ -209,6 +221,16 @@ def _run_parallel(jobs: list[Callable[[], Any]]) -> list[Any]:
 
 def _cast_rays(prims: Sequence[Primitive], dx: np.ndarray, dy: np.ndarray, shader: _Shader, backdrop: np.ndarray, spp: int) -> np.ndarray:
     """Colours (N, 3) of arbitrary rays (1-D arrays), nearest hit wins."""
+    zbuf, fid = _nearest_hits(prims, dx, dy)
+    color = np.empty((dx.shape[0], 3), np.float32)
+    color[:] = backdrop
+    _shade_visible(prims, dx, dy, zbuf, fid, shader, color, spp)
+    return color
+
+
+def _nearest_hits(prims: Sequence[Primitive], dx: np.ndarray, dy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth (N,) float32 of the first hit along arbitrary rays ``(dx, dy, 1)`` (1-D arrays; inf
+    where nothing is hit) and the face id (N,) int32 (-1: nothing)."""
     n = dx.shape[0]
     zbuf = np.full(n, np.inf, np.float32)
     fid = np.full(n, -1, np.int32)
@@ -225,10 +247,7 @@ def _cast_rays(prims: Sequence[Primitive], dx: np.ndarray, dy: np.ndarray, shade
         sel = idx[m]
         zbuf[sel] = t[m]
         fid[sel] = face[m].astype(np.int32) + p.index * _FACES_PER_OBJECT
-    color = np.empty((n, 3), np.float32)
-    color[:] = backdrop
-    _shade_visible(prims, dx, dy, zbuf, fid, shader, color, spp)
-    return color
+    return zbuf, fid
 
 
 def _edges(fid: np.ndarray) -> np.ndarray:
@@ -396,3 +415,38 @@ def render(
         rng = np.random.default_rng([_scene_digest(scene), int(round(float(position_mm) * 1e6)) % (2**63)] if rng is None else rng)
     image = finish_image(linear, scene.realism, rng, gain=gain, wb_gains=wb_gains, blur_sigma_px=blur_sigma_px, jpeg_quality=jpeg_quality)
     return RenderResult(image=image, depth=depth, object_index=obj_index, position_mm=float(position_mm))
+
+
+# --- geometry only ----------------------------------------------------------------------------
+
+
+def _geometry_primitives(scene: Scene, position_mm: float) -> list[Primitive]:
+    """The scene's visible primitives in the camera frame at ``position_mm``, their textures
+    replaced by a solid colour (depth does not depend on them, and none is loaded)."""
+    if not math.isfinite(float(position_mm)):
+        raise SceneError(f"position_mm must be finite, got {position_mm}")
+    R_cw, t_cw = scene.world_to_camera(float(position_mm))
+    prims = [make_primitive(i, dataclasses.replace(obj, texture=_GEOMETRY_TEXTURE), R_cw, t_cw) for i, obj in enumerate(scene.objects)]
+    return [p for p in prims if p.visible]
+
+
+def render_depth(scene: Scene, position_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The depth (HxW float32, m along the optical axis, finite: ``backdrop_depth_m`` where
+    nothing is hit) and object index (HxW int16, -1: the backdrop) of :func:`render`, bit for bit,
+    from the same z-buffer pass, without shading or texturing (a few ms at 256x128)."""
+    prims = _geometry_primitives(scene, position_mm)
+    cam = scene.camera
+    depth = np.empty((cam.height, cam.width), np.float32)
+    fid = np.empty((cam.height, cam.width), np.int32)
+    _zbuffer_band(prims, cam, scene.backdrop_depth_m, 0, cam.height, depth, fid)
+    return depth, np.where(fid >= 0, fid // _FACES_PER_OBJECT, -1).astype(np.int16)
+
+
+def cast_depth(scene: Scene, position_mm: float, xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
+    """Depth (float32, m, the shape of ``xn``) of the first surface along the rays ``(xn, yn, 1)``
+    (undistorted normalised coordinates in the camera frame at ``position_mm``: any direction,
+    not only pixel centres), with the renderer's intersections; inf where nothing is hit."""
+    xn32 = np.asarray(xn, np.float32)
+    yn32 = np.asarray(yn, np.float32)
+    zbuf, _ = _nearest_hits(_geometry_primitives(scene, position_mm), xn32.reshape(-1), yn32.reshape(-1))
+    return zbuf.reshape(xn32.shape)
