@@ -13,6 +13,7 @@ __all__ = [
     "StageNotHomed",
     "StageReferenceLost",
     "StageIdentityMismatch",
+    "StageMicrostepMismatch",
     "StagePortBusy",
     "OutOfRange",
     "StageConnectionError",
@@ -61,6 +62,17 @@ class StageIdentityMismatch(StageError):
     def __init__(self, message: str, device_id: int = 0) -> None:
         super().__init__(message)
         self.device_id = device_id
+
+
+class StageMicrostepMismatch(StageError):
+    """The travel ``limit.max`` x microstep is not the profile's: the microstep (the lead screw)
+    is not the one assumed, and every move would go a wrong distance. ``limit_max`` is what the
+    device reports, ``implied_microstep_mm`` the microstep that gives the profile's travel."""
+
+    def __init__(self, message: str, limit_max: int = 0, implied_microstep_mm: float = 0.0) -> None:
+        super().__init__(message)
+        self.limit_max = limit_max
+        self.implied_microstep_mm = implied_microstep_mm
 
 
 class OutOfRange(StageError):

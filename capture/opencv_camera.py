@@ -2,15 +2,20 @@
 image sequences through one ``cv2.VideoCapture``.
 
 On Linux a camera index or ``/dev/videoN`` opens with ``cv2.CAP_V4L2`` (configurable). The
-settings are applied in the order UVC drivers need: FOURCC before width and height (MJPG for
-720p and above, YUYV as an option), then frame rate and buffer size, then the locks: auto
+settings are applied in the order each backend needs (:data:`mbrig.capture.camera_backends.BACKEND_FACTS`):
+FOURCC before width and height on V4L2 (MJPG for 720p and above, YUYV as an option), after them
+on DirectShow (whose size setting resets the FOURCC), never on Media Foundation (where FOURCC is
+the output conversion); width and height are both set before either is read back (V4L2 applies a
+size only once both are set); then frame rate and buffer size, then the locks: auto
 exposure off with a fixed exposure in the values the backend takes (V4L2: 1 manual, 3 auto,
 100 us units; MSMF/DirectShow: 0/1, log2 seconds; another backend is refused: see
 :mod:`mbrig.capture.camera_backends`), snapped to the values a LifeCam honours only when the
-control reports the LifeCam's range (and said so), auto white balance off with a fixed
-temperature, autofocus off with a fixed focus. Every value is read back with ``get()`` after
-``set()`` and recorded; a setting that did not take is a warning in the returned record, and
-a :class:`CameraError` in strict mode.
+control reports the LifeCam's range (and said so), white balance locked with the backend's own
+control (or one warning that it cannot be), autofocus off with a fixed focus. Every value is
+read back with ``get()`` after ``set()`` and recorded; a setting that did not take is a warning
+in the returned record, and a :class:`CameraError` in strict mode; what a backend cannot read
+back is listed as ``unverified``, and ``buffer`` records the backend's buffer facts. On a backend
+whose ``grab()`` does not take a frame (DirectShow) a flush reads for a number of frame periods.
 
 A video file or an image-sequence pattern (``frames/%04d.png``) opens with the same class:
 the device controls do not apply to them (recorded as such), only the frame size is checked.
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -30,6 +36,8 @@ import numpy as np
 
 from mbrig.capture import camera_backends as cb
 from mbrig.capture.camera import CameraSettings
+from mbrig.capture.camera_backends import (LIFECAM_EXPOSURES, V4L2_AUTO_EXPOSURE_AUTO, V4L2_AUTO_EXPOSURE_MANUAL,
+                                           fourcc_code, default_fourcc, fourcc_to_str, parse_source, snap_exposure)
 from mbrig.capture.errors import CameraError
 
 __all__ = [
@@ -45,14 +53,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: Exposure values (V4L2 exposure_absolute, 100 us units) that a Microsoft LifeCam honours;
-#: any other value is silently rounded by the camera, so the driver snaps and says so.
-LIFECAM_EXPOSURES: tuple[int, ...] = (5, 10, 20, 39, 78, 156, 312, 625, 1250, 2500, 5000, 10000, 20000)
-
-#: CAP_PROP_AUTO_EXPOSURE values as the V4L2 backend passes them to the driver.
-V4L2_AUTO_EXPOSURE_MANUAL = 1
-V4L2_AUTO_EXPOSURE_AUTO = 3
 
 #: ``--backend`` names -> OpenCV API preference constants (resolved lazily).
 BACKENDS: tuple[str, ...] = ("auto", "any", "v4l2", "dshow", "msmf", "avfoundation", "gstreamer", "ffmpeg", "images")
@@ -70,41 +70,6 @@ _BACKEND_ATTR = {
 
 # Buffers a V4L2 capture holds when the driver does not say (OpenCV's V4L2 default).
 _DEFAULT_DEVICE_BUFFERS = 4
-
-
-def snap_exposure(exposure: float, allowed: Sequence[float] = LIFECAM_EXPOSURES) -> float:
-    """The allowed exposure nearest to ``exposure`` (ties go to the shorter one)."""
-    if not allowed:
-        return exposure
-    return float(min(allowed, key=lambda v: (abs(v - exposure), v)))
-
-
-def fourcc_to_str(code: float | int) -> str:
-    """Decode OpenCV's numeric FOURCC (as ``get(CAP_PROP_FOURCC)`` returns it)."""
-    n = int(code)
-    if n <= 0:
-        return ""
-    return "".join(chr((n >> (8 * i)) & 0xFF) for i in range(4)).rstrip("\x00")
-
-
-def _fourcc_code(text: str) -> int:
-    text = (text + "    ")[:4]
-    return sum(ord(c) << (8 * i) for i, c in enumerate(text))
-
-
-def parse_source(source: int | str) -> tuple[str, int | str]:
-    """Classify a camera source: ``("device", index_or_path)``, ``("file", path)`` or
-    ``("sequence", pattern)``."""
-    if isinstance(source, int):
-        return "device", source
-    text = str(source)
-    if text.isdigit():
-        return "device", int(text)
-    if text.startswith("/dev/video"):
-        return "device", text
-    if "%" in text:
-        return "sequence", text
-    return "file", text
 
 
 class OpenCVCamera:
@@ -205,21 +170,42 @@ class OpenCVCamera:
 
     @property
     def buffer_size(self) -> int:
-        """Frames the driver may hold from before the last request (V4L2 default 4)."""
+        """Frames the driver may hold from before the last request: what ``CAP_PROP_BUFFERSIZE``
+        says (V4L2; its default 4 when it says nothing), or the backend's own number where that
+        property is not supported (DirectShow 1, Media Foundation 3: camera_backends)."""
         if self._cap is None or self.kind != "device":
             return 0
         import cv2
 
-        n = int(self._cap.get(cv2.CAP_PROP_BUFFERSIZE))
+        facts = cb.facts_for(cb.backend_kind(self._backend_name()))
+        if facts.buffer_frames is not None:
+            return facts.buffer_frames
+        n = int(self._get(cv2.CAP_PROP_BUFFERSIZE))
         return n if n > 0 else _DEFAULT_DEVICE_BUFFERS
 
     def flush(self, n: int) -> None:
-        """Read and discard ``n`` frames (without decoding them)."""
+        """Discard ``n`` frames: grab them without decoding, or, on a backend whose ``grab()``
+        does not take a frame (DirectShow), read and discard frames for at least ``n`` frame
+        periods."""
         if n < 0:
             raise CameraError(f"frames to flush must be >= 0, got {n}")
         self._require_open()
+        if n and self.kind == "device" and not cb.facts_for(cb.backend_kind(self._backend_name())).grab_consumes:
+            self._flush_for_frame_periods(n)
+            return
         for _ in range(n):
             self._next_frame(decode=False)
+
+    def _flush_for_frame_periods(self, n: int) -> None:
+        import cv2
+
+        fps = self._get(cv2.CAP_PROP_FPS)
+        period = 1.0 / fps if fps > 0 else 1.0 / 30
+        deadline = time.monotonic() + n * period
+        while True:
+            self._next_frame(decode=True)
+            if time.monotonic() >= deadline:
+                return
 
     def grab(self) -> np.ndarray:
         """One frame, HxWx3 uint8 BGR; raises :class:`CameraError` if none comes."""
@@ -324,37 +310,90 @@ class OpenCVCamera:
             return {"source": str(self.source), "kind": self.kind, "requested": asdict(s), "readback": readback,
                     "warnings": warnings, "notes": notes}
 
+        kind = cb.backend_kind(self._backend_name())
+        facts = cb.facts_for(kind)
+        unverified = set(facts.unverified)
+
         def take(key: str, prop: int, value: float, tol: float = 0.5) -> None:
             requested[key] = value
             self._set(prop, value)
-            got = self._get(prop)
+            if key in unverified:  # this backend's read-back would not say whether it took
+                return
+            got = cb.normalise_readback(kind, key, self._get(prop))
             if abs(got - value) > tol:
                 warnings.append(f"{key} asked {value:g}, read back {got:g}")
 
-        # FOURCC first: the size a UVC camera accepts depends on the pixel format.
-        if s.fourcc:
-            requested["fourcc"] = s.fourcc
-            self._set(cv2.CAP_PROP_FOURCC, _fourcc_code(s.fourcc))
-            got = fourcc_to_str(self._get(cv2.CAP_PROP_FOURCC))
-            if got.upper() != s.fourcc.upper():
-                warnings.append(f"fourcc asked {s.fourcc}, read back {got or '?'}")
-        take("width", cv2.CAP_PROP_FRAME_WIDTH, s.width)
-        take("height", cv2.CAP_PROP_FRAME_HEIGHT, s.height)
+        self._apply_format(s, facts, requested, warnings, notes)
         if s.fps is not None:
             take("fps", cv2.CAP_PROP_FPS, s.fps, tol=0.51)
-        if s.buffer_size:
+        if s.buffer_size and facts.buffer_frames is None:
             take("buffer_size", cv2.CAP_PROP_BUFFERSIZE, s.buffer_size)
+        elif s.buffer_size:
+            notes.append(f"buffer_size {s.buffer_size} not asked: {self._backend_name()} cannot set it "
+                         f"(it holds {facts.buffer_frames})")
         self._apply_exposure(s, take, notes)
         if s.gain is not None:
             take("gain", cv2.CAP_PROP_GAIN, s.gain)
-        if s.white_balance_k is not None:
-            take("auto_wb", cv2.CAP_PROP_AUTO_WB, 0)
-            take("white_balance_k", cv2.CAP_PROP_WB_TEMPERATURE, s.white_balance_k, tol=1.0)
+        self._apply_white_balance(s, facts, take, warnings)
         if s.focus is not None:
             take("autofocus", cv2.CAP_PROP_AUTOFOCUS, 0)
             take("focus", cv2.CAP_PROP_FOCUS, s.focus)
+        readback = self._read_back()
+        left = sorted(k for k in unverified if k in requested or k in readback)
+        if left:
+            notes.append(f"{', '.join(left)}: {self._backend_name()} does not read back what was set (unverified)")
         return {"source": str(self.source), "kind": self.kind, "backend": self._backend_name(),
-                "requested": requested, "readback": self._read_back(), "warnings": warnings, "notes": notes}
+                "requested": requested, "readback": readback, "unverified": left,
+                "buffer": facts.record(self.buffer_size), "warnings": warnings, "notes": notes}
+
+    def _apply_format(self, s: CameraSettings, facts: cb.BackendFacts, requested: dict[str, Any],
+                      warnings: list[str], notes: list[str]) -> None:
+        """FOURCC and size where this backend honours them (see BackendFacts.fourcc); width and
+        height are both set before either is read back (V4L2 applies a size only then)."""
+        import cv2
+
+        asks_fourcc = bool(s.fourcc) and facts.fourcc != "never"
+        if s.fourcc and not asks_fourcc:
+            notes.append(f"fourcc {s.fourcc} not asked of {self._backend_name()}: its FOURCC picks the output "
+                         "conversion, not the camera's mode")
+        if asks_fourcc and facts.fourcc == "before_size":
+            requested["fourcc"] = s.fourcc
+            self._set(cv2.CAP_PROP_FOURCC, fourcc_code(s.fourcc))
+        requested["width"], requested["height"] = s.width, s.height
+        self._set(cv2.CAP_PROP_FRAME_WIDTH, s.width)
+        self._set(cv2.CAP_PROP_FRAME_HEIGHT, s.height)
+        if asks_fourcc and facts.fourcc == "after_size":
+            requested["fourcc"] = s.fourcc
+            self._set(cv2.CAP_PROP_FOURCC, fourcc_code(s.fourcc))
+        for key, prop, value in (("width", cv2.CAP_PROP_FRAME_WIDTH, s.width),
+                                 ("height", cv2.CAP_PROP_FRAME_HEIGHT, s.height)):
+            got = int(self._get(prop))
+            if got != value:
+                warnings.append(f"{key} asked {value}, read back {got}")
+        if asks_fourcc:  # the final format, after every setting that may have reset it
+            got_fourcc = fourcc_to_str(self._get(cv2.CAP_PROP_FOURCC))
+            if got_fourcc.upper() != s.fourcc.upper():
+                warnings.append(f"fourcc asked {s.fourcc}, read back {got_fourcc or '?'}")
+
+    def _apply_white_balance(self, s: CameraSettings, facts: cb.BackendFacts, take: Callable[..., None],
+                             warnings: list[str]) -> None:
+        """Auto white balance off and the temperature fixed with this backend's own controls, or
+        one warning that it cannot be locked."""
+        import cv2
+
+        if s.white_balance_k is None:
+            return
+        if not facts.wb:
+            warnings.append(f"white balance cannot be locked on {self._backend_name()}: mbrig knows no white-balance "
+                            "control there, so auto white balance stays on")
+            return
+        props = {"auto_wb": cv2.CAP_PROP_AUTO_WB, "wb_temperature": cv2.CAP_PROP_WB_TEMPERATURE,
+                 "wb_blue_u": cv2.CAP_PROP_WHITE_BALANCE_BLUE_U, "temperature": cv2.CAP_PROP_TEMPERATURE}
+        for control in facts.wb:
+            if control == "auto_wb":
+                take("auto_wb", props[control], 0)
+            else:
+                take("white_balance_k", props[control], s.white_balance_k, tol=1.0)
 
     def _apply_exposure(self, s: CameraSettings, take: Callable[..., None], notes: list[str]) -> None:
         """Auto exposure and exposure in the values this backend takes (see camera_backends);
@@ -368,7 +407,10 @@ class OpenCVCamera:
                 return
             raise CameraError(f"{self.name}: backend {self._backend_name()} takes exposure values mbrig does not "
                               "know: use --backend v4l2, msmf or dshow, or turn auto exposure on")
-        take("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, auto)
+        if s.auto_exposure or cb.facts_for(kind).manual_auto_exposure:
+            take("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE, auto)
+        else:  # MSMF writes CAP_PROP_AUTO_EXPOSURE's value as the exposure (0: 2^0 = 1 s); the exposure sets manual
+            notes.append(f"auto exposure not sent to {self._backend_name()}: setting the exposure turns it off there")
         if s.auto_exposure or s.exposure is None:
             return
         exposure = s.exposure
@@ -407,17 +449,20 @@ class OpenCVCamera:
             "fourcc": fourcc_to_str(self._get(cv2.CAP_PROP_FOURCC)),
         }
         if self.kind == "device":
+            kind = cb.backend_kind(self._backend_name())
+            wb_prop = {"dshow": cv2.CAP_PROP_WHITE_BALANCE_BLUE_U, "msmf": cv2.CAP_PROP_TEMPERATURE}.get(
+                kind, cv2.CAP_PROP_WB_TEMPERATURE)
             for key, prop in (
                 ("buffer_size", cv2.CAP_PROP_BUFFERSIZE),
                 ("auto_exposure", cv2.CAP_PROP_AUTO_EXPOSURE),
                 ("exposure", cv2.CAP_PROP_EXPOSURE),
                 ("gain", cv2.CAP_PROP_GAIN),
                 ("auto_wb", cv2.CAP_PROP_AUTO_WB),
-                ("white_balance_k", cv2.CAP_PROP_WB_TEMPERATURE),
+                ("white_balance_k", wb_prop),
                 ("autofocus", cv2.CAP_PROP_AUTOFOCUS),
                 ("focus", cv2.CAP_PROP_FOCUS),
             ):
-                out[key] = self._get(prop)
+                out[key] = cb.normalise_readback(kind, key, self._get(prop))
         else:
             out["frame_count"] = int(self._get(cv2.CAP_PROP_FRAME_COUNT))
         return out
@@ -438,9 +483,3 @@ class OpenCVCamera:
             raise CameraError(f"exposure must be positive (V4L2 units of 100 us), got {s.exposure}")
         if s.buffer_size < 0:
             raise CameraError(f"buffer_size must be >= 0, got {s.buffer_size}")
-
-
-def default_fourcc(width: int, height: int) -> str:
-    """MJPG for 720p and above (YUYV cannot carry it at 30 fps over USB 2), YUYV below."""
-    return "MJPG" if width * height >= 1280 * 720 else "YUYV"
-

@@ -12,10 +12,15 @@ anything is sent (:class:`OutOfRange`); moves are refused until the stage is hom
 logged and checked), a lost reference (WR after homing: a power cycle) is a
 :class:`StageReferenceLost`, a fault that stays is a :class:`StageFault`; Ctrl-C or any
 exception while waiting for a move sends ``stop``; any ``F*`` flag (known or not), WL or NI
-at the end of a move raises :class:`StageFault` naming the flag and what to do. A reply
-timeout retries idempotent queries (``get``, the empty status command, ``warnings``) and never
-a move. Every position is approached from above (overshoot, then back down) so that
-backlash does not depend on where the carriage came from.
+at the end of a move raises :class:`StageFault` naming the flag and what to do (the NI of a
+stop the driver sent itself, to start a new move, is cleared first). A reply timeout retries
+idempotent queries (``get``, the empty status command, ``warnings``) and never a move; ``RJ ...
+AGAIN`` resends any command a few times. Every position is approached from above (overshoot,
+then back down) so that backlash does not depend on where the carriage came from, the first
+target after a ``home`` included. A reply that should be a number and is not (``NA``) is a
+:class:`StageError` naming the command and the setting. On open, limit.max x the profile's
+microstep must be the profile's travel, and the knob and checksum settings' originals are
+recorded outside the session before they are changed (:mod:`mbrig.capture.zaber_nvstate`).
 
 The line itself (message IDs, reply matching, alerts, continuations, retries, a dropped line)
 is :class:`mbrig.capture.zaber_link.ZaberLink`; the stage profiles (units) are in
@@ -27,17 +32,19 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 
 from mbrig.capture import zaber_flags as zf
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.errors import (OutOfRange, StageError, StageFault, StageNotHomed, StageReferenceLost, StageRejected,
-                                  StageTimeout)
+from mbrig.capture.errors import OutOfRange, StageError, StageFault, StageNotHomed, StageRejected, StageTimeout
 from mbrig.capture.stage import StageIdentity, StageLimits
-from mbrig.capture.zaber_identify import AXIS_SETTINGS, DEVICE_SETTINGS, get_settings, resolve_profile
 from mbrig.capture.zaber_base import ZaberAxisBase, fmt_mm
+from mbrig.capture.zaber_identify import (AXIS_SETTINGS, DEVICE_SETTINGS, check_microstep, get_settings, parse_int,
+                                          resolve_profile)
 from mbrig.capture.zaber_link import ZaberLink
+from mbrig.capture.zaber_nvstate import ChangedSettings, leftover_records, restore_record
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 from mbrig.errors import UsageError
 
@@ -70,12 +77,17 @@ class ZaberStage(ZaberAxisBase):
     ``profile``: None (default) picks the profile from the device ID and refuses an unknown
     one; a profile given here is used whatever the device ID says. ``approach_mm``: the
     one-sided approach's overshoot (None: the profile's; 0: move straight to each target).
-    ``knob_off``: disable the knob while the port is open (restored on close)."""
+    ``knob_off``: disable the knob while the port is open (restored on close). The original values
+    of what open() changes are recorded outside the session first (:mod:`mbrig.capture.zaber_nvstate`);
+    ``restore_leftovers``: put back what an mbrig that did not close cleanly left changed (default;
+    False leaves it to :meth:`restore_settings`). limit.max x the profile's microstep must be the
+    profile's travel (1 %), or open() refuses (:class:`StageMicrostepMismatch`)."""
 
     def __init__(self, url: str, profile: StageProfile | None = None, soft_limits_mm: tuple[float, float] | None = None,
                  allow_unhomed: bool = False, device: int = 1, axis: int = 1, reply_timeout_s: float = 0.5,
                  time_scale: float = 1.0, retries: int = 2, baudrate: int = 115200, reply_checksums: bool = True,
-                 poll_interval_s: float = 0.01, approach_mm: float | None = None, knob_off: bool = True) -> None:
+                 poll_interval_s: float = 0.01, approach_mm: float | None = None, knob_off: bool = True,
+                 restore_leftovers: bool = True) -> None:
         if not 1 <= device <= 99:
             raise UsageError(f"stage device address {device} must be 1-99")
         if not 1 <= axis <= 9:
@@ -101,6 +113,8 @@ class ZaberStage(ZaberAxisBase):
         self.reply_checksums = reply_checksums
         self.poll_interval_s = poll_interval_s
         self.knob_off = knob_off
+        self.restore_leftovers = restore_leftovers
+        self.restored: list[str] = []  # what open() put back for a process that did not close cleanly
         self._approach_mm = approach_mm
         self._link = ZaberLink(url, device=device, reply_timeout_s=reply_timeout_s, retries=retries, baudrate=baudrate)
         self._identity: StageIdentity | None = None
@@ -109,7 +123,7 @@ class ZaberStage(ZaberAxisBase):
         self._homed = False
         self._pending: _PendingMove | None = None
         self._last_dir = 0  # direction of the last completed motion: -1 toward home, +1 away, 0 unknown
-        self._restore: list[tuple[str, str, int]] = []  # (setting, value, axis) to put back on close
+        self._changed: ChangedSettings | None = None  # what open() changed, put back on close
 
     def _set_units(self, profile: StageProfile) -> None:
         self._ustep_mm = profile.microstep_mm
@@ -133,16 +147,22 @@ class ZaberStage(ZaberAxisBase):
 
     def close(self) -> None:
         """Put back what open() changed (knob, ``comm.checksum``) and release the port (a move
-        in progress goes on; use stop() first to halt it)."""
-        restore, self._restore = self._restore, []
-        if self._link.is_open and not self._link.broken:
-            for name, value, axis in reversed(restore):
-                try:
-                    self.command(f"set {name} {value}", axis=axis)
-                except StageError as exc:
-                    log.warning("could not restore %s %s on the stage on %s: %s", name, value, self.url, exc)
-                    break
+        in progress goes on; use stop() first to halt it). What cannot be put back stays in its
+        record, for the next open or ``mbrig stage restore-settings``."""
+        changed, self._changed = self._changed, None
+        if changed is not None:
+            changed.restore(self._put if self._link.is_open and not self._link.broken else None)
         self._link.close()
+
+    def restore_settings(self, include_running: bool = True) -> list[str]:
+        """Put back the settings that records of other mbrig processes say they changed on this
+        device (``include_running``: also those whose process still seems to run); one line per
+        setting restored."""
+        self.identity  # noqa: B018 - raises when not open
+        done: list[str] = []
+        for path, changes in leftover_records(self.identity.serial, include_running=include_running):
+            done += restore_record(path, changes, self._get, self._put, self.url)
+        return done
 
     def __enter__(self) -> "ZaberStage":
         return self.open()
@@ -206,95 +226,79 @@ class ZaberStage(ZaberAxisBase):
             return None
 
     def _identify(self) -> None:
+        try:
+            serial = self.get_int("system.serial", axis=0)
+        except StageRejected:
+            serial = 0  # a device without a serial: its record is keyed 0
+        if self.restore_leftovers:  # before reading anything as "the original"
+            for path, changes in leftover_records(serial):
+                self.restored += restore_record(path, changes, self._get, self._put, self.url)
+        self._changed = ChangedSettings(serial, self.url)
         if self.reply_checksums:
-            self._set_and_remember("comm.checksum", "1", axis=0)
+            self._changed.change(self._get, self._put, "comm.checksum", "1", axis=0)
         names: dict[str, str] = {}
         dev = get_settings(self._cmd, DEVICE_SETTINGS, 0, self.url, names)
         ax = get_settings(self._cmd, AXIS_SETTINGS, self.axis, self.url, names)
+        num = self._number_reader(names)
         firmware = f"{dev['version']}" + (f" build {dev['version.build']}" if dev.get("version.build") else "")
-        device_id = int(dev["device.id"] or 0)
+        device_id = num(dev, "device.id", 0)
         self.profile, name = resolve_profile(device_id, self.profile, self.profile_explicit, self.url, firmware)
-        resolution = int(ax.get("resolution") or self.profile.default_resolution)
+        resolution = num(ax, "resolution", self.profile.default_resolution)
+        if resolution <= 0:
+            raise StageError(f"the stage on {self.url} reports resolution {resolution}: set it to "
+                             f"{self.profile.default_resolution} (Zaber Launcher), then retry")
+        self._dev_limits_steps = (num(ax, "limit.min", 0), num(ax, "limit.max", 0))
+        check_microstep(self.profile, self._dev_limits_steps[1], resolution, self.url)
         self._ustep_mm = self.profile.microstep_mm_at(resolution)
-        self._dev_limits_steps = (int(ax["limit.min"] or 0), int(ax["limit.max"] or 0))
-        self._vmax_steps = zp.data_to_speed(int(ax["maxspeed"] or 1))
-        self._amax_steps = zp.data_to_accel(int(ax["accel"] or 1))
-        approach = ax.get("limit.approach.maxspeed")
-        self._approach_steps_s = zp.data_to_speed(int(approach)) if approach and int(approach) > 0 else None
-        travel = self._dev_limits_steps[1] * self._ustep_mm
-        if abs(travel - self.profile.travel_mm) > 0.01 * self.profile.travel_mm:
-            log.warning("stage on %s reports %.1f mm of travel, profile %s says %.1f mm: check the profile",
-                        self.url, travel, self.profile.name, self.profile.travel_mm)
+        self._vmax_steps = zp.data_to_speed(num(ax, "maxspeed", 1))
+        self._amax_steps = zp.data_to_accel(num(ax, "accel", 1))
+        approach = num(ax, "limit.approach.maxspeed", 0)
+        self._approach_steps_s = zp.data_to_speed(approach) if approach > 0 else None
         if self.knob_off and ax.get("knob.enable") not in (None, "0"):
-            self._set_and_remember("knob.enable", "0", axis=self.axis, old=ax["knob.enable"])
+            self._changed.change(self._get, self._put, "knob.enable", "0", axis=self.axis, old=ax["knob.enable"])
         extra = {k: v for k, v in {**dev, **ax}.items() if v is not None}
-        extra.update(url=self.url, id_setting=names.get("device.id", ""), profile=self.profile.name)
+        extra.update(url=self.url, id_setting=names.get("device.id", ""), profile=self.profile.name,
+                     microstep_source=self.profile.microstep_source)
         self._identity = StageIdentity(
-            device_id=device_id, serial=int(dev.get("system.serial") or 0), firmware=firmware,
-            peripheral_id=int(ax.get("peripheral.id") or 0), peripheral_serial=int(ax.get("peripheral.serial") or 0),
-            name=name, microstep_mm=self._ustep_mm, extra=extra)
+            device_id=device_id, serial=serial, firmware=firmware, peripheral_id=num(ax, "peripheral.id", 0),
+            peripheral_serial=num(ax, "peripheral.serial", 0), name=name, microstep_mm=self._ustep_mm, extra=extra)
         flags = self.warnings()
         self._homed = "WR" not in flags
         self._log_flags(flags, "at open", quiet_all=True)  # a move logs (or raises on) them
         log.info("stage on %s: %s, device %s serial %s firmware %s, %s", self.url, name, device_id,
                  self._identity.serial, firmware, "homed" if self._homed else "not homed")
 
-    def _set_and_remember(self, name: str, value: str, axis: int, old: str | None = None) -> None:
-        """Set ``name`` and remember its old value for close(); a device without it is logged."""
-        try:
-            if old is None:
-                old = self.command(f"get {name}", axis=axis).data
-            if old != value:
-                self.command(f"set {name} {value}", axis=axis)
-                self._restore.append((name, old, axis))
-        except StageRejected:
-            log.info("device on %s does not take %s; left as it is", self.url, name)
+    def _number_reader(self, names: dict[str, str]) -> Callable[[dict[str, str | None], str, int], int]:
+        """``num(values, key, default)``: a setting read at open as an integer (default when the
+        device lacks it), a :class:`StageError` naming it when it is not a number."""
+        def num(values: dict[str, str | None], key: str, default: int) -> int:
+            raw = values.get(key)
+            if raw is None or raw == "":
+                return default
+            setting = names.get(key, key)
+            return parse_int(raw, setting, f"get {setting}", self.url)
+        return num
 
     def _cmd(self, text: str, axis: int) -> zp.Reply:
         return self.command(text, axis=axis)
 
-    # ----- flags and the reference ---------------------------------------------------------------
-    def _check_reference(self, flags: frozenset[str], strict: bool = True) -> None:
-        """WR after homing: the reference is lost (a power cycle). Before homing: not homed
-        (``strict``: raise unless ``allow_unhomed``)."""
-        if "WR" in flags and self._homed:
-            self._homed = False
-            if not self.allow_unhomed:
-                raise StageReferenceLost(
-                    f"stage on {self.url} lost its reference position (WR came back: a power cycle?), so its "
-                    f"position no longer says where the carriage is; nothing was moved: home it "
-                    f"(`mbrig stage home --port {self.url}`), then run the capture again with --resume")
-        if "WR" in flags and strict and not self.allow_unhomed:
-            raise StageNotHomed(f"stage on {self.url} has no reference position (WR: not homed since power-on, or "
-                                f"it lost power): run `mbrig stage home --port {self.url}` first")
-        if "WR" not in flags:
-            self._homed = True
+    def _get(self, text: str, axis: int) -> str:
+        return self.command(text, axis=axis).data
 
-    def _preflight(self, homing: bool = False) -> None:
-        """Before any motion: ``warnings clear`` (what it returns is logged and checked), the
-        reference (WR/WH) and faults that stay after the clear (e.g. FV: the driver is off)."""
-        flags = self.clear_warnings()
-        if not homing:
-            self._check_reference(flags)
-        faults = [f for f in flags if zf.is_fault(f)]
-        if faults:
-            still = sorted((f for f in self.warnings() if zf.is_fault(f)), key=zf.flag_priority)
-            if not still:
-                log.warning("stage on %s: fault %s raised earlier is cleared now", self.url, zf.format_flags(frozenset(faults)))
-            else:
-                flag = still[0]
-                raise StageFault(f"stage on {self.url}: {zf.describe(flag)} ({flag}) stays set, so it cannot move; "
-                                 f"{zf.advice(flag)}", flag=flag)
+    def _put(self, text: str, axis: int) -> str:
+        return self.command(text, axis=axis).data
 
     # ----- motion -------------------------------------------------------------------------------
     def position_mm(self) -> float:
         reply = self.command("get pos")
         if reply.flag == "WR" and self._homed:
             self._check_reference(frozenset({"WR"}), strict=False)
-        return int(reply.data) * self._ustep_mm
+        return parse_int(reply.data, "pos", "get pos", self.url) * self._ustep_mm
 
     def home(self, timeout_s: float | None = None) -> None:
-        """Find the home sensor (position 0) and wait until IDLE there."""
+        """Find the home sensor (position 0) and wait until IDLE there. The direction of the
+        last motion counts as unknown afterwards (a firmware 6 ``home`` backs off from the
+        sensor), so the next target gets the one-sided approach like every other."""
         self.identity  # noqa: B018
         self._preflight(homing=True)
         timeout = timeout_s if timeout_s is not None else self._home_timeout()
@@ -308,7 +312,7 @@ class ZaberStage(ZaberAxisBase):
         it (as the capture engine does), or the carriage stays at the overshoot point."""
         steps = self._check_target(position_mm)
         self._preflight()
-        current = int(self.get_setting("pos"))
+        current = self.get_int("pos")
         via = self._approach_via(current, steps)
         first = steps if via is None else via
         pending = _PendingMove(f"move to {fmt_mm(position_mm)} mm", first, self._move_timeout(abs(first - current)),
@@ -413,6 +417,7 @@ class ZaberStage(ZaberAxisBase):
     def _start_motion(self, text: str, pending: _PendingMove) -> None:
         if self._pending is not None and self.command("").busy:
             self.stop()  # an unwaited move is still going: end it before starting another
+            self._preflight(homing=pending.homing)  # that stop set NI: clear it (and check the rest) first
         self._pending = None
         try:
             self.command(text, idempotent=False)
@@ -441,12 +446,14 @@ class ZaberStage(ZaberAxisBase):
         if pending is not None and pending.homing:
             if "WR" in flags:
                 raise StageNotHomed(f"stage on {self.url} finished homing without a reference (WR): home it again")
-            self._homed, self._last_dir = True, -1
+            # The direction is unknown after a home: firmware 6 ends it moving away from home (its
+            # back-off), so the first target is approached like every later one (issue 30).
+            self._homed, self._last_dir = True, 0
             return None
         self._check_reference(flags, strict=not self.allow_unhomed)
         if pending is None or pending.target_steps is None:
             return None
-        steps = int(self.get_setting("pos"))
+        steps = self.get_int("pos")
         if abs(steps - pending.target_steps) > 1:
             raise StageFault(f"stage on {self.url} stopped at {fmt_mm(steps * self._ustep_mm)} mm, not at the target "
                              f"of {what}, with no fault flag: check the load, then home it again", flag="")

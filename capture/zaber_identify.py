@@ -12,10 +12,12 @@ import logging
 from collections.abc import Callable, Mapping
 
 from mbrig.capture import zaber_protocol as zp
-from mbrig.capture.errors import StageError, StageIdentityMismatch, StageRejected
-from mbrig.capture.zaber_profile import PROFILES, StageProfile, profile_for_device_id
+from mbrig.capture.errors import StageError, StageIdentityMismatch, StageMicrostepMismatch, StageRejected
+from mbrig.capture.zaber_profile import (FULL_STEPS_PER_REV, PROFILES, StageProfile, lead_mm,
+                                         profile_for_device_id)
 
-__all__ = ["DEVICE_SETTINGS", "AXIS_SETTINGS", "REQUIRED", "get_settings", "resolve_profile"]
+__all__ = ["DEVICE_SETTINGS", "AXIS_SETTINGS", "REQUIRED", "get_settings", "resolve_profile", "check_microstep",
+           "parse_int"]
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +44,54 @@ AXIS_SETTINGS: dict[str, tuple[str, ...]] = {
     "knob.enable": ("knob.enable",),
 }
 REQUIRED = ("device.id", "version", "limit.min", "limit.max", "maxspeed", "accel")
+
+
+def parse_int(text: str | None, setting: str, command: str, url: str) -> int:
+    """``text`` as an integer; anything else (``NA``, a word, nothing) is a :class:`StageError`
+    naming the command and the setting."""
+    try:
+        return int(str(text).strip())
+    except ValueError:
+        raise StageError(f"the stage on {url} answered {text!r} to `{command or '(status)'}` for {setting}, not a "
+                         "number: check that the device and --axis are the stage's (mbrig stage info), then "
+                         "power-cycle it if it repeats") from None
+
+
+def check_microstep(profile: StageProfile, limit_max: int, resolution: int, url: str) -> None:
+    """Refuse (:class:`StageMicrostepMismatch`) when ``limit_max`` microsteps of the profile's
+    microstep are not its travel within 1 %: the lead screw is not the one assumed."""
+    if profile.travel_fits(limit_max, resolution):
+        return
+    ustep = profile.microstep_mm_at(resolution)
+    travel = limit_max * ustep
+    if limit_max <= 0:
+        raise StageMicrostepMismatch(f"the stage on {url} reports limit.max {limit_max}: no travel to check the "
+                                     f"{profile.name} profile's microstep against; check the device's limit.max "
+                                     "(Zaber Launcher) and that --axis is the stage's", limit_max=limit_max)
+    implied = _fitting_microstep(profile, limit_max, resolution)
+    flag_value = implied * resolution / profile.default_resolution
+    raise StageMicrostepMismatch(
+        f"the stage on {url} reports limit.max {limit_max}: with the {profile.name} microstep of {ustep * 1e3:.8g} um "
+        f"({profile.microstep_source}) that is {travel:.1f} mm of travel, not {profile.travel_mm:g} mm, so every move "
+        f"would go {profile.travel_mm / travel:.3g}x too far or short; nothing was moved: {profile.travel_mm:g} mm "
+        f"means a microstep of {implied * 1e3:.8g} um, which a {lead_mm(implied, resolution):.6g} mm lead fits "
+        f"({FULL_STEPS_PER_REV} full steps/rev, resolution {resolution}; the profile assumes "
+        f"{lead_mm(ustep, resolution):.6g} mm): check your unit's lead, then give --microstep-mm {flag_value:.10g} "
+        "(or [stage] microstep_mm in the rig config); if limit.max was lowered on purpose, restore it and use "
+        "--soft-limits", limit_max=limit_max, implied_microstep_mm=implied)
+
+
+def _fitting_microstep(profile: StageProfile, limit_max: int, resolution: int) -> float:
+    """The microstep that makes ``limit_max`` the profile's travel: that of a round lead (0.01 mm
+    or 0.001 inch) when one gives exactly ``limit_max`` (a factory limit.max is the travel in
+    whole microsteps, unverified), else travel / limit.max."""
+    implied = profile.implied_microstep_mm(limit_max)
+    lead = lead_mm(implied, resolution)
+    for unit in (0.01, 0.0254):
+        candidate = round(lead / unit) * unit / (resolution * FULL_STEPS_PER_REV)
+        if candidate > 0 and round(profile.travel_mm / candidate) == limit_max:
+            return candidate
+    return implied
 
 
 def get_settings(command: Command, wanted: Mapping[str, tuple[str, ...]], axis: int, url: str,

@@ -12,7 +12,7 @@ and that ID. ``!`` alerts are collected in :attr:`ZaberLink.alerts` and ``#`` in
 never taken for a reply; a reply whose data ends in ``\\`` is joined with its ``#.. cont``
 lines; line noise is skipped (parsing starts again at the next ``@``, ``#`` or ``!``). A reply
 timeout retries idempotent queries (``get``, the empty status command, ``warnings``), never a
-move. A dropped line marks the link broken: only :meth:`reopened` (or close and open) helps.
+move; ``RJ ... AGAIN`` (the command was not executed) resends any command a few times. A dropped line marks the link broken: only :meth:`reopened` (or close and open) helps.
 
 A ``socket://`` bridge serves one client at a time: when another client holds it, a bridge such
 as ser2net answers ``Port already in use`` and closes the connection. That line, or a connection
@@ -44,7 +44,7 @@ except ImportError:  # Windows
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.errors import StageConnectionError, StageError, StagePortBusy, StageRejected, StageTimeout
 
-__all__ = ["ZaberLink", "IDEMPOTENT_PREFIXES", "parse_resync"]
+__all__ = ["ZaberLink", "IDEMPOTENT_PREFIXES", "AGAIN_BACKOFF_S", "parse_resync"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,8 @@ _BRIDGE_BUSY = "already in use"  # ser2net's "Port already in use" to a client o
 #: OSError: a pty whose far end closed raises it from ``flush()`` (tcdrain: EIO).
 _PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, _TermiosError)
 _PORT_TIMEOUT_S = 0.02  # each read() waits at most this long; the reply deadline bounds the loop
+#: The first pause before a command answered ``RJ ... AGAIN`` is sent again (doubled each time).
+AGAIN_BACKOFF_S = 0.02
 
 
 class _SocketPort(_PyserialSocket):
@@ -85,6 +87,7 @@ class ZaberLink:
         self.device = device
         self.reply_timeout_s = float(reply_timeout_s)
         self.retries = int(retries)
+        self.again_retries = 4  # resends of a command answered RJ AGAIN
         self.baudrate = baudrate
         self.alerts: collections.deque[zp.Alert] = collections.deque(maxlen=100)
         self._port: serial.SerialBase | None = None
@@ -175,13 +178,23 @@ class ZaberLink:
 
     # ----- commands -----------------------------------------------------------------------------
     def command(self, text: str, axis: int, idempotent: bool | None = None) -> zp.Reply:
-        """Send one command, return its (joined) reply; ``RJ`` raises :class:`StageRejected`."""
-        reply, _ = self.exchange(text, axis=axis, idempotent=idempotent)
-        if not reply.ok:
+        """Send one command, return its (joined) reply; ``RJ`` raises :class:`StageRejected`.
+        ``RJ ... AGAIN`` (not executed, may be resent) is resent up to :attr:`again_retries`
+        times after a short, growing pause, each logged."""
+        for attempt in range(self.again_retries + 1):
+            reply, _ = self.exchange(text, axis=axis, idempotent=idempotent)
             reason = reply.data.split()[0] if reply.data else "?"
-            advice = zp.REJECT_ADVICE.get(reason, "see the Zaber ASCII manual")
-            raise StageRejected(f"stage on {self.url} rejected `{text or '(status)'}`: {reason}: {advice}", reason=reason)
-        return reply
+            if reply.ok:
+                return reply
+            if reason not in zp.RESENDABLE or attempt == self.again_retries:
+                break
+            pause = AGAIN_BACKOFF_S * 2 ** attempt
+            log.info("stage on %s answered %s to `%s` (not executed): sending it again in %.2f s (%d of %d)",
+                     self.url, reason, text or "(status)", pause, attempt + 1, self.again_retries)
+            time.sleep(pause)
+        tries = f" {attempt + 1} times" if attempt else ""
+        raise StageRejected(f"stage on {self.url} rejected `{text or '(status)'}`{tries}: {reason}: "
+                            f"{zp.reject_advice(reason)}", reason=reason)
 
     def exchange(self, text: str, axis: int, idempotent: bool | None = None,
                  collect_info: bool = False) -> tuple[zp.Reply, list[str]]:

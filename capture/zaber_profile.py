@@ -9,7 +9,20 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["StageProfile", "A_LSQ600D", "PROFILES", "profile_by_name", "profile_for_device_id"]
+__all__ = ["StageProfile", "A_LSQ600D", "PROFILES", "FULL_STEPS_PER_REV", "TRAVEL_TOLERANCE", "profile_by_name",
+           "profile_for_device_id", "lead_mm"]
+
+#: Full steps per motor revolution the lead arithmetic assumes (a 1.8 degree stepper; unverified
+#: for each Zaber stage: docs/stage.md).
+FULL_STEPS_PER_REV = 200
+#: limit.max x microstep must be within this fraction of the profile's travel.
+TRAVEL_TOLERANCE = 0.01
+
+
+def lead_mm(microstep_mm: float, resolution: int) -> float:
+    """The lead screw (mm per revolution) a microstep implies at ``resolution`` microsteps per
+    full step and :data:`FULL_STEPS_PER_REV` full steps per revolution."""
+    return microstep_mm * resolution * FULL_STEPS_PER_REV
 
 
 @dataclass(frozen=True)
@@ -33,6 +46,8 @@ class StageProfile:
     device_ids: tuple[int, ...] = ()
     #: One-sided approach: overshoot past the target by this much, then come back (mm).
     approach_overshoot_mm: float = 0.5
+    #: Where ``microstep_mm`` came from (``mbrig stage info`` prints it).
+    microstep_source: str = "profile (catalogue value, unverified)"
 
     def __post_init__(self) -> None:
         if not self.travel_mm > 0 or not self.microstep_mm > 0 or self.default_resolution <= 0:
@@ -50,9 +65,32 @@ class StageProfile:
         res = self.default_resolution if resolution is None else resolution
         return int(round(self.travel_mm / self.microstep_mm_at(res)))
 
-    def with_microstep(self, microstep_mm: float) -> "StageProfile":
-        """The same model with a measured/overridden microstep size (mm at default resolution)."""
-        return dataclasses.replace(self, microstep_mm=float(microstep_mm))
+    def with_microstep(self, microstep_mm: float, source: str = "given (--microstep-mm or the rig config)"
+                       ) -> "StageProfile":
+        """The same model with a measured/overridden microstep size (mm at default resolution);
+        ``source`` says where it came from."""
+        return dataclasses.replace(self, microstep_mm=float(microstep_mm), microstep_source=source)
+
+    def with_lead(self, lead: float) -> "StageProfile":
+        """The same model with a lead screw of ``lead`` mm per revolution (microstep = lead /
+        (:data:`FULL_STEPS_PER_REV` x ``default_resolution``); the travel stays)."""
+        if not lead > 0:
+            raise ValueError(f"lead {lead!r} mm must be > 0")
+        return self.with_microstep(lead / (FULL_STEPS_PER_REV * self.default_resolution),
+                                   source=f"a {lead:g} mm lead ({FULL_STEPS_PER_REV} steps/rev x {self.default_resolution})")
+
+    def implied_microstep_mm(self, limit_max: int) -> float:
+        """The microstep (mm, at the device's resolution) for which ``limit_max`` microsteps are
+        this model's travel."""
+        if limit_max <= 0:
+            raise ValueError(f"limit.max {limit_max} must be > 0")
+        return self.travel_mm / limit_max
+
+    def travel_fits(self, limit_max: int, resolution: int) -> bool:
+        """``limit_max`` microsteps of this profile's microstep at ``resolution`` are its travel
+        within :data:`TRAVEL_TOLERANCE`."""
+        travel = limit_max * self.microstep_mm_at(resolution)
+        return abs(travel - self.travel_mm) <= TRAVEL_TOLERANCE * self.travel_mm
 
 
 # Zaber A-LSQ600D: 600 mm travel, 6.35 mm lead screw ("D"), 200 full steps/rev, 64 microsteps

@@ -48,6 +48,8 @@ __all__ = [
     "flag_priority",
     "highest_flag",
     "REJECT_ADVICE",
+    "RESENDABLE",
+    "reject_advice",
     "SPEED_UNIT",
     "ACCEL_UNIT",
     "speed_to_data",
@@ -60,18 +62,42 @@ __all__ = [
 SPEED_UNIT = 1.6384  # maxspeed data per (microstep/s)
 ACCEL_UNIT = 1.6384 / 10000.0  # accel data per (microstep/s^2)
 
+#: reason -> what it means and what to do (the reasons: Zaber's firmware 7 protocol manual, as
+#: issue 30 lists them, and an open-source client's rejection table; the advice is mbrig's and the
+#: meanings marked "unverified" in docs/stage.md are read from the reason's name).
 REJECT_ADVICE: dict[str, str] = {
+    "AGAIN": "the device could not take the command just now and did not execute it; it may be resent "
+             "(mbrig resends it a few times)",
     "BADDATA": "a value is out of range or malformed (check the target against the stage limits)",
     "BADCOMMAND": "the device does not know this command or setting (check the firmware version)",
     "BADAXIS": "the axis number does not exist on this device (check --axis)",
     "DEVICEONLY": "this command or setting is device-scope: send it to axis 0",
+    "AXISONLY": "this command or setting is axis-scope: send it to an axis (check --axis)",
     "BADMESSAGEID": "the message ID is not 00-99",
-    "AGAIN": "the device is busy with a setting update; retry",
+    "BADSPLIT": "a command split over several packets was malformed: send it in one line",
+    "DRIVERDISABLED": "the motor driver is off (flag FO or FD), so nothing can move: check the power supply, "
+                      "enable the driver (`driver enable`) or power-cycle the stage, then home it",
+    "INACTIVE": "the axis has no active peripheral (no stage connected, or a new one not yet activated): check "
+                "the stage cable, then activate it (`activate`, or Zaber Launcher)",
+    "NOTSUPPORTED": "this device or firmware does not support the command or setting here: check the product's "
+                    "protocol manual and the firmware version",
+    "REMOTE": "the axis is under remote control by another device or controller, which refuses this command: "
+              "release it there, then retry",
     "FULL": "the device's command buffer is full; retry",
-    "PARKED": "the axis is parked: unpark it first",
+    "PARKED": "the axis is parked: unpark it first (`tools parking unpark`)",
     "STATUSBUSY": "the axis is busy: wait for IDLE first",
-    "NOACCESS": "the setting needs a higher access level",
+    "NOACCESS": "the setting needs a higher access level (`system.access`)",
+    "LOCKSTEP": "the axis is in a lockstep group: command the group, or disable lockstep",
+    "BRAKECLOSED": "the brake is closed: open it first",
+    "SYSTEMERROR": "the device reports a system error (flag FF): power-cycle it and contact Zaber if it repeats",
 }
+#: Rejections after which the same command may simply be sent again.
+RESENDABLE = frozenset({"AGAIN"})
+
+
+def reject_advice(reason: str) -> str:
+    """What ``RJ ... reason`` means and what to do (any reason, known to the table or not)."""
+    return REJECT_ADVICE.get(reason, "see the Zaber ASCII protocol manual for this reason")
 
 
 class ParseError(ValueError):

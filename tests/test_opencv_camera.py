@@ -3,12 +3,17 @@ sequences, and the control sequence against an emulated UVC LifeCam (no webcam e
 
 from __future__ import annotations
 
+import time
+
 import cv2
 import numpy as np
 import pytest
 
 from mbrig.capture.camera import CameraSettings, grab_average
 from mbrig.capture.errors import CameraError
+from mbrig.capture.plan import CapturePlan
+from mbrig.capture.session_run import open_scene_session
+from mbrig.formats.session import SessionFolder
 from mbrig.capture.opencv_camera import (
     LIFECAM_EXPOSURES,
     OpenCVCamera,
@@ -137,6 +142,9 @@ class EmulatedLifeCam:
     It behaves as the real one does: a mode list per pixel format (YUYV only up to 640x480,
     so the size must follow the FOURCC), exposure rounded to the values it honours, white
     balance temperature and focus ignored while their automatic modes are on, buffer of 4.
+    A frame size is applied only once both width and height have been set, as OpenCV's V4L2
+    backend does (cap_v4l.cpp, icvSetFrameSize: "two subsequent calls setting WIDTH and HEIGHT
+    will change the video size"); until then the old size reads back.
     It records every set() so the order can be checked. ``frames=0`` delivers nothing.
     """
 
@@ -146,6 +154,7 @@ class EmulatedLifeCam:
         self.source, self.api = source, api
         self.calls: list[tuple[int, float]] = []
         self.fourcc, self.w, self.h = "YUYV", 640, 480
+        self.width_set = self.height_set = 0  # V4L2: a size set on one side only, waiting for the other
         self.props = {
             cv2.CAP_PROP_FPS: 30.0,
             cv2.CAP_PROP_BUFFERSIZE: 4.0,
@@ -175,10 +184,14 @@ class EmulatedLifeCam:
                 self.w, self.h = self.MODES[self.fourcc][0]
             return True
         if prop in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT):
-            w = int(value) if prop == cv2.CAP_PROP_FRAME_WIDTH else self.w
-            h = int(value) if prop == cv2.CAP_PROP_FRAME_HEIGHT else self.h
-            fits = [m for m in self.MODES[self.fourcc] if m[0] >= w and m[1] >= h]
-            self.w, self.h = min(fits) if fits else self.MODES[self.fourcc][0]
+            if prop == cv2.CAP_PROP_FRAME_WIDTH:
+                self.width_set = int(value)
+            else:
+                self.height_set = int(value)
+            if self.width_set <= 0 or self.height_set <= 0:
+                return True  # nothing changes until the other side is set
+            w, h, self.width_set, self.height_set = self.width_set, self.height_set, 0, 0
+            self.w, self.h = self._mode(self.fourcc, w, h)
             return True
         if prop in self.ignores:
             return True
@@ -190,6 +203,11 @@ class EmulatedLifeCam:
             return False
         self.props[prop] = float(value)
         return True
+
+    def _mode(self, fourcc, w, h):
+        """The mode a driver picks for w x h in ``fourcc``: the smallest that holds it, else its first."""
+        fits = [m for m in self.MODES[fourcc] if m[0] >= w and m[1] >= h]
+        return min(fits) if fits else self.MODES[fourcc][0]
 
     def get(self, prop):
         if prop == cv2.CAP_PROP_FOURCC:
@@ -275,17 +293,47 @@ def test_camera_that_delivers_no_frames_raises_clear_error():
 
 
 class EmulatedMsmfCam(EmulatedLifeCam):
-    """The same camera through Media Foundation: auto exposure 0/1, exposure in log2 seconds."""
+    """The same camera through Media Foundation, as OpenCV's cap_msmf.cpp presents it: FOURCC
+    picks the output conversion (BGR3, RGB3, GREY, YUYV; anything else is refused), each size
+    side applies at once, CAP_PROP_AUTO_EXPOSURE writes its value as the exposure, the exposure,
+    focus and temperature read back the control's default, AUTO_WB and WB_TEMPERATURE do not
+    exist, CAP_PROP_BUFFERSIZE is unsupported and reads 1 (the audio base index)."""
+
+    OUTPUTS = ("BGR3", "RGB3", "GREY", "YUYV")
+    DEFAULTS = {cv2.CAP_PROP_EXPOSURE: -5.0, cv2.CAP_PROP_FOCUS: 10.0, cv2.CAP_PROP_TEMPERATURE: 5000.0}
 
     def getBackendName(self):
         return "MSMF"
 
     def set(self, prop, value):
-        if prop == cv2.CAP_PROP_EXPOSURE:
-            self.calls.append((prop, value))
-            self.props[prop] = float(round(value))
+        self.calls.append((prop, value))
+        if prop == cv2.CAP_PROP_FOURCC:
+            return fourcc_to_str(value) in self.OUTPUTS
+        if prop in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT):
+            w = int(value) if prop == cv2.CAP_PROP_FRAME_WIDTH else self.w
+            h = int(value) if prop == cv2.CAP_PROP_FRAME_HEIGHT else self.h
+            self.fourcc = "MJPG" if (w, h) not in self.MODES["YUYV"] else self.fourcc
+            self.w, self.h = self._mode(self.fourcc, w, h)
             return True
+        if prop == cv2.CAP_PROP_AUTO_EXPOSURE:  # writeComplexProperty(CameraControl_Exposure, value, flag)
+            self.props[cv2.CAP_PROP_EXPOSURE] = float(value)
+            self.props[prop] = float(value != 0)
+            return True
+        if prop in (cv2.CAP_PROP_EXPOSURE, cv2.CAP_PROP_FOCUS, cv2.CAP_PROP_TEMPERATURE):
+            self.props[prop] = float(round(value))  # manual flag: the automatic mode goes off
+            return True
+        if prop in (cv2.CAP_PROP_AUTO_WB, cv2.CAP_PROP_WB_TEMPERATURE, cv2.CAP_PROP_BUFFERSIZE):
+            return False
         return super().set(prop, value)
+
+    def get(self, prop):
+        if prop in self.DEFAULTS:
+            return self.DEFAULTS[prop]
+        if prop == cv2.CAP_PROP_BUFFERSIZE:
+            return 1.0
+        if prop in (cv2.CAP_PROP_AUTO_WB, cv2.CAP_PROP_WB_TEMPERATURE):
+            return -1.0
+        return super().get(prop)
 
 
 def test_controls_are_backend_aware_on_msmf():
@@ -296,12 +344,170 @@ def test_controls_are_backend_aware_on_msmf():
         return made[-1]
 
     with OpenCVCamera(0, capture_factory=factory) as cam:
-        rec = cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV", exposure=156))
+        rec = cam.configure(CameraSettings(width=1280, height=720, fourcc="MJPG", exposure=156, white_balance_k=4500,
+                                           focus=0))
+        assert cam.buffer_size == 3  # the source reader's queue, not the 1 CAP_PROP_BUFFERSIZE reads by accident
     calls = dict(made[0].calls)
-    assert calls[cv2.CAP_PROP_AUTO_EXPOSURE] == 0  # manual on MSMF (any non-zero value is auto there)
-    assert calls[cv2.CAP_PROP_EXPOSURE] == -6  # 15.6 ms = 2^-6 s
+    assert cv2.CAP_PROP_FOURCC not in calls  # MJPG is not an output conversion: not asked
+    assert cv2.CAP_PROP_AUTO_EXPOSURE not in calls  # it would write 0 as the exposure: 2^0 = 1 s
+    assert calls[cv2.CAP_PROP_EXPOSURE] == -6  # 15.6 ms = 2^-6 s, sent with the manual flag
+    assert made[0].props[cv2.CAP_PROP_EXPOSURE] == -6
+    assert calls[cv2.CAP_PROP_TEMPERATURE] == 4500  # white balance locked with MSMF's own control
     assert rec["backend"] == "MSMF" and any("log2 seconds" in n for n in rec["notes"]), rec["notes"]
-    assert rec["warnings"] == [], rec["warnings"]
+    assert any("fourcc MJPG not asked" in n for n in rec["notes"]), rec["notes"]
+    assert rec["warnings"] == [], rec["warnings"]  # the default read-backs are not taken for what was set
+    assert {"exposure", "focus", "white_balance_k", "autofocus"} <= set(rec["unverified"]), rec["unverified"]
+    assert (rec["readback"]["width"], rec["readback"]["height"]) == (1280, 720)
+    assert rec["buffer"]["frames_held"] == 3 and rec["buffer"]["reported_by"] == "mbrig table"
+
+
+class EmulatedDshowCam(EmulatedLifeCam):
+    """The camera through DirectShow, as cap_dshow.cpp presents it: width and height wait for
+    each other, then the device is set up again with the pending FOURCC (none: the first format
+    that has the size, here YUYV: this LifeCam has YUYV 1280x720 at a low rate), FOURCC alone
+    re-runs the setup at the current size; AUTO_EXPOSURE and BUFFERSIZE read -1, AUTOFOCUS and
+    AUTO_WB read the control's flags (1 auto, 2 manual), white balance is WHITE_BALANCE_BLUE_U in
+    kelvin, WB_TEMPERATURE does not exist. Frames come at ``fps`` from a clock; ``grab()`` only
+    says the device is there, ``read()`` gives the latest frame (its index in every pixel)."""
+
+    MODES = {"YUYV": [(1280, 720), (640, 480), (320, 240)], "MJPG": [(1280, 720), (640, 480), (320, 240)]}
+
+    def __init__(self, source, api, fps: float = 500.0, **kw):
+        super().__init__(source, api, **kw)
+        self.pending = {"w": -1, "h": -1, "fourcc": -1}
+        self.props[cv2.CAP_PROP_FPS] = fps
+        self.wb_flags, self.af_flags = 1, 1
+        self.t0 = time.monotonic()
+
+    def getBackendName(self):
+        return "DSHOW"
+
+    def frame_index(self) -> int:
+        return int((time.monotonic() - self.t0) * self.props[cv2.CAP_PROP_FPS])
+
+    def _setup(self):
+        fourcc = fourcc_to_str(self.pending["fourcc"]) if self.pending["fourcc"] != -1 else None
+        w, h = self.pending["w"], self.pending["h"]
+        if fourcc is None:
+            fourcc = next((f for f in ("YUYV", "MJPG") if (w, h) in self.MODES[f]), "YUYV")
+        self.fourcc, (self.w, self.h) = fourcc, self._mode(fourcc, w, h)
+        self.pending = {"w": -1, "h": -1, "fourcc": -1}
+
+    def set(self, prop, value):
+        self.calls.append((prop, value))
+        if prop in (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FOURCC):
+            if prop == cv2.CAP_PROP_FOURCC:
+                self.pending.update(fourcc=int(value), w=self.w, h=self.h)
+            else:
+                self.pending["w" if prop == cv2.CAP_PROP_FRAME_WIDTH else "h"] = int(value)
+            if self.pending["w"] > 0 and self.pending["h"] > 0:
+                self._setup()
+            return True
+        if prop == cv2.CAP_PROP_AUTO_WB:
+            self.wb_flags = 1 if round(value) == 1 else 2
+            return True
+        if prop == cv2.CAP_PROP_WHITE_BALANCE_BLUE_U:
+            self.wb_flags, self.props[prop] = 2, float(value)
+            return True
+        if prop == cv2.CAP_PROP_AUTOFOCUS:
+            self.af_flags = 1 if round(value) == 1 else 2
+            return True
+        if prop in (cv2.CAP_PROP_FOCUS, cv2.CAP_PROP_EXPOSURE):  # IAMCameraControl values (exposure: log2 s)
+            self.props[prop] = float(round(value))
+            return True
+        if prop in (cv2.CAP_PROP_WB_TEMPERATURE, cv2.CAP_PROP_BUFFERSIZE):
+            return False
+        return super().set(prop, value)
+
+    def get(self, prop):
+        if prop in (cv2.CAP_PROP_AUTO_EXPOSURE, cv2.CAP_PROP_BUFFERSIZE, cv2.CAP_PROP_WB_TEMPERATURE):
+            return -1.0
+        if prop == cv2.CAP_PROP_AUTO_WB:
+            return 1.0 if self.wb_flags == 1 else 0.0
+        if prop == cv2.CAP_PROP_AUTOFOCUS:
+            return float(self.af_flags)
+        if prop == cv2.CAP_PROP_WHITE_BALANCE_BLUE_U:
+            return self.props.get(prop, 6500.0)
+        return super().get(prop)
+
+    def read(self):
+        return True, np.full((self.h, self.w, 3), self.frame_index() % 256, np.uint8)
+
+    def grab(self):
+        return True  # does not take a frame
+
+
+def _dshow(**kw):
+    made = []
+
+    def factory(source, api):
+        made.append(EmulatedDshowCam(source, api, **kw))
+        return made[-1]
+
+    return factory, made
+
+
+def test_dshow_sets_fourcc_after_the_size_and_compares_the_final_fourcc():
+    # the emulation is faithful: FOURCC first, then the size, loses MJPG (OpenCV issues 5847, 9084)
+    dev = EmulatedDshowCam(0, cv2.CAP_DSHOW)
+    for prop, value in ((cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG")), (cv2.CAP_PROP_FRAME_WIDTH, 1280),
+                        (cv2.CAP_PROP_FRAME_HEIGHT, 720)):
+        dev.set(prop, value)
+    assert fourcc_to_str(dev.get(cv2.CAP_PROP_FOURCC)) == "YUYV"
+    factory, made = _dshow()
+    with OpenCVCamera(0, capture_factory=factory) as cam:
+        rec = cam.configure(CameraSettings(width=1280, height=720, fourcc="MJPG", exposure=156, white_balance_k=4500,
+                                           focus=0))
+    props = [p for p, _ in made[0].calls]
+    assert props.index(cv2.CAP_PROP_FRAME_HEIGHT) < props.index(cv2.CAP_PROP_FOURCC)
+    rb = rec["readback"]
+    assert (rb["width"], rb["height"], rb["fourcc"]) == (1280, 720, "MJPG")
+    assert rec["warnings"] == [], rec["warnings"]  # AUTO_EXPOSURE's -1 is no false warning now
+    assert rec["unverified"] == ["auto_exposure", "buffer_size"], rec["unverified"]
+    assert dict(made[0].calls)[cv2.CAP_PROP_WHITE_BALANCE_BLUE_U] == 4500 and rb["white_balance_k"] == 4500
+    assert rb["auto_wb"] == 0 and rb["autofocus"] == 0  # the manual flag (2) reads as off
+    assert rec["buffer"] == {"frames_held": 1, "reported_by": "mbrig table", "grab_consumes": False, "flush": "time",
+                             "source": rec["buffer"]["source"]}
+
+
+def test_dshow_flush_reads_for_frame_periods_as_grab_takes_no_frame():
+    factory, made = _dshow(fps=500.0)
+    with OpenCVCamera(0, capture_factory=factory) as cam:
+        cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV"))
+        dev = made[0]
+        start, t = dev.frame_index(), time.monotonic()
+        cam.flush(6)
+        assert time.monotonic() - t >= 6 / 500.0
+        assert int(cam.grab()[0, 0, 0]) >= (start + 6) % 256  # exposed at least 6 frame periods after the move
+
+
+def test_white_balance_that_cannot_be_locked_is_one_warning():
+    class GstCam(EmulatedLifeCam):
+        def getBackendName(self):
+            return "GSTREAMER"
+
+    with OpenCVCamera(0, capture_factory=lambda s, a: GstCam(s, a)) as cam:
+        rec = cam.configure(CameraSettings(width=640, height=480, fourcc="YUYV", auto_exposure=True, exposure=None,
+                                           white_balance_k=4500))
+    assert [w for w in rec["warnings"] if "white balance" in w] == [
+        "white balance cannot be locked on GSTREAMER: mbrig knows no white-balance control there, so auto white "
+        "balance stays on"]
+
+
+def test_v4l2_size_is_read_back_after_both_sides_and_buffer_facts_reach_session_json(tmp_path):
+    dev = EmulatedLifeCam(0, cv2.CAP_V4L2)
+    dev.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
+    dev.set(cv2.CAP_PROP_FRAME_WIDTH, 1280)
+    assert dev.get(cv2.CAP_PROP_FRAME_WIDTH) == 640  # one side alone changes nothing, as on V4L2
+    factory, _ = _lifecam()
+    with OpenCVCamera(0, capture_factory=factory, strict=True) as cam:  # strict: a false warning would raise
+        rec = cam.configure(CameraSettings(width=1280, height=720, fourcc="MJPG"))
+    assert (rec["readback"]["width"], rec["readback"]["height"]) == (1280, 720) and rec["warnings"] == []
+    assert rec["buffer"]["frames_held"] == 1 and rec["buffer"]["flush"] == "frames" and rec["unverified"] == []
+    folder = SessionFolder(tmp_path / "S")
+    open_scene_session(folder, CapturePlan(), rig={"kind": "test"}, camera=rec,
+                       stage={"identity": {}, "limits_mm": [0.0, 600.0]}, resume=False)
+    assert folder.session_info["camera"]["buffer"] == rec["buffer"]
 
 
 def test_lifecam_ladder_only_where_the_range_matches():

@@ -35,9 +35,13 @@ examples:
   mbrig stage move 10 --port socket://127.0.0.1:9550
   mbrig stage pos --port socket://127.0.0.1:9550         # prints: 10.000 mm
   mbrig stage info --port /dev/ttyUSB0
+  mbrig stage restore-settings --port /dev/ttyUSB0   # knob and checksum as they were before a crashed mbrig
+  mbrig stage simulate --pty --lead-mm 25.4          # a stage of another lead (limit.max to match)
 """
 
-_ACTIONS = ("info", "home", "move", "pos", "stop", "estop", "warnings")
+_ACTIONS = ("info", "home", "move", "pos", "stop", "estop", "warnings", "restore-settings")
+_FAULT_NAMES = ("stall, limit, encoder, voltage (FV), driver (FD), drop_reply, delay_reply, bad_checksum, garbage, "
+                "disconnect, again (RJ AGAIN), not_a_number (NA)")
 # `--soft-limits -5,700` (and `move -2`) must read as values, not as options: argparse takes
 # only plain negative numbers for values unless told otherwise.
 _NEGATIVE_VALUES = re.compile(r"^-\d+$|^-\d*\.\d+$|^-[\d.eE+-]*,[-\d.eE+]*$")
@@ -74,9 +78,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     where = sim.add_mutually_exclusive_group(required=True)
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal")
     where.add_argument("--tcp", metavar="HOST:PORT", help="serve on a TCP port (PORT 0: any free one)")
-    sim.add_argument("--faults", default="", help="comma-separated faults armed at start: stall, limit, encoder, "
-                                                  "voltage (FV), driver (FD), drop_reply, delay_reply, bad_checksum, "
-                                                  "garbage, disconnect")
+    sim.add_argument("--faults", default="", help="comma-separated faults armed at start: " + _FAULT_NAMES)
     sim.add_argument("--persistent", action="store_true", help="faults fire every time, not once")
     sim.add_argument("--time-scale", type=float, default=1.0, help="run motion X times faster than real time")
     sim.add_argument("--homed", action="store_true", help="start homed (default: needs `home`, like a real stage)")
@@ -85,6 +87,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--firmware", type=int, choices=(6, 7), default=7,
                      help="answer firmware 7's setting names (device.id, ...) or firmware 6's (deviceid, ...)")
     sim.add_argument("--backlash-mm", type=float, default=0.0, help="model this much backlash (default 0)")
+    sim.add_argument("--lead-mm", type=float, default=None,
+                     help="a stage of this lead screw (mm/rev; limit.max follows, e.g. 25.4; default: the profile's)")
+    sim.add_argument("--home-backoff-mm", type=float, default=0.0,
+                     help="`home` ends this far from the sensor, moving away from it, as firmware 6 does (default 0)")
     sim.add_argument("--stdin-faults", action="store_true",
                      help="arm faults at run time: type fault names, `power_cycle`, a persistent flag (FV, FD, WV, WT) "
                           "or `clear` on stdin, one line each")
@@ -92,7 +98,8 @@ def register(parser: argparse.ArgumentParser) -> None:
 
     helps = {"info": "identify the device and show limits, speed and flags", "home": "home the stage",
              "move": "move to MM (or by MM with --by)", "pos": "print the position in mm",
-             "stop": "decelerate to a stop", "estop": "stop at once", "warnings": "show (or --clear) warning flags"}
+             "stop": "decelerate to a stop", "estop": "stop at once", "warnings": "show (or --clear) warning flags",
+             "restore-settings": "put back the knob and checksum settings an mbrig that did not close cleanly changed"}
     for name in _ACTIONS:
         p = sub.add_parser(name, help=helps[name], description=helps[name].capitalize() + ".",
                            epilog=f"example:\n  mbrig stage {name}{' 10' if name == 'move' else ''} "
@@ -122,12 +129,25 @@ def run(args: argparse.Namespace) -> int:
 def _drive(args: argparse.Namespace) -> int:
     from mbrig.capture.zaber import ZaberStage
 
+    if args.stage_action == "restore-settings":
+        return _restore_settings(args)
     stage = ZaberStage(args.port, profile=_profile(args), soft_limits_mm=args_mod.soft_limits(args, args_mod.rig_config(args)),
                        allow_unhomed=args.allow_unhomed, device=args.device, axis=args.axis,
                        reply_timeout_s=args.reply_timeout, time_scale=args.time_scale,
                        approach_mm=0.0 if getattr(args, "no_wait", False) else args.approach_mm)
     with stage:
         _act(stage, args)
+    return 0
+
+
+def _restore_settings(args: argparse.Namespace) -> int:
+    """Put back the knob and checksum settings that mbrig's records say an mbrig changed."""
+    from mbrig.capture.zaber_nvstate import restore_on_port
+
+    args_mod.require_positive("--reply-timeout", args.reply_timeout)
+    serial, done = restore_on_port(args.port, device=args.device, reply_timeout_s=args.reply_timeout)
+    print("restored " + ", ".join(done) if done else
+          f"nothing to restore: no mbrig record of changed settings for serial {serial}")
     return 0
 
 
@@ -139,13 +159,15 @@ def _profile(args: argparse.Namespace) -> "StageProfile | None":
         args_mod.require_positive(flag, value)
     if args.approach_mm is not None and not 0 <= args.approach_mm <= 50:
         raise UsageError(f"--approach-mm {args.approach_mm:g}: give 0..50 mm (0: straight to the target)")
-    microstep_mm = args_mod.microstep_mm(args, args_mod.rig_config(args))
+    cfg = args_mod.rig_config(args)
+    microstep_mm = args_mod.microstep_mm(args, cfg)
     try:
         profile = profile_by_name(args.profile) if args.profile else None
     except KeyError as exc:
         raise UsageError(f"--profile: {exc.args[0]}") from exc
     if microstep_mm is not None:
-        profile = (profile or A_LSQ600D).with_microstep(microstep_mm)
+        source = "--microstep-mm" if args.microstep_mm is not None else f"rig config {cfg.source}"
+        profile = (profile or A_LSQ600D).with_microstep(microstep_mm, source=source)
     return profile
 
 
@@ -191,7 +213,11 @@ def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
     print(f"port        {args.port}")
     print(f"device      {ident.name}: device id {ident.device_id} (`{ident.extra.get('id_setting', '?')}`)   "
           f"serial {ident.serial}   firmware {ident.firmware}")
-    print(f"profile     {stage.profile.name}, microstep {ident.microstep_mm * 1e3:.6f} um")
+    limit_max = int(ident.extra.get("limit.max", "0") or 0)
+    print(f"profile     {stage.profile.name}, microstep {ident.microstep_mm * 1e3:.6f} um "
+          f"(from {stage.profile.microstep_source})")
+    print(f"limit.max   {limit_max} microsteps = {limit_max * ident.microstep_mm:.3f} mm "
+          f"(the profile's travel: {stage.profile.travel_mm:g} mm)")
     print(f"limits      {lim.min_mm:.3f} .. {lim.max_mm:.3f} mm")
     approach = stage.approach_speed_mm_s()
     print(f"speed       {stage.maxspeed_mm_s():.3f} mm/s, accel {stage.accel_mm_s2():.1f} mm/s^2, homing "
@@ -210,13 +236,15 @@ def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
+    from mbrig.capture.zaber_profile import A_LSQ600D
     from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 
     try:
         faults = FaultConfig.parse(args.faults, persistent=args.persistent, delay_s=args.delay_s)
+        profile = A_LSQ600D if args.lead_mm is None else A_LSQ600D.with_lead(args.lead_mm)
         sim = ZaberSimulator(time_scale=args.time_scale, faults=faults, homed=args.homed,
                              initial_position_mm=args.start_mm, firmware=args.firmware,
-                             backlash_mm=args.backlash_mm)
+                             backlash_mm=args.backlash_mm, profile=profile, home_backoff_mm=args.home_backoff_mm)
     except ValueError as exc:
         raise UsageError(f"stage simulate: {exc}") from exc
     done = threading.Event()
@@ -233,19 +261,26 @@ def _simulate(args: argparse.Namespace) -> int:
             else:
                 host, _, port = args.tcp.rpartition(":")
                 try:
-                    bound = sim.start_tcp(host or "127.0.0.1", int(port))
+                    number = int(port)
+                except ValueError as exc:
+                    raise UsageError(f"--tcp {args.tcp!r}: give HOST:PORT, e.g. 127.0.0.1:9550") from exc
+                if not 0 <= number <= 65535:
+                    raise UsageError(f"--tcp {args.tcp}: port {number} is outside 0..65535 (0: any free port); "
+                                     "e.g. 127.0.0.1:9550")
+                try:
+                    bound = sim.start_tcp(host or "127.0.0.1", number)
                 except ValueError as exc:
                     raise UsageError(f"--tcp {args.tcp!r}: give HOST:PORT, e.g. 127.0.0.1:9550") from exc
                 except OSError as exc:
                     raise UsageError(f"--tcp {args.tcp}: cannot listen there ({exc.strerror}); pick another port") from exc
                 print(f"TCP {bound[0]}:{bound[1]}", flush=True)
-            print(f"simulated {sim.profile.name}, firmware {args.firmware} (time scale {args.time_scale:g}, "
+            print(f"simulated {sim.profile.name}, firmware {args.firmware}, limit.max {sim.profile.travel_microsteps()} "
+                  f"(time scale {args.time_scale:g}, "
                   f"faults: {args.faults or 'none'}); "
                   "Ctrl-C ends it", file=sys.stderr, flush=True)
             if args.stdin_faults:
-                print("type a fault name and Enter to arm it (stall, limit, encoder, voltage, driver, drop_reply, "
-                      "delay_reply, bad_checksum, garbage, disconnect), `power_cycle`, a flag that stays (FV, FD, WV, "
-                      "WT), or `clear` (disarms all, clears the flags)", file=sys.stderr, flush=True)
+                print(f"type a fault name and Enter to arm it ({_FAULT_NAMES}), `power_cycle`, a flag that stays "
+                      "(FV, FD, WV, WT), or `clear` (disarms all, clears the flags)", file=sys.stderr, flush=True)
                 threading.Thread(target=_read_faults, args=(sim, args.persistent), name="stage-sim-faults",
                                  daemon=True).start()
             while not done.wait(0.5):

@@ -12,7 +12,14 @@ Reference, as the Zaber ASCII manual describes it: from power-on the axis shows 
 WR (no reference position) and ``get limit.home.triggered`` answers 0; ``home`` resets the
 position, sets ``limit.home.triggered`` to 1 and clears WR; ``set pos`` also clears WR (the
 user declares a reference) but leaves ``limit.home.triggered`` as it was. ``warnings clear``
-never clears WR.
+never clears WR. With ``home_backoff_mm`` a ``home`` ends as firmware 6's does (issue 30): the
+carriage finds the sensor, then moves that far away from it, and the position there is 0 (so
+``true_position_mm()``, measured from the sensor, reads the back-off at position 0).
+
+NI (interrupted) stays until ``warnings clear``, also across the next move (the driver's own
+stop must clear it: issue 30). The settings (``knob.enable``, ``comm.checksum``, speeds, ...)
+live as long as the device object: they outlast every connection and :meth:`SimDevice.power_cycle`,
+as a real device's non-volatile settings do.
 """
 
 from __future__ import annotations
@@ -25,22 +32,15 @@ from collections.abc import Callable
 
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.zaber_profile import StageProfile
+from mbrig.sim.zaber.faults import (ALL_FAULTS, ANSWER_FAULTS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS,
+                                    REPLY_FAULTS, SHORT_FAULT_USTEPS, ArmedFaults)
 from mbrig.sim.zaber.motion import Motion, plan_phases, stop_phases
 from mbrig.sim.zaber.settings import WRITABLE, SimIdentity, axis_settings, device_settings, help_lines, initial_settings
 
-__all__ = ["SimDevice", "SimIdentity", "MOTION_FAULTS", "REPLY_FAULTS", "ALL_FAULTS", "DRIVER_FAULTS", "KNOWN_FAULTS",
-           "CONDITIONS"]
+__all__ = ["SimDevice", "SimIdentity", "MOTION_FAULTS", "REPLY_FAULTS", "ANSWER_FAULTS", "ALL_FAULTS", "DRIVER_FAULTS",
+           "KNOWN_FAULTS", "CONDITIONS"]
 
 log = logging.getLogger(__name__)
-
-MOTION_FAULTS = ("stall", "limit", "encoder", "disconnect", "short")
-#: the ``short`` fault ends a move IDLE this many microsteps short of its target, with no flag
-SHORT_FAULT_USTEPS = 50
-REPLY_FAULTS = ("drop_reply", "delay_reply", "bad_checksum", "garbage")
-ALL_FAULTS = MOTION_FAULTS + REPLY_FAULTS  # faults that fire and are gone
-#: Motion faults whose flag stays (the driver turns off) until :meth:`SimDevice.clear_condition`.
-DRIVER_FAULTS = ("voltage", "driver")
-KNOWN_FAULTS = ALL_FAULTS + DRIVER_FAULTS
 _FAULT_FLAG = {"stall": "FS", "limit": "WL", "encoder": "FQ", "voltage": "FV", "driver": "FD"}
 #: Flags that stay until their condition clears (``warnings clear`` does not remove them).
 CONDITIONS = ("WV", "WT", "FD", "FV")
@@ -53,7 +53,7 @@ class SimDevice:
                  homed: bool = False, initial_position_mm: float = 12.5, maxspeed_mm_s: float | None = None,
                  accel_mm_s2: float | None = None, fault_at_fraction: float = 0.5,
                  clock: Callable[[], float] = time.monotonic, firmware: int = 7, backlash_mm: float = 0.0,
-                 approach_mm_s: float | None = None) -> None:
+                 approach_mm_s: float | None = None, home_backoff_mm: float = 0.0) -> None:
         if not time_scale > 0:
             raise ValueError(f"time_scale {time_scale} must be > 0")
         if not 0.0 < fault_at_fraction < 1.0:
@@ -75,12 +75,15 @@ class SimDevice:
             raise ValueError(f"initial_position_mm {initial_position_mm} is outside the travel 0..{profile.travel_mm}")
         if not backlash_mm >= 0:
             raise ValueError(f"backlash_mm {backlash_mm} must be >= 0")
+        if not 0 <= home_backoff_mm <= 5:
+            raise ValueError(f"home_backoff_mm {home_backoff_mm} must be 0..5 mm")
         self.firmware = firmware
         self._device_names = device_settings(firmware)
         self._axis_names = axis_settings(firmware)
         approach = (approach_mm_s or profile.default_maxspeed_mm_s / 5) / self._ustep_mm
         self._settings = initial_settings(profile, identity, firmware, vmax, amax, approach)
         self._backlash = backlash_mm / self._ustep_mm
+        self._backoff = home_backoff_mm / self._ustep_mm
         self._x = float(x0)
         self._c = float(x0)  # the carriage: within [motor - backlash, motor], pushed by the motor
         self._offset = 0.0 if homed else float(x0)
@@ -91,7 +94,7 @@ class SimDevice:
         self._event: tuple[float, str] | None = None
         self._alerts: list[str] = []
         self._disconnect = False
-        self._armed: dict[str, tuple[int, str]] = {}  # fault -> (shots left, -1 = forever; match)
+        self._faults = ArmedFaults()
         self._conditions: set[str] = set()  # persistent flags (CONDITIONS) until clear_condition()
         self.power_cycles = 0
 
@@ -173,38 +176,19 @@ class SimDevice:
     # ----- faults ---------------------------------------------------------------------------
     def arm(self, fault: str, *, shots: int = 1, match: str = "") -> None:
         """Arm ``fault`` for the next ``shots`` eligible events (-1: every one). Motion faults fire
-        during the next move; reply faults on the next reply (to a command starting with ``match``)."""
-        if fault not in KNOWN_FAULTS:
-            raise ValueError(f"unknown fault {fault!r}; choose from {', '.join(KNOWN_FAULTS)}")
+        during the next move; reply and answer faults on the next reply (to a command starting
+        with ``match``): see :mod:`mbrig.sim.zaber.faults`."""
         with self._lock:
-            self._armed[fault] = (shots, match)
+            self._faults.arm(fault, shots=shots, match=match)
 
     def disarm(self, fault: str | None = None) -> None:
         with self._lock:
-            if fault is None:
-                self._armed.clear()
-            else:
-                self._armed.pop(fault, None)
-
-    def _take(self, names: tuple[str, ...], command_text: str) -> str | None:
-        for name in names:
-            if name in self._armed:
-                shots, match = self._armed[name]
-                if match and not command_text.startswith(match):
-                    continue
-                if shots > 0:
-                    shots -= 1
-                    if shots == 0:
-                        del self._armed[name]
-                    else:
-                        self._armed[name] = (shots, match)
-                return name
-        return None
+            self._faults.disarm(fault)
 
     def take_reply_fault(self, command_text: str) -> str | None:
         """The reply fault to apply to the reply to ``command_text`` (consumed), if any."""
         with self._lock:
-            return self._take(REPLY_FAULTS, command_text)
+            return self._faults.take(REPLY_FAULTS, command_text)
 
     # ----- time --------------------------------------------------------------------------------
     def poll(self) -> tuple[list[str], bool]:
@@ -247,8 +231,14 @@ class SimDevice:
                 return
         if now >= m.end:
             self._halt(m.target)
-            if m.kind == "home":  # as the manual says: position reset, limit.home.triggered 1, WR cleared
-                self._offset = 0.0
+            if m.kind == "home" and self._backoff > 0:  # firmware 6: away from the sensor again, then 0 there
+                phases = plan_phases(m.target, 0.0, self._backoff, min(self._vmax(), self._approach_speed()),
+                                     self._amax())
+                self._motion = Motion(m.end, m.target, 0.0, tuple(phases), self._backoff, "home_backoff")
+                self._update(now)
+                return
+            if m.kind in ("home", "home_backoff"):  # as the manual says: position reset, home.triggered 1, no WR
+                self._offset = m.target
                 self._homed = True
                 self._home_triggered = True
                 self._flags -= {"WR", "WH"}
@@ -292,7 +282,7 @@ class SimDevice:
             self._x = target_phys
             self._update(now)
             return
-        fault = self._take(MOTION_FAULTS + DRIVER_FAULTS, fault_text) if kind == "move" else None
+        fault = self._faults.take(MOTION_FAULTS + DRIVER_FAULTS, fault_text) if kind == "move" else None
         if fault is not None:
             self._event = (now + self.fault_at_fraction * self._motion.duration, fault)
 
@@ -328,7 +318,13 @@ class SimDevice:
         with self._lock:
             now = self.now()
             self._update(now)
-            ok, data, info = self._execute(cmd, now)
+            answer = self._faults.take(ANSWER_FAULTS, cmd.text)
+            if answer == "again":  # not executed: the client may send it again
+                ok, data, info = False, "AGAIN", []
+            else:
+                ok, data, info = self._execute(cmd, now)
+                if answer == "not_a_number" and ok:
+                    data = " ".join("NA" for _ in data.split()) or "NA"
             self._update(now)
             csum = bool(int(self._settings["comm.checksum"]))
             busy = self._motion is not None
@@ -378,8 +374,9 @@ class SimDevice:
         return False, "BADCOMMAND", []
 
     def _clear_for_motion(self) -> None:
-        # a new movement command clears the flags of the last one (faults, limit, interrupted)
-        self._flags -= {"FS", "FQ", "FE", "FT", "WL", "NI"}
+        # a new movement command clears the fault and limit flags of the last one; NI stays until
+        # `warnings clear` (see the module docstring)
+        self._flags -= {"FS", "FQ", "FE", "FT", "WL"}
 
     def _move(self, now: float, args: list[str], text: str) -> tuple[bool, str, list[str]]:
         lo, hi = int(self._settings["limit.min"]), int(self._settings["limit.max"])

@@ -18,9 +18,16 @@ Faults (:data:`ALL_FAULTS`): ``stall`` (FS, stops short), ``limit`` (WL, stops s
 mid-move and the flag stays until :meth:`ZaberSimulator.clear_condition`, ``disconnect`` (the
 line drops mid-move; the move goes on),
 ``drop_reply``, ``delay_reply`` (by ``FaultConfig.delay_s`` real seconds), ``bad_checksum``
-(the reply's checksum does not match), ``garbage`` (line noise before the reply). Motion
-faults fire part way (``at_fraction``) through the next ``move``; reply faults on the next
-reply. Each fires once unless ``persistent``.
+(the reply's checksum does not match), ``garbage`` (line noise before the reply), ``again``
+(``RJ ... AGAIN``: the command is not executed and may be resent), ``not_a_number`` (``NA`` where
+a number was due). Motion faults fire part way (``at_fraction``) through the next ``move``; reply
+and answer faults on the next reply (``shots`` of them with :meth:`ZaberSimulator.inject`). Each
+fires once unless ``persistent``.
+
+A stage of another lead screw: ``profile=A_LSQ600D.with_lead(25.4)`` (limit.max follows: the
+same 600 mm in 4x larger microsteps). ``home_backoff_mm``: ``home`` ends that far from the sensor,
+moving away from it, as firmware 6 does. The settings are the device object's: they outlast every
+connection and :meth:`ZaberSimulator.power_cycle` (non-volatile, as on a real device).
 """
 
 from __future__ import annotations
@@ -29,13 +36,13 @@ import logging
 from dataclasses import dataclass
 from types import TracebackType
 
-from mbrig.sim.zaber.device import (ALL_FAULTS, CONDITIONS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS, REPLY_FAULTS,
-                                    SimDevice, SimIdentity)
+from mbrig.sim.zaber.device import (ALL_FAULTS, ANSWER_FAULTS, CONDITIONS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS,
+                                    REPLY_FAULTS, SimDevice, SimIdentity)
 from mbrig.sim.zaber.server import LineServer
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 
-__all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS", "DRIVER_FAULTS",
-           "KNOWN_FAULTS", "CONDITIONS"]
+__all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS", "ANSWER_FAULTS",
+           "DRIVER_FAULTS", "KNOWN_FAULTS", "CONDITIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -73,14 +80,14 @@ class ZaberSimulator:
     def __init__(self, time_scale: float = 1.0, faults: FaultConfig = FaultConfig(), profile: StageProfile = A_LSQ600D,
                  homed: bool = False, maxspeed_mm_s: float | None = None, accel_mm_s2: float | None = None,
                  initial_position_mm: float = 12.5, identity: SimIdentity = SimIdentity(), firmware: int = 7,
-                 backlash_mm: float = 0.0, approach_mm_s: float | None = None) -> None:
+                 backlash_mm: float = 0.0, approach_mm_s: float | None = None, home_backoff_mm: float = 0.0) -> None:
         self.faults = faults
         self.profile = profile
         self.firmware = firmware
         self.device = SimDevice(profile, identity=identity, time_scale=time_scale, homed=homed,
                                 initial_position_mm=initial_position_mm, maxspeed_mm_s=maxspeed_mm_s,
                                 accel_mm_s2=accel_mm_s2, fault_at_fraction=faults.at_fraction, firmware=firmware,
-                                backlash_mm=backlash_mm, approach_mm_s=approach_mm_s)
+                                backlash_mm=backlash_mm, approach_mm_s=approach_mm_s, home_backoff_mm=home_backoff_mm)
         for name in faults.armed:
             self.inject(name, match=faults.match, persistent=faults.persistent)
         self._server = LineServer(self.device, delay_s=faults.delay_s, garbage=faults.garbage)
