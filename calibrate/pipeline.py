@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.formats.board import BoardSpec, load_board_spec
+from mbrig.formats.errors import BoardSpecError
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from mbrig.calibrate.rectify import compute_rectification, rectification_from_rig
@@ -26,24 +27,66 @@ from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet
 from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
 from mbrig.calibrate.stage_axis import StageResult, calibrate_stage
 from mbrig.formats.session import POSITIONS_KEY, SessionFolder
-from mbrig.fileio import atomic_write_image, atomic_write_json
+from mbrig.fileio import atomic_write_image, atomic_write_json, refuse_links_out
 
-__all__ = ["find_board", "rig_from_intrinsics", "rig_with_stage", "run_intrinsics", "run_stage", "run_rectify", "run_check", "plan_positions"]
+__all__ = ["find_board", "session_board", "session_folder", "session_is_virtual", "rig_from_intrinsics", "rig_with_stage", "run_intrinsics", "run_stage", "run_rectify", "run_check", "plan_positions"]
 
 log = logging.getLogger(__name__)
 
 
 def find_board(board: str | os.PathLike[str] | None, session: str | os.PathLike[str] | None = None) -> BoardSpec:
-    """The board spec given, else SESSION/board.toml or board.json; an error says what to pass."""
+    """The board spec given, else SESSION/board.toml or board.json, else the board the session's
+    captures recorded in session.json (``board``); an error says what to pass."""
     if board is not None:
         return load_board_spec(board)
     if session is not None:
+        session_folder(session)  # a file given for the session: say so
         for name in ("board.toml", "board.json"):
             p = Path(session) / name
             if p.is_file():
                 return load_board_spec(p)
-    where = f"{session} holds no board.toml or board.json; " if session is not None else ""
+        recorded = session_board(session)
+        if recorded is not None:
+            return recorded
+    where = ""
+    if session is not None:
+        recorded = " and its session.json records no board" if SessionFolder(session).exists() else ""
+        where = f"{session} holds no board.toml or board.json{recorded}; "
     raise CalibrationError(f"no board spec: {where}pass --board FILE (write one with `mbrig board spec --out board.toml`)")
+
+
+def session_board(session: str | os.PathLike[str]) -> BoardSpec | None:
+    """The board a session's calibration captures recorded (session.json ``board``), or None; a
+    recorded board that breaks the spec's rules is a BoardSpecError naming session.json."""
+    folder = SessionFolder(session)
+    if not folder.path.is_dir() or not folder.exists():
+        return None
+    entry = folder.session_info.get("board")
+    if not isinstance(entry, dict):
+        return None
+    try:
+        return BoardSpec(**entry)
+    except (BoardSpecError, TypeError) as exc:
+        raise BoardSpecError(f"{folder.session_json}: board: {exc}; pass --board FILE") from None
+
+
+def session_folder(session: str | os.PathLike[str]) -> SessionFolder:
+    """The session folder at ``session``; a file there is a CalibrationError (one line)."""
+    folder = SessionFolder(session)
+    if folder.path.exists() and not folder.path.is_dir():
+        raise CalibrationError(f"{folder.path}: a file, not a session folder; give the folder the capture wrote")
+    return folder
+
+
+def session_is_virtual(session: str | os.PathLike[str] | None) -> bool:
+    """Whether a session folder was captured on the virtual rig (session.json ``rig.kind`` sim)."""
+    if session is None:
+        return False
+    folder = SessionFolder(session)
+    if not folder.path.is_dir() or not folder.exists():
+        return False
+    rig = folder.session_info.get("rig")
+    return isinstance(rig, dict) and rig.get("kind") == "sim"
 
 
 def rig_from_intrinsics(result: IntrinsicsResult, figures: dict | None = None) -> Rig:
@@ -61,16 +104,21 @@ def run_intrinsics(
     workers: int | None = None,
     progress: bool = False,
     report_png: bool = True,
+    virtual: bool = False,
 ) -> tuple[IntrinsicsResult, Rig, list]:
     """Calibrate and write rig.json, camera.yaml, camera_info.yaml, report.json/.png into ``out_dir``.
 
     An existing rig.json's stage calibration is dropped (it depended on the old intrinsics).
+    ``virtual``: the views come from the virtual rig, so the advice names what its user can
+    change (the count of views, the seed) instead of where to hold the board.
     """
     from mbrig.calibrate.report import write_report
 
-    result = calibrate_intrinsics(images, board, model=model, workers=workers, progress=progress)
     out_dir = Path(out_dir)
-    figures, verdicts = write_report(result, out_dir, png=report_png)
+    refuse_links_out(out_dir, [out_dir / n for n in (RIG_FILE, "camera.yaml", "camera_info.yaml", "report.json",
+                                                    "report.png")])
+    result = calibrate_intrinsics(images, board, model=model, workers=workers, progress=progress)
+    figures, verdicts = write_report(result, out_dir, png=report_png, virtual=virtual)
     rig = rig_from_intrinsics(result, figures)
     save_rig(rig, out_dir / RIG_FILE)
     write_opencv_yaml(rig, out_dir / "camera.yaml")
@@ -143,7 +191,8 @@ def run_stage(
 ) -> tuple[StageResult, Rig]:
     """Fit the stage from SESSION/calib/stage and update the rig file (default SESSION/rig.json)."""
     session = Path(session)
-    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
+    rig_path = Path(rig_path) if rig_path else session_folder(session).rig_path
+    refuse_links_out(rig_path.parent, [rig_path.with_name(n) for n in (rig_path.name, "camera.yaml", "camera_info.yaml")])
     rig = load_rig(rig_path)
     plan = list(plan_mm) if plan_mm else plan_positions(session)
     stage = calibrate_stage(session, rig.K_array, rig.dist_array, board, size=tuple(rig.size), workers=workers, progress=progress, rotations=rotations)
@@ -158,7 +207,9 @@ def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str
     """Rectify every completed scene of SESSION with the rig (default SESSION/rig.json)."""
     from mbrig.calibrate.rectify_session import rectify_session
 
-    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
+    folder = session_folder(session)
+    folder.require_ok("rectify it")  # a journal that `session check` calls NOT OK is not used
+    rig_path = Path(rig_path) if rig_path else folder.rig_path
     rig = load_rig(rig_path)
     rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     if rig.positions_mm:  # a rig calibrated for another plan would rectify with the wrong baselines and rotations
@@ -186,7 +237,7 @@ def run_check(
     from mbrig.calibrate.rectify_session import check_scene_features, check_stage_captures, epipolar_picture
 
     session = Path(session)
-    rig_path = Path(rig_path) if rig_path else SessionFolder(session).rig_path
+    rig_path = Path(rig_path) if rig_path else session_folder(session).rig_path
     rig = load_rig(rig_path)
     rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
     report: dict = {"rig": str(rig_path)}
@@ -194,6 +245,8 @@ def run_check(
         report["calibration_views"] = check_stage_captures(session, rect, rig, board)
     rectified = RectifiedSet(session)
     rect_root = rectified.path
+    refuse_links_out(session, [rect_root, rect_root / "check.json", session / "rectify_check.json",
+                               *([] if picture else [rect_root / "epipolar_check.png"])], "session")
     scenes = sorted(p for p in rect_root.iterdir() if p.is_dir() and rectified.view_path(p.name, VIEW_NAMES[0]).is_file()) if rect_root.is_dir() else []
     if scenes:
         per = {}

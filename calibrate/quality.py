@@ -35,6 +35,8 @@ __all__ = [
     "ros_coverage",
     "cross_validate",
     "assess",
+    "POSE_HINTS",
+    "VIRTUAL_POSE_HINT",
     "RMS_GOOD_PX",
     "RMS_WARN_PX",
 ]
@@ -226,8 +228,19 @@ def cross_validate(result: IntrinsicsResult, nx: int = 32, ny: int = 24) -> dict
     }
 
 
-def assess(result: IntrinsicsResult, cross: dict | None = None, coverage: dict | None = None, ros: dict | None = None) -> tuple[dict, list[Verdict]]:
-    """All quality figures (JSON-ready) and one verdict per figure."""
+#: What a lab user does for a pose-coverage figure that falls short (ROS's four figures).
+POSE_HINTS: dict[str, str] = {"x": "move the board to the left and right edges", "y": "move it to the top and bottom edges",
+                              "size": "bring it closer and further", "skew": "tilt it more"}
+#: The same on the virtual rig, where the randomiser places the board: what its user can change.
+VIRTUAL_POSE_HINT = ("the virtual rig places the board itself: capture more views (`mbrig capture intrinsics --rig sim "
+                     "--out SESSION --resume --count N` with a larger N), or start a session with another --seed "
+                     "for other poses")
+
+
+def assess(result: IntrinsicsResult, cross: dict | None = None, coverage: dict | None = None, ros: dict | None = None,
+           virtual: bool = False) -> tuple[dict, list[Verdict]]:
+    """All quality figures (JSON-ready) and one verdict per figure; ``virtual``: the views come from
+    the virtual rig, so the advice names what its user can change (:data:`VIRTUAL_POSE_HINT`)."""
     cov, names = intrinsics_covariance(result)
     std = np.sqrt(np.maximum(np.diag(cov), 0))
     coverage = coverage or corner_coverage(result.detections, result.image_size)
@@ -252,10 +265,9 @@ def assess(result: IntrinsicsResult, cross: dict | None = None, coverage: dict |
     text = f"{100 * frac:.0f}% of image cells hold corners (good >= 70%)" + (f"; {'; '.join(gaps)}" if gaps else "")
     verdicts.append(Verdict("corner coverage", "good" if frac >= 0.7 and not gaps else ("fair" if frac >= 0.5 else "warn"), text))
     lacking = [k for k, v in ros.items() if v < 1.0]
-    hints = {"x": "move the board to the left and right edges", "y": "move it to the top and bottom edges", "size": "bring it closer and further", "skew": "tilt it more"}
     text = ", ".join(f"{k} {v:.2f}" for k, v in ros.items()) + " (ROS style, 1.00 = enough)"
     if lacking:
-        text += "; " + "; ".join(hints[k] for k in lacking)
+        text += "; " + (VIRTUAL_POSE_HINT if virtual else "; ".join(POSE_HINTS[k] for k in lacking))
     verdicts.append(Verdict("pose coverage", "good" if not lacking else ("fair" if min(ros.values()) >= 0.5 else "warn"), text))
     std_map = dict(zip(names, std))
     f_rel = max(std_map["fx"] / result.K[0, 0], std_map["fy"] / result.K[1, 1])

@@ -26,15 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.formats.board import BoardSpec
-from mbrig.formats.rectified import VIEW_NAMES as RECTIFIED_VIEWS, RectifiedSet, encode_depth_mm, png_decodes
+from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm, png_decodes, png_problem
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session import SessionFolder
 from mbrig.calibrate.detect import Detection, detect_images
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.calibrate.rectify import VIEW_NAMES, Rectification, depth_factor_map, float_maps, rectify_points, view_maps
-from mbrig.fileio import remove_stale_temps, sha256_file
+from mbrig.calibrate.rectify import Rectification, depth_factor_map, float_maps, rectify_points, view_maps
+from mbrig.fileio import refuse_links_out, remove_stale_temps, sha256_file
 
-__all__ = ["SceneJob", "scene_jobs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
+__all__ = ["SceneJob", "scene_jobs", "check_inputs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +163,36 @@ def _scenes_to_do(jobs: Sequence[SceneJob], out: RectifiedSet, names: Sequence[s
     return todo
 
 
+def check_inputs(jobs: Sequence[SceneJob], size: tuple[int, int]) -> None:
+    """Every view and depth file the scenes will read, checked cheaply before anything is removed
+    or written (a PNG's header, size and end; a depth map's header and shape): the first bad one is
+    a :class:`CalibrationError` naming it, and nothing has changed yet."""
+    w, h = size
+    for j in jobs:
+        for path in j.views:
+            png = path.suffix.lower() == ".png"
+            problem = png_problem(path) if png else (None if path.is_file() and path.stat().st_size > 0 else "missing or empty")
+            if problem is not None:
+                raise CalibrationError(f"{path}: {problem}; re-capture scene {j.name} or remove it from the session "
+                                       "(nothing was rectified or removed)")
+            if png:
+                with open(path, "rb") as f:
+                    head = f.read(24)
+                pw, ph = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+                if (pw, ph) != (w, h):
+                    raise CalibrationError(f"{path} is {pw}x{ph} but {RIG_FILE} is for {w}x{h}; use a rig calibrated "
+                                           "at this resolution (nothing was rectified or removed)")
+        if j.depth is not None:
+            try:
+                shape = np.load(j.depth, mmap_mode="r", allow_pickle=False).shape
+            except Exception as exc:  # a corrupt .npy raises several kinds
+                raise CalibrationError(f"{j.depth}: unreadable depth ({exc}); re-capture scene {j.name} "
+                                       "(nothing was rectified or removed)") from None
+            if tuple(shape[:2]) != (h, w):
+                raise CalibrationError(f"{j.depth}: depth is {shape[1] if len(shape) > 1 else '?'}x{shape[0]} but the "
+                                       f"views are {w}x{h}; re-capture scene {j.name} (nothing was rectified or removed)")
+
+
 def rectify_session(
     session: str | os.PathLike[str],
     rect: Rectification,
@@ -171,10 +201,20 @@ def rectify_session(
     progress: bool = False,
     force: bool = False,
 ) -> dict:
-    """Rectify every completed scene; returns counts {"done", "skipped", "total", "out"}."""
+    """Rectify every completed scene; returns counts {"done", "skipped", "total", "out"}.
+
+    Validate first, then change: every output path is checked to stay inside the session (no
+    symbolic link leading out), and every input to be read is checked, before any earlier
+    output is removed or replaced."""
     session = Path(session)
     out = RectifiedSet(session)
     jobs = scene_jobs(session, len(rect.view_rotations))
+    names = VIEW_NAMES[: len(rect.view_rotations)]
+    refuse_links_out(session, [out.path, out.stamp_path, *(p for j in jobs for p in
+                                                           [out.scene_dir(j.name), *_outputs(j, out, names)])],
+                     "session")
+    check_inputs(jobs, tuple(rect.size))
+    rectifier = Rectifier(rect)  # the remap tables: allocated before anything changes
     remove_stale_temps(out.path, "rectified set")  # what a killed run left mid-write
     stamp = {"rig_sha256": sha256_file(rig_path) if rig_path and Path(rig_path).is_file() else None, "rect_size": list(rect.rect_size), "mirrored": rect.mirrored}
     previous = out.read_stamp()
@@ -183,9 +223,8 @@ def rectify_session(
         log.warning("%s: the rig changed since the last rectification; redoing every scene", session)
     if redo_all:  # before the new stamp: a scene without L.png (written last) is redone, even after an interrupted run
         for j in jobs:
-            out.view_path(j.name, RECTIFIED_VIEWS[0]).unlink(missing_ok=True)
+            out.view_path(j.name, VIEW_NAMES[0]).unlink(missing_ok=True)
     out.write_stamp(stamp)
-    rectifier = Rectifier(rect)
     workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
     todo = _scenes_to_do(jobs, out, rectifier.names, tuple(rect.rect_size), workers)
     workers = max(1, min(workers, len(todo) or 1))

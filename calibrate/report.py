@@ -23,12 +23,13 @@ __all__ = ["quality_report", "write_report"]
 log = logging.getLogger(__name__)
 
 
-def quality_report(result: IntrinsicsResult) -> tuple[dict, list, dict | None]:
-    """(figures for report.json, verdicts, cross-validation maps or None)."""
+def quality_report(result: IntrinsicsResult, virtual: bool = False) -> tuple[dict, list, dict | None]:
+    """(figures for report.json, verdicts, cross-validation maps or None); ``virtual``: advice for
+    the virtual rig (:func:`~mbrig.calibrate.quality.assess`)."""
     cross = cross_validate(result)
     coverage = corner_coverage(result.detections, result.image_size)
     ros = ros_coverage(result.detections)
-    figures, verdicts = assess(result, cross, coverage, ros)
+    figures, verdicts = assess(result, cross, coverage, ros, virtual=virtual)
     return figures, verdicts, cross
 
 
@@ -98,10 +99,11 @@ def _figure(result: IntrinsicsResult, verdicts: list, cross: dict | None) -> byt
     return buf.getvalue()
 
 
-def write_report(result: IntrinsicsResult, out_dir: str | os.PathLike[str], png: bool = True) -> tuple[dict, list]:
+def write_report(result: IntrinsicsResult, out_dir: str | os.PathLike[str], png: bool = True,
+                 virtual: bool = False) -> tuple[dict, list]:
     """Write ``report.json`` (and ``report.png``) into ``out_dir``; returns (figures, verdicts)."""
     out_dir = Path(out_dir)
-    figures, verdicts, cross = quality_report(result)
+    figures, verdicts, cross = quality_report(result, virtual)
     figures = dict(figures)
     figures["K"] = result.K.tolist()
     figures["dist"] = result.dist.tolist()

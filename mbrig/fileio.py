@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from mbrig.errors import UsageError
+
 # mkstemp creates files 0600; finished files get the ordinary 0666 & ~umask instead (read once
 # here, since reading the umask means setting it).
 _UMASK = os.umask(0o022)
@@ -50,6 +52,8 @@ __all__ = [
     "sha256_bytes",
     "sha256_file",
     "parse_toml_or_json",
+    "link_leading_out",
+    "refuse_links_out",
 ]
 
 
@@ -233,3 +237,37 @@ def parse_toml_or_json(text: str, path: str | os.PathLike[str]) -> Any:
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib  # type: ignore[no-redef]
     return tomllib.loads(text)
+
+
+def link_leading_out(root: str | os.PathLike[str], path: str | os.PathLike[str]) -> tuple[Path, Path] | None:
+    """``(the link, where it leads)`` for the first part of ``path`` below ``root`` that is a
+    symbolic link resolving outside ``root`` (or ``(path, path)`` for a path that is not below
+    ``root`` at all); None when writing ``path`` stays inside ``root``. ``path`` need not exist."""
+    base = Path(root).resolve()
+    full = Path(os.path.abspath(path))
+    rel = Path(os.path.relpath(full, os.path.abspath(root)))
+    if rel.parts[:1] == ("..",) or rel.is_absolute():
+        return full, full
+    cur = Path(root)
+    for part in rel.parts:
+        cur = cur / part
+        if cur.is_symlink():
+            target = cur.resolve()
+            if target != base and base not in target.parents:
+                return cur, target
+    return None
+
+
+def refuse_links_out(root: str | os.PathLike[str], paths: "Any", what: str = "") -> None:
+    """Before anything is written: refuse (:class:`~mbrig.errors.UsageError`, one line naming the
+    link) when any of ``paths`` (output paths below ``root``) would be written outside ``root``
+    through a symbolic link. ``what``: ``root``'s role in the message (``session``, ``run``)."""
+    for path in paths:
+        found = link_leading_out(root, path)
+        if found is not None:
+            link, target = found
+            role = f"the {what} " if what else ""
+            if link == target:
+                raise UsageError(f"{link}: outside {role}{root}; mbrig writes only inside it")
+            raise UsageError(f"{link} is a symbolic link to {target}, outside {role}{root}: mbrig writes only inside "
+                             f"{root}; remove the link (or replace it with a folder of its own)")

@@ -10,7 +10,7 @@ import pytest
 
 from mbrig.formats.board import BoardSpec, save_board_spec
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.formats.errors import RigFileError
+from mbrig.formats.errors import RigFileError, SessionFormatError
 from mbrig.calibrate.pipeline import run_check, run_intrinsics, run_rectify, run_stage
 from mbrig.formats.rigfile import load_rig, read_opencv_yaml, save_rig
 from mbrig.calibrate.board_views import TrueCamera, write_synthetic_session
@@ -105,12 +105,13 @@ def test_an_interrupted_redo_does_not_keep_scenes_of_the_old_rig(session, tmp_pa
     shutil.copytree(session["path"], S)
     rig = load_rig(S / "rig.json")
     save_rig(rig.with_(alpha=1.0), S / "rig.json")  # a different rig file: every scene must be redone
-    good = (S / "scenes" / "0001" / "pos1.png").read_bytes()
-    (S / "scenes" / "0001" / "pos1.png").write_bytes(b"garbage")
-    with pytest.raises(CalibrationError):  # stops at scene 0001 (0000 is done with the new rig)
-        run_rectify(S, workers=1)
-    (S / "scenes" / "0001" / "pos1.png").write_bytes(good)
+    assert run_rectify(S, workers=1)["done"] == 2
+    new_l = (S / "rectified" / "0001" / "L.png").read_bytes()
+    # what a run killed after scene 0000 leaves: the new stamp, 0000 redone, 0001 without its L.png
+    # (every L.png goes before the stamp is written; L is written last) and its other views old
+    (S / "rectified" / "0001" / "L.png").unlink()
     assert run_rectify(S, workers=1) == {"done": 1, "skipped": 1, "total": 2, "out": str(S / "rectified")}
+    assert (S / "rectified" / "0001" / "L.png").read_bytes() == new_l
 
 
 def test_bad_inputs_name_the_file(session, tmp_path):
@@ -120,9 +121,15 @@ def test_bad_inputs_name_the_file(session, tmp_path):
     save_rig(rig.with_(size=(1280, 720)), tmp_path / "other.json")
     with pytest.raises(CalibrationError, match=r"pos0.png is 640x480 but rig.json is for 1280x720"):
         run_rectify(S, rig_path=tmp_path / "other.json", force=True, workers=1)
+    good = (S / "scenes" / "0000" / "pos1.png").read_bytes()
     (S / "scenes" / "0000" / "pos1.png").write_bytes(b"garbage")
-    with pytest.raises(CalibrationError, match=r"pos1.png: not a readable image"):
+    with pytest.raises(SessionFormatError, match=r"NOT OK .*pos1.png: hash"):  # the journal's hash differs
         run_rectify(S, force=True, workers=1)
+    (S / "journal.jsonl").rename(S / "journal.off")  # a folder without a journal: the view itself is checked
+    with pytest.raises(CalibrationError, match=r"pos1.png: not a PNG file"):
+        run_rectify(S, force=True, workers=1)
+    (S / "journal.off").rename(S / "journal.jsonl")
+    (S / "scenes" / "0000" / "pos1.png").write_bytes(good)
     # a rig calibrated for another capture plan than the session's scenes is refused (wrong baselines)
     info = json.loads((S / "session.json").read_text())
     plan = info.get("positions_mm") or info["plan"]["positions_mm"]

@@ -102,12 +102,17 @@ def test_quick_demo_trains_both_models_with_the_same_budget_and_evaluates_them(q
     split = json.loads((out / "split.json").read_text())
     assert split["test"] == ["0004", "0005"] and not set(split["test"]) & set(split["train"])
     with open(out / "eval" / "eval.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
+        rows = [r for r in csv.DictReader(f) if not r["run"].startswith("prior")]  # the models' rows
     assert {(r["run"], r["range_min_m"], r["range_max_m"]) for r in rows} == {
         (run, lo, hi) for run in ("multi", "single_wide") for lo, hi in (("0.1", "0.5"), ("0.5", "2"), ("0.1", "2"))}
     full = [r for r in rows if r["range_min_m"] == "0.1" and r["range_max_m"] == "2"]
     assert all(math.isfinite(float(r["abs_rel"])) and int(r["n_images"]) == 2 for r in full)
     assert "ratio" in steps["eval"]["data"]["comparison"]
+    # the last line carries the best prior's figure and says in words whether any model beats it
+    last = steps["eval"]["lines"][-1]
+    prior = steps["eval"]["data"]["prior"]
+    assert f"best prior ({prior['best_prior_name']}" in last and f"{prior['best_prior']:.4f}" in last
+    assert ("no model beats it" in last) == all(r >= 1.0 for r in prior["ratios"].values())
 
 
 def test_demo_refuses_a_folder_it_did_not_write(tmp_path, capsys):

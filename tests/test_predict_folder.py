@@ -55,8 +55,18 @@ def test_far_sizes_are_warned_about_without_calib(run_dir, tmp_path, caplog):
     assert size_warning((70, 140), loaded) is None  # close enough
     assert "1x1" in size_warning((1, 1), loaded)
     assert size_warning((H, 2 * W), loaded) is not None  # another aspect ratio
+    small = tmp_path / "small.png"  # large enough to predict, far from the training size
+    cv2.imwrite(str(small), np.zeros((40, 40, 3), np.uint8))
+    with caplog.at_level(logging.WARNING):
+        assert main(["predict", str(run_dir), str(small), "--out", str(tmp_path / "o")]) == 0
+    assert sum("not to be trusted" in r.getMessage() and "small.png" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_an_image_below_the_minimum_size_is_refused_and_writes_nothing(run_dir, tmp_path, capsys):
     tiny = tmp_path / "tiny.png"
     cv2.imwrite(str(tiny), np.zeros((1, 1, 3), np.uint8))
-    with caplog.at_level(logging.WARNING):
-        assert main(["predict", str(run_dir), str(tiny), "--out", str(tmp_path / "o")]) == 0
-    assert sum("not to be trusted" in r.getMessage() and "tiny.png" in r.getMessage() for r in caplog.records) == 1
+    out = tmp_path / "o"
+    assert main(["predict", str(run_dir), str(tiny), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "tiny.png" in err[0] and "1x1 px" in err[0] and "at least 32x32" in err[0], err
+    assert not out.exists() or not any(out.iterdir())

@@ -189,7 +189,7 @@ def test_nan_loss_stops_with_one_line_and_keeps_the_last_good_checkpoint(session
 
 def test_resume_refuses_other_data_and_runs_are_not_overwritten(reference, session, tmp_path, capsys):
     run, _ = reference
-    with pytest.raises(TrainError, match="already holds a run"):
+    with pytest.raises(TrainError, match="already holds a finished run"):
         train(TrainConfig.from_dict(json.loads((run / "train_config.json").read_text())), [session], run,
               progress=False)
     other = tmp_path / "lay"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from typing import TYPE_CHECKING, Any
 
 from mbrig.errors import UsageError
@@ -26,6 +27,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "add_port",
+    "port_arg",
     "add_stage_config",
     "add_stage_profile",
     "add_camera_options",
@@ -38,6 +40,10 @@ __all__ = [
     "approach_mm",
     "camera_settings",
     "check_workers",
+    "add_progress",
+    "show_progress",
+    "progress_bar",
+    "MAX_FRAME_PX",
     "require_positive",
     "parse_positions_list",
     "image_size_arg",
@@ -46,13 +52,27 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: the largest frame side a capture asks the camera for (px)
+MAX_FRAME_PX = 16384
+
 PORT_HELP = "serial device, pty path or socket://HOST:PORT"
 SOFT_LIMITS_HELP = "the rig's soft limits in mm, e.g. 0,20"
 
 
 def add_port(p: Any, *, required: bool = False, help: str = PORT_HELP) -> None:
-    """``--port``: where the Zaber stage is."""
-    p.add_argument("--port", required=required, help=help)
+    """``--port``: where the Zaber stage is (a ``socket://HOST:PORT`` URL's port checked: 1..65535)."""
+    p.add_argument("--port", required=required, help=help, type=port_arg)
+
+
+def port_arg(text: str) -> str:
+    """``type=`` for ``--port``: the text as given; a ``socket://HOST:PORT`` whose PORT is not a
+    number in 1..65535 is an argparse error (one line naming the option)."""
+    if text.startswith("socket://"):
+        _, _, port = text[len("socket://"):].partition("/")[0].rpartition(":")
+        if not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise argparse.ArgumentTypeError(f"{text!r}: give socket://HOST:PORT with PORT 1..65535, "
+                                             "e.g. socket://127.0.0.1:9550")
+    return text
 
 
 def add_stage_config(p: Any, *, soft_limits_help: str = SOFT_LIMITS_HELP,
@@ -156,6 +176,10 @@ def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
     from mbrig.capture.camera import CameraSettings
     from mbrig.capture.opencv_camera import default_fourcc
 
+    for flag, value in (("--width", args.width), ("--height", args.height)):
+        if value is not None and not 0 < value <= MAX_FRAME_PX:
+            raise UsageError(f"{flag} {value}: give a frame size in 1..{MAX_FRAME_PX} px "
+                             f"(default {'640x480' if sim else '1280x720'})")
     width = args.width or (640 if sim else 1280)
     height = args.height or (480 if sim else 720)
     return CameraSettings(
@@ -163,6 +187,32 @@ def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
         auto_exposure=args.auto_exposure, exposure=None if args.auto_exposure else args.exposure,
         white_balance_k=args.white_balance, focus=args.focus,
     )
+
+
+def add_progress(p: Any) -> None:
+    """``--no-progress``: no progress bar (bars show only when stderr is a terminal anyway)."""
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (a bar shows only on a terminal: logs and pipes get none)")
+
+
+def show_progress(args: argparse.Namespace | None = None) -> bool:
+    """Whether a command shows progress bars: stderr is a terminal and ``--no-progress`` was not
+    given (``args`` None: the terminal alone decides). Every long command's bar goes through this."""
+    if args is not None and getattr(args, "no_progress", False):
+        return False
+    try:
+        return sys.stderr.isatty()
+    except (AttributeError, ValueError):  # replaced or closed
+        return False
+
+
+def progress_bar(args: argparse.Namespace | None, iterable: Any = None, **kw: Any) -> Any:
+    """A tqdm bar on stderr that shows only where :func:`show_progress` says (else a silent one)."""
+    from tqdm import tqdm
+
+    kw.setdefault("leave", False)
+    kw.setdefault("file", sys.stderr)
+    return tqdm(iterable, disable=not show_progress(args), **kw)
 
 
 def check_workers(args: argparse.Namespace) -> None:

@@ -66,6 +66,7 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
     bottom_mm = 35.0
     page_w_mm = max(bw_mm, 100.0) + 2 * margin_mm
     page_h_mm = bh_mm + margin_mm + bottom_mm
+    _check_page(spec_path, page_w_mm, page_h_mm, dpi)
     px_per_square = max(8, int(round(spec.square_mm / 25.4 * dpi)))
     img = spec.image(px_per_square)
     fig = plt.figure(figsize=(page_w_mm / 25.4, page_h_mm / 25.4), dpi=dpi)
@@ -92,6 +93,24 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
     return out_path
 
 
+#: the largest page ``board make`` renders (mm a side: A0's long side is 1189) and its raster (pixels)
+MAX_PAGE_MM = 2000.0
+MAX_PAGE_MPX = 250.0
+
+
+def _check_page(spec_path: str, page_w_mm: float, page_h_mm: float, dpi: int) -> None:
+    """Refuse, before anything allocates, a page larger than :data:`MAX_PAGE_MM` a side or whose
+    raster at ``dpi`` exceeds :data:`MAX_PAGE_MPX` megapixels (a board of 1 m squares at 300 dpi
+    would need terabytes)."""
+    mpx = (page_w_mm / 25.4 * dpi) * (page_h_mm / 25.4 * dpi) / 1e6
+    if max(page_w_mm, page_h_mm) > MAX_PAGE_MM:
+        raise UsageError(f"{spec_path}: the board's page would be {page_w_mm:.0f}x{page_h_mm:.0f} mm; at most "
+                         f"{MAX_PAGE_MM:.0f} mm a side: use fewer or smaller squares (square_mm)")
+    if mpx > MAX_PAGE_MPX:
+        raise UsageError(f"--dpi {dpi}: the {page_w_mm:.0f}x{page_h_mm:.0f} mm page would be {mpx:.0f} megapixels "
+                         f"(at most {MAX_PAGE_MPX:.0f}); lower --dpi (300 suits a laser printer)")
+
+
 def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "board_cmd", None)
     if cmd == "spec":
@@ -112,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
         images = []  # a folder (or a session folder) stands for its images
         for name in args.images:
             images.extend(expand_images(name) if Path(name).is_dir() else [name])
-        results = detect_images(images, spec, progress=True)
+        from mbrig.tools.args import show_progress
+
+        results = detect_images(images, spec, progress=show_progress())
         n_ok = 0
         for r in results:
             if isinstance(r, Detection):

@@ -28,24 +28,28 @@ examples:
 
 log = logging.getLogger(__name__)
 
+BOARD_HELP = "board spec (.toml/.json); default SESSION/board.toml, else the board the session's captures recorded"
+
 
 def register(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="calib_cmd", metavar="STEP")
     p = sub.add_parser("intrinsics", help="camera matrix and distortion from board views", epilog="example:\n  mbrig calibrate intrinsics SESSION --board board.toml\n", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("source", metavar="SESSION_OR_GLOB", help="a session folder (uses calib/intrinsics/), a folder of images, or a glob in quotes")
-    args_mod.add_board(p)
+    args_mod.add_board(p, help=BOARD_HELP)
     p.add_argument("--model", choices=("standard", "rational", "simple"), default="standard", help="distortion model: standard = k1 k2 p1 p2 k3 (default), rational = + k4 k5 k6, simple = k3 fixed at 0")
     p.add_argument("--out", help="output folder (default: the session folder, or the images' folder)")
     args_mod.add_workers(p, help="detection threads (default: all cores)")
+    args_mod.add_progress(p)
     p.add_argument("--no-png", action="store_true", help="skip report.png")
     p = sub.add_parser("stage", help="stage axis, scale and true baselines; the rectification", epilog="example:\n  mbrig calibrate stage SESSION --board board.toml\n", formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("session", metavar="SESSION")
-    args_mod.add_board(p)
+    args_mod.add_board(p, help=BOARD_HELP)
     p.add_argument("--rig", help="rig.json with the intrinsics (default SESSION/rig.json); updated in place")
     p.add_argument("--positions", help="the scenes' capture plan in mm, e.g. 0,2,10 (default: session.json; needed before any scene is captured)")
     p.add_argument("--alpha", type=float, default=0.0, help="rectification crop: 0 = only valid pixels (default), 1 = keep all")
     p.add_argument("--rotations", choices=("after", "joint", "none"), default="after", help="stage rotations: fitted after the translation (default), jointly (board captures at several distances), or not at all")
     args_mod.add_workers(p, help="detection threads (default: all cores)")
+    args_mod.add_progress(p)
 
 
 def _span(lo: float, hi: float, plan: list[float]) -> str:
@@ -56,7 +60,7 @@ def _span(lo: float, hi: float, plan: list[float]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage
+    from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage, session_is_virtual
     from mbrig.formats.rigfile import RIG_FILE
     from mbrig.formats.session import SessionFolder
 
@@ -74,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
                 images = journaled
         out = Path(args.out) if args.out else (session if session is not None else images[0].parent)
         print(f"calibrating from {len(images)} images, board {board.squares_x}x{board.squares_y} {board.dictionary}")
-        result, rig, verdicts = run_intrinsics(images, board, out, model=args.model, workers=args.workers, progress=True, report_png=not args.no_png)
+        result, rig, verdicts = run_intrinsics(images, board, out, model=args.model, workers=args.workers,
+                                               progress=args_mod.show_progress(args), report_png=not args.no_png,
+                                               virtual=session_is_virtual(session))
         K = result.K
         print(f"fx {K[0, 0]:.2f}  fy {K[1, 1]:.2f}  cx {K[0, 2]:.2f}  cy {K[1, 2]:.2f}  dist {', '.join(f'{d:.5f}' for d in result.dist)}")
         for d in result.dropped:
@@ -87,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         if not 0.0 <= args.alpha <= 1.0:
             raise UsageError(f"--alpha {args.alpha:g}: give 0 (only valid pixels) .. 1 (every source pixel)")
         board = find_board(args.board, args.session)
-        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=args_mod.parse_positions_list(args.positions), alpha=args.alpha, workers=args.workers, progress=True, rotations=args.rotations)
+        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=args_mod.parse_positions_list(args.positions), alpha=args.alpha, workers=args.workers, progress=args_mod.show_progress(args), rotations=args.rotations)
         sig = rig.quality["stage"]["axis_sigma_mrad"]
         print(f"stage axis (camera frame) {', '.join(f'{a:+.6f}' for a in stage.axis_cam)}  (sigma x/y/z {sig[0]:.2f}/{sig[1]:.2f}/{sig[2]:.2f} mrad)")
         print(f"stage scale {stage.scale:.5f} +/- {stage.scale_sigma:.5f} mm per commanded mm; RMS {stage.rms_px:.3f} px over {stage.n_views} views in {stage.n_captures} captures")

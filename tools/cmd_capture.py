@@ -5,14 +5,15 @@ from __future__ import annotations
 import argparse
 import contextlib
 import logging
+import re
 import shlex
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
-from mbrig.errors import UsageError
+from mbrig.errors import MbrigError, UsageError
 from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
@@ -52,7 +53,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("rig")
     g.add_argument("--out", required=True, metavar="SESSION", help="session folder (created if missing)")
     g.add_argument("--resume", action="store_true", help="continue a session after the last journaled capture")
-    g.add_argument("--rig", choices=("real", "sim"), default="real", help="real hardware or the virtual rig (default real)")
+    g.add_argument("--rig", choices=("real", "sim"), default=None,
+                   help="real hardware or the virtual rig (default: what SESSION/session.json records, else real)")
     args_mod.add_port(g, help="stage port: /dev/ttyUSB0, a pty path or socket://HOST:PORT (real rig)")
     g.add_argument("--camera", default="0", help="camera index, /dev/videoN, a video file or an image pattern (default 0)")
     g.add_argument("--backend", default="auto", help="OpenCV backend: auto (V4L2 on Linux), any, v4l2, dshow, msmf, ...")
@@ -74,11 +76,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     g.add_argument("--flush", type=int, default=None, metavar="N", help="frames discarded after a move (default buffer+2)")
     g.add_argument("--average", type=int, default=1, metavar="N", help="frames averaged into each view (default 1)")
     g = p.add_argument_group("virtual rig (--rig sim)")
-    g.add_argument("--preset", default="small-objects", help="scene preset (small-objects, street)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the scene randomiser")
+    g.add_argument("--preset", default=None, help="scene preset (small-objects, street; default: the session's, else "
+                                                 "small-objects)")
+    g.add_argument("--seed", type=int, default=None, help="seed of the scene randomiser (default: the session's, else 0)")
     g.add_argument("--time-scale", type=float, default=1.0, help="simulated stage speed-up (tests use 20+)")
     g.add_argument("--faults", default="", help="simulator faults to arm, e.g. stall,limit")
     g.add_argument("--clean", action="store_true", help="exact renders: no noise, vignetting, JPEG or supersampling")
+    args_mod.add_progress(p)
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -98,7 +102,8 @@ def register(parser: argparse.ArgumentParser) -> None:
                        epilog="example:\n  mbrig capture intrinsics --rig sim --count 15 --out /tmp/S\n",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
-    p.add_argument("--board", help="board spec (TOML/JSON); the virtual rig uses its own board when omitted")
+    p.add_argument("--board", help="board spec (TOML/JSON); default: the board session.json records, else on the "
+                                   "virtual rig its own board")
     p.add_argument("--count", type=int, default=20, help="frames the session should hold (default 20)")
     p.add_argument("--min-corners", type=int, default=12, help="corners a frame needs (default 12)")
     p = sub.add_parser("stage", help="a fixed board at many stage positions (stage-axis calibration)",
@@ -106,7 +111,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                        epilog="example:\n  mbrig capture stage --rig sim --positions 0:10:1 --out /tmp/S\n",
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
-    p.add_argument("--board", help="board spec (TOML/JSON); recorded in session.json")
+    p.add_argument("--board", help="board spec (TOML/JSON); recorded in session.json (default: the board it records)")
     p.add_argument("--positions", default="0:10:1", help="stage positions in mm (default 0:10:1)")
     p.add_argument("--poses", type=int, default=1,
                    help="board poses the session should hold; the board is moved between them (default 1)")
@@ -123,13 +128,63 @@ def _command_text() -> str:
     return "mbrig " + " ".join(shlex.quote(a) for a in argv) if argv else ""
 
 
+def _without_faults(argv: list[str]) -> list[str]:
+    """``argv`` without ``--faults X`` / ``--faults=X`` (a resume must not arm the fault again)."""
+    out: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--faults":
+            skip = True
+        elif not a.startswith("--faults="):
+            out.append(a)
+    return out
+
+
 def _resume_hint(args: argparse.Namespace) -> str:
     argv = _command_line()
     if argv:
         if "--resume" not in argv:
             argv = argv + ["--resume"]
-        return "run: mbrig " + " ".join(shlex.quote(a) for a in argv)
+        return "run: mbrig " + " ".join(shlex.quote(a) for a in _without_faults(argv))
     return f"run the same `mbrig capture {args.capture_mode} ... --out {args.out}` with --resume"
+
+
+#: The stage driver's advice for a real stage (what to fix, then home it), which on the virtual rig
+#: does not apply: its faults are simulated, and it homes its stage itself at every start.
+_HOME_ADVICE = re.compile(r"; [^;]*?home the stage( again)? \(`mbrig stage home --port [^`]*`\)")
+
+
+def _sim_message(exc: MbrigError, faults: str) -> MbrigError:
+    """A stage fault's message as it fits ``--rig sim``: the fault was simulated (``--faults``),
+    and the virtual rig homes its simulated stage when a capture starts, so neither the driver's
+    advice nor its `mbrig stage home --port ...` applies (the resume hint drops --faults)."""
+    why = f"the simulated fault that --faults {faults} armed" if faults else "a simulated fault"
+    text = _HOME_ADVICE.sub(f"; on the virtual rig this is {why}: nothing to fix (the simulated stage is homed "
+                            "again when the capture restarts)", str(exc), count=1)
+    if text != str(exc):
+        exc.args = (text,)
+    return exc
+
+
+def _rig_defaults(args: argparse.Namespace, folder: "SessionFolder") -> None:
+    """``--rig``, ``--preset`` and ``--seed`` not given: what the session's session.json records
+    (a session captured on the virtual rig goes on on it), else the real rig, small-objects, 0."""
+    rig: dict[str, Any] = {}
+    if folder.path.is_dir() and folder.exists():
+        recorded = folder.session_info.get("rig")
+        rig = recorded if isinstance(recorded, dict) else {}
+    if args.rig is None:
+        args.rig = "sim" if rig.get("kind") == "sim" else "real"
+        if rig.get("kind") == "sim":
+            print(f"mbrig: note: --rig sim (as {folder.session_json} records)", file=sys.stderr)
+    same = args.rig == "sim" and rig.get("kind") == "sim"
+    if args.preset is None:
+        args.preset = rig.get("preset") if same and isinstance(rig.get("preset"), str) else "small-objects"
+    if args.seed is None:
+        seed = rig.get("seed") if same else None
+        args.seed = seed if isinstance(seed, int) and not isinstance(seed, bool) else 0
 
 
 @contextlib.contextmanager
@@ -153,10 +208,16 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 
 def _board(args: argparse.Namespace) -> "BoardSpec":
+    """``--board``, else the board the session's earlier captures recorded (session.json), else on
+    the virtual rig its own board (the real rig's intrinsics need the printed board's spec)."""
+    from mbrig.calibrate.pipeline import session_board
     from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
 
     if getattr(args, "board", None):
         return load_board_spec(args.board)
+    recorded = session_board(args.out)
+    if recorded is not None:
+        return recorded
     if args.rig == "real" and args.capture_mode == "intrinsics":
         raise UsageError("--board FILE is needed on the real rig (the spec of the printed board; `mbrig board spec` writes one)")
     return DEFAULT_BOARD
@@ -218,10 +279,28 @@ def run(args: argparse.Namespace) -> int:
     from mbrig.formats.session import SessionFolder
 
     folder = SessionFolder(args.out)
-    with _sigterm_as_interrupt(), folder.lock():
-        if mode == "scenes":
-            return _run_scenes(args, folder)
-        return _run_calib(args, folder, mode)
+    folder.writes_inside()  # before the first byte: no symbolic link out of the session
+    _rig_defaults(args, folder)
+    if args.resume:
+        folder.require_ok("resume it")  # a journal that `session check` calls NOT OK is not added to
+    try:
+        with _sigterm_as_interrupt(), folder.lock():
+            if mode == "scenes":
+                return _run_scenes(args, folder)
+            return _run_calib(args, folder, mode)
+    except MbrigError as exc:
+        raise _sim_message(exc, args.faults) if args.rig == "sim" else _real_message(exc)
+
+
+def _real_message(exc: MbrigError) -> MbrigError:
+    """A camera that does not open on the real rig: say that ``--rig sim`` is the virtual rig (a
+    simulated stage from `mbrig stage simulate` has no camera riding it)."""
+    from mbrig.capture.errors import CameraError
+
+    if isinstance(exc, CameraError) and "cannot be opened" in str(exc):
+        exc.args = (f"{exc}; no webcam here? `--rig sim` runs the capture on the virtual rig (its own simulated "
+                    "stage and rendering camera; a `mbrig stage simulate` port has no camera)",)
+    return exc
 
 
 def _plan(args: argparse.Namespace, positions: str, count: int | None) -> "CapturePlan":
@@ -232,9 +311,20 @@ def _plan(args: argparse.Namespace, positions: str, count: int | None) -> "Captu
                        count=count, pause_s=getattr(args, "pause", 0.0))
 
 
-def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
-    from tqdm import tqdm
+def _scene_progress(args: argparse.Namespace, bars: list[Any]) -> Callable[["SceneResult"], None]:
+    """After each scene of ``--count N``: the bar on a terminal, else one line per scene (a log
+    shows progress too); nothing with --no-progress."""
+    def after(r: "SceneResult") -> None:
+        if bars and not bars[0].disable:
+            bars[0].update(1)
+        elif not args.no_progress:
+            held = r.id + 1
+            print(f"scene {r.id:04d}: {len(r.views)} views in {r.duration_s:.2f} s ({held} of {args.count})",
+                  file=sys.stderr, flush=True)
+    return after
 
+
+def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     from mbrig.capture.pipeline import capture_scenes
 
     plan = _plan(args, args.positions, args.count)
@@ -243,15 +333,15 @@ def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     def start(first: int, left: int) -> None:
         if left == 0:
             print(f"{folder.path} already holds {first} of {args.count} scenes: nothing left to capture")
-        bars.append(tqdm(total=args.count, initial=first, unit="scene", desc="capture", file=sys.stderr,
-                         dynamic_ncols=True, disable=None))
+        bars.append(args_mod.progress_bar(args, total=args.count, initial=first, unit="scene", desc="capture",
+                                          dynamic_ncols=True, leave=True))
 
     t0 = time.monotonic()
     with _open_rig(args) as rig:
         try:  # --count is the session's total: a resumed run captures what is left of it
             outcome = capture_scenes(rig, folder, plan, total=args.count, resume=args.resume, command=_command_text(),
                                      resume_hint=_resume_hint(args), on_start=start,
-                                     after_scene=lambda r: bars[0].update(1),
+                                     after_scene=_scene_progress(args, bars),
                                      interactive=lambda engine, first: _lab_mode(engine, first, rig))
         finally:
             for bar in bars:

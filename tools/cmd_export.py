@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from mbrig.errors import UsageError
 from mbrig.tools.args import parse_size
@@ -33,6 +34,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--onnx", metavar="FILE", help="write an ONNX graph (dynamic batch, height, width)")
     parser.add_argument("--torchscript", metavar="FILE", help="write a frozen TorchScript graph")
     parser.add_argument("--size", metavar="HxW", help="example input size (default: the training size)")
+    parser.add_argument("--overwrite", action="store_true", help="replace FILE (and FILE.json) if they exist")
     parser.add_argument("--graph", choices=("fast", "plain"), default="fast",
                         help="fast (default): the graph rewritten to do less work (sub-pixel upconvs, folded "
                              "BatchNorm), same output to float rounding; plain: exactly as trained")
@@ -44,8 +46,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.onnx and not args.torchscript:
         raise UsageError("say what to write: --onnx FILE and/or --torchscript FILE")
-    loaded = load_model(args.checkpoint, device="cpu", graph=args.graph)
+    for flag, target in (("--torchscript", args.torchscript), ("--onnx", args.onnx)):
+        if target:
+            _check_target(flag, Path(target), args.overwrite)
     size = parse_size(args.size)
+    loaded = load_model(args.checkpoint, device="cpu", graph=args.graph)
     checks = []
     if args.torchscript:
         checks.append(export_torchscript(loaded, args.torchscript, size))
@@ -55,3 +60,17 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {c.path} ({c.kind}, {loaded.description}): max |difference| vs torch {c.max_abs_diff:.2e} "
               f"on input {'x'.join(map(str, c.input_shape))} (limit {c.tolerance:g}); metadata {c.path}.json")
     return 0
+
+
+def _check_target(flag: str, path: Path, overwrite: bool) -> None:
+    """Before the model is loaded: ``path`` must name a file (not a folder), and an existing
+    export (or its ``.json``) is replaced only with --overwrite."""
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: a folder; give a file name, e.g. {flag} {path / ('multi.ts' if flag == '--torchscript' else 'multi.onnx')}")
+    sidecar = Path(str(path) + ".json")
+    there = [p for p in (path, sidecar) if p.exists()]
+    if there and not overwrite:
+        raise UsageError(f"{flag} {path}: {' and '.join(str(p) for p in there)} already there; pass --overwrite to "
+                         "replace, or choose another file")
+    if sidecar.is_dir():
+        raise UsageError(f"{flag} {path}: {sidecar} is a folder; the metadata cannot be written beside the export")

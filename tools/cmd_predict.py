@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 from mbrig.tools.args import parse_size
 from mbrig.tools.cmd_eval import add_model_options, parse_baselines, pick_device
 
@@ -47,6 +48,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=1, help="frames to grab from --camera (default 1)")
     parser.add_argument("--calib", metavar="RIG_JSON", help="rig.json: rectify the input and take f and baselines from it")
     parser.add_argument("--out", default="predictions", metavar="DIR", help="output folder (default ./predictions)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the outputs of an earlier prediction in --out (without it they are refused)")
+    args_mod.add_progress(parser)
     parser.add_argument("--pp", action="store_true", help="Monodepth's flip-and-blend post-processing")
     parser.add_argument("--graph", choices=("fast", "plain"), default="fast",
                         help="fast (default): the inference graph rewritten to do less work, same output to "
@@ -75,20 +79,19 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if args.camera is not None:
         results = predict_camera(loaded, args.camera, out, frames=args.frames, rectifier=rectifier,
-                                 geometry=geometry, pp=args.pp, size=size)
+                                 geometry=geometry, pp=args.pp, size=size, overwrite=args.overwrite)
     else:
-        from tqdm import tqdm
-
         images = list_images(args.input)
         failures: list[str] | None = [] if Path(args.input).is_dir() else None  # a folder goes on past a bad image
         results = predict_images(loaded, images, out, rectifier=rectifier, geometry=geometry, pp=args.pp, size=size,
-                                 progress=(lambda it: tqdm(it, total=len(images), desc="predict", unit="img", leave=False))
-                                 if len(images) > 1 else None, failures=failures)
+                                 progress=(lambda it: args_mod.progress_bar(args, it, total=len(images), desc="predict",
+                                                                            unit="img"))
+                                 if len(images) > 1 else None, failures=failures, overwrite=args.overwrite)
     print(f"{loaded.label} ({loaded.description}): {len(results)} image(s) -> {out}/"
           + (f"  [depth with f = {geometry.fx_px:.1f} px at width {geometry.width_px}, "
              f"baseline {loaded.baseline_mm(geometry):g} mm]" if geometry is not None else ""))
     if args.camera is None and failures:
-        print(f"mbrig: error: {len(failures)} of {len(images)} image(s) could not be read, the others were "
+        print(f"mbrig: error: {len(failures)} of {len(images)} image(s) could not be read or were too small, the others were "
               f"predicted; the first: {failures[0]}", file=sys.stderr)
         return 1
     return 0

@@ -31,9 +31,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("session", metavar="SESSION")
     parser.add_argument("--calib", help="rig.json (default SESSION/rig.json)")
     args_mod.add_workers(parser)
-    parser.add_argument("--force", action="store_true", help="redo every scene even if its outputs exist")
+    parser.add_argument("--force", action="store_true", help="redo every scene even if its outputs exist (every input is "
+                        "checked first: a refusal changes nothing)")
+    args_mod.add_progress(parser)
     parser.add_argument("--check", action="store_true", help="measure dy after rectification instead of rectifying")
-    args_mod.add_board(parser, help="board spec for --check on the stage captures (default SESSION/board.toml if present)")
+    args_mod.add_board(parser, help="board spec for --check on the stage captures (default SESSION/board.toml, else the "
+                                    "board the session's captures recorded)")
     parser.add_argument("--picture", help="where --check draws the epipolar picture (default SESSION/rectified/epipolar_check.png)")
 
 
@@ -68,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"epipolar check picture: {report['picture']}")
         print(f"wrote {report['written']}")
         return 0
-    summary = run_rectify(args.session, rig_path=args.calib, workers=args.workers, progress=True, force=args.force)
+    summary = run_rectify(args.session, rig_path=args.calib, workers=args.workers, progress=args_mod.show_progress(args),
+                          force=args.force)
     print(f"rectified {summary['done']} scene(s), {summary['skipped']} already done, into {summary['out']}")
     log.debug(json.dumps(summary))
     return 0

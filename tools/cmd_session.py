@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from mbrig.formats.session import SessionFolder
+from mbrig.tools import args as args_mod
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -39,6 +39,7 @@ def register(parser: argparse.ArgumentParser) -> None:
     p.add_argument("session", help="the session folder")
     p.add_argument("--fast", action="store_true", help="check presence and hashes only, do not decode images")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    args_mod.add_progress(p)
     p = sub.add_parser("info", help="summarise a session (plan, rig, counts)",
                        description="Print the plan, rig, camera and the completed capture counts of SESSION.",
                        epilog="example:\n  mbrig session info lab-2026-12-13\n",
@@ -54,9 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("name an action: mbrig session check SESSION | mbrig session info SESSION")
     folder = SessionFolder(args.session)
     if action == "check":
-        from tqdm import tqdm
-
-        with tqdm(unit="file", desc="check", file=sys.stderr, dynamic_ncols=True, disable=None, leave=False) as bar:
+        with args_mod.progress_bar(args, unit="file", desc="check", dynamic_ncols=True) as bar:
             def tick(checked: int, total: int) -> None:
                 bar.total = total
                 bar.update(1)

@@ -7,11 +7,13 @@ import dataclasses
 import functools
 import logging
 import os
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from mbrig.errors import UsageError
+from mbrig.tools import args as args_mod
 from mbrig.tools.args import image_size_arg
 from mbrig.tools.recipe_flags import add_switches
 
@@ -126,6 +128,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", metavar="SESSION", help="rectified session folder(s)")
     parser.add_argument("--out", metavar="RUN", help="run folder to create")
     parser.add_argument("--resume", metavar="RUN", help="continue the run in RUN with its saved settings")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="--out may hold a finished or started run (model.pt, summary.json, log.csv, last.pt): "
+                             "replace it (its files are removed once the data are read); without it such a folder "
+                             "is refused")
     flag("--model", "model.kind", "network", choices=MODEL_KINDS)
     flag("--pair", "model.pair", "pair of the single model", choices=PAIRS)
     flag("--encoder", "model.encoder", "encoder", choices=ENCODERS)
@@ -177,7 +183,7 @@ def register(parser: argparse.ArgumentParser) -> None:
          choices=("fast", "plain"))
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")
     parser.add_argument("--allow-data-change", action="store_true", help="resume even if the data fingerprint differs")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args_mod.add_progress(parser)
 
 
 def _max_disp(text: str) -> tuple[float, float]:
@@ -248,14 +254,16 @@ def _read_rig(data_dirs: Sequence[str]) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.trainer import resume, train
+    from mbrig.train.trainer import existing_run_files, resume, train
 
-    progress = not args.no_progress
+    progress = args_mod.show_progress(args)
     if args.resume:
         extra = [f"--{n.replace('_', '-')}" for n in (*args._config_fields, *_RUN_ARGS)
                  if getattr(args, n, None) is not None]
         if extra or args.out:
             raise UsageError(f"--resume uses the run's saved settings; drop {', '.join(extra + (['--out'] if args.out else []))}")
+        if args.overwrite:
+            raise UsageError("--resume continues the run, --overwrite replaces it: give one of them")
         summary = resume(args.resume, args.data, max_steps=args.max_steps, progress=progress,
                          allow_data_change=args.allow_data_change)
     else:
@@ -263,10 +271,14 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError("give the training data with --data SESSION [SESSION ...] (folders holding rectified/)")
         if not args.out:
             raise UsageError("give the run folder with --out RUN (or continue one with --resume RUN)")
+        replaced = existing_run_files(args.out) if args.overwrite else []
+        if replaced:
+            print(f"mbrig: note: --overwrite: {args.out} holds a run ({', '.join(replaced)}); it is replaced once the "
+                  "data check out", file=sys.stderr)
         rig = _read_rig(args.data)  # once: for the config (baseline ratio, --near-m) and the trainer
         cfg = _build_config(args, rig)
         summary = train(cfg, args.data, args.out, split_file=args.split, max_steps=args.max_steps, progress=progress,
-                        allow_data_change=args.allow_data_change, rig=rig)
+                        allow_data_change=args.allow_data_change, rig=rig, overwrite=args.overwrite)
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     val = f", val loss {summary.val_loss:.4f}" if summary.val_loss is not None else ""

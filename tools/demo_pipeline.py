@@ -33,7 +33,7 @@ from mbrig.errors import MbrigError, UsageError
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.tools.depth_experiment import MODELS_ALL, ModelSpec, TrainBudget, TrainedRun
 
-__all__ = ["DemoConfig", "StepRecord", "DemoResult", "run_demo", "prepare_out", "STEPS", "MARKER"]
+__all__ = ["DemoConfig", "StepRecord", "DemoResult", "run_demo", "prepare_out", "eval_line", "STEPS", "MARKER"]
 
 log = logging.getLogger(__name__)
 
@@ -244,7 +244,7 @@ class _Demo:
         from mbrig.formats.session import SessionFolder
 
         images = SessionFolder(self.session).intrinsics_images()
-        result, rig, verdicts = run_intrinsics(images, self.board, self.session, progress=False)
+        result, rig, verdicts = run_intrinsics(images, self.board, self.session, progress=False, virtual=True)
         K = result.K
         line = (f"fx {K[0, 0]:.2f}, fy {K[1, 1]:.2f}, cx {K[0, 2]:.2f}, cy {K[1, 2]:.2f} px; dist "
                 f"{', '.join(f'{d:.4f}' for d in result.dist)}; RMS {result.rms_px:.3f} px over {result.n_views} views")
@@ -343,20 +343,38 @@ class _Demo:
 
     # ------------------------------------------------------------------ 8. eval
     def step_eval(self, rec: StepRecord) -> None:
-        from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison
+        from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison, prior_comparison
 
         outcome = evaluate_test_split(self.trained, [self.session], self.split_file, self.eval_dir, ranges="small-objects",
                                 pp=self.cfg.pp, figure_scenes=self.cfg.figure_scenes, device=self.cfg.budget.device,
-                                title="Demo evaluation")
+                                title="Demo evaluation", references=True)
         rec.data["table_md"] = outcome.table_md
         rec.lines += outcome.notes
         cmp = full_range_comparison(outcome.result)
+        prior = prior_comparison(outcome.result)
+        if prior is not None:
+            rec.data["prior"] = prior
         if cmp is not None:
             rec.data["comparison"] = cmp
-            rec.lines.append(f"full range {cmp['range']}: multi abs_rel {cmp['multi']:.4f} vs best single "
-                             f"({cmp['best_single_name']}) {cmp['best_single']:.4f}, ratio {cmp['ratio']:.3f}")
+            rec.lines.append(eval_line(cmp, prior, max((r.images_seen for r in self.trained), default=0)))
         self.say("  " + (rec.lines[-1] if rec.lines else "evaluated"))
         rec.files.update(outcome.files)
+
+
+def eval_line(cmp: dict[str, Any], prior: dict[str, Any] | None, images: int) -> str:
+    """The demo's evaluation line: multi against the best single model, and both against the best
+    prior (a depth that never sees the image), said in words: whether any model beats it."""
+    line = (f"full range {cmp['range']}: multi abs_rel {cmp['multi']:.4f} vs best single ({cmp['best_single_name']}) "
+            f"{cmp['best_single']:.4f}, ratio {cmp['ratio']:.3f}")
+    if prior is None:
+        return line + "; no prior row to compare with"
+    beaten = [m for m, r in prior["ratios"].items() if r < 1.0]
+    line += f"; best prior ({prior['best_prior_name']}, never sees the image) {prior['best_prior']:.4f}: "
+    if not beaten:
+        return line + (f"no model beats it: at {images} training images no model has learned depth yet "
+                       "(see `mbrig bench depth` for the comparison at a real budget)")
+    ratios = ", ".join(f"{m} {prior['ratios'][m]:.2f}x" for m in beaten)
+    return line + f"{' and '.join(beaten)} beat{'s' if len(beaten) == 1 else ''} it ({ratios} of its error)"
 
 
 def _run_step(demo: _Demo, rec: StepRecord, records: dict[str, StepRecord]) -> None:
@@ -374,7 +392,7 @@ def _run_step(demo: _Demo, rec: StepRecord, records: dict[str, StepRecord]) -> N
         if demo.cfg.debug:
             raise
         rec.status = "unavailable"
-        rec.lines.append(f"not available in this tree yet ({exc})")
+        rec.lines.append(f"unavailable: a module it needs failed to import ({exc})")
         demo.say(f"  not available: {exc}")
     except MbrigError as exc:
         if demo.cfg.debug:

@@ -35,6 +35,7 @@ import io
 import logging
 import os
 import random
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -147,9 +148,25 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+def _refuse_export(p: Path) -> None:
+    """A TorchScript export (``mbrig export --torchscript``: a zip holding ``constants.pkl`` and
+    ``code/``) given as a checkpoint is one clear line, not torch's warning."""
+    if not zipfile.is_zipfile(p):
+        return
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return
+    if any(n.endswith("/constants.pkl") or "/code/" in n for n in names):
+        raise CheckpointError(f"{p}: a TorchScript export (from `mbrig export --torchscript`), not a checkpoint; give "
+                              "the RUN folder or its model.pt (load an export with torch.jit.load)")
+
+
 def read_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """The checkpoint dict, loaded with ``weights_only=True``; a foreign or corrupt file is an error."""
     p = resolve_checkpoint(path)
+    _refuse_export(p)
     try:
         # mmap: tensors are read on use (a resume reads last.pt once and keeps it while training;
         # an atomic rewrite later replaces the file's name, never the mapped bytes).

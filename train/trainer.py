@@ -41,13 +41,16 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
-from mbrig.fileio import atomic_write_json, remove_stale_temps
+from mbrig.fileio import atomic_write_json, refuse_links_out, remove_stale_temps
+from mbrig.formats.session import SessionFolder
 from mbrig.train import data as D
 from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
 from mbrig.imagesize import ImageSize
 from mbrig.train.rig_heads import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
+from mbrig.train.run_folder import (RUN_FILES, check_last_is_the_runs, check_new_run, existing_run_files,
+                                    remove_run_files)
 from mbrig.train.runlog import RunLogs, disparity_picture, truncate_csv_after_step
 from mbrig.train.train_config import TrainConfig
 from mbrig.train.train_state import (StepSchedule, TrainState, checkpoint_payload, load_state, new_state,
@@ -55,7 +58,8 @@ from mbrig.train.train_state import (StepSchedule, TrainState, checkpoint_payloa
 
 __all__ = ["RunSummary", "RunData", "RunLogs", "TrainState", "train", "resume", "prepare_run", "train_epoch",
            "train_step", "validate", "save_state", "load_state", "new_state", "checkpoint_payload",
-           "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint", "StepSchedule"]
+           "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint", "StepSchedule", "RUN_FILES",
+           "existing_run_files"]
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +129,7 @@ def _scenes(data_dirs: Sequence[str | Path]) -> list[D.SceneRef]:
         if d.name in seen and seen[d.name] != d:
             raise DatasetError(f"two sessions are named {d.name!r} ({seen[d.name]} and {d}); rename one")
         seen[d.name] = d
+        SessionFolder(d).require_ok("train on it")  # a journal that `session check` calls NOT OK is not used
         scenes.extend(D.discover_scenes(d))
     return scenes
 
@@ -343,7 +348,9 @@ def _end_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: Train
 def _read_last(run_dir: Path) -> dict[str, Any]:
     if not (run_dir / "last.pt").is_file():
         raise CheckpointError(f"{run_dir}: no last.pt to resume from; start the run with `mbrig train --out {run_dir}`")
-    return read_checkpoint(run_dir / "last.pt")
+    ckpt = read_checkpoint(run_dir / "last.pt")
+    check_last_is_the_runs(run_dir, ckpt["config"])
+    return ckpt
 
 
 def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *, max_steps: int | None = None,
@@ -361,31 +368,37 @@ def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *
 
 def train(cfg: TrainConfig, data_dirs: Sequence[str | Path], out_dir: str | Path, *, resume: bool = False,
           split_file: str | Path | None = None, max_steps: int | None = None, progress: bool = True,
-          allow_data_change: bool = False, rig: D.RigInfo | None = None) -> RunSummary:
+          allow_data_change: bool = False, rig: D.RigInfo | None = None, overwrite: bool = False) -> RunSummary:
     """Train ``cfg`` on the rectified sessions ``data_dirs``, writing the run to ``out_dir``.
 
     resume: continue from ``out_dir/last.pt`` (config and split are the saved ones; ``cfg`` must
     equal the saved config); split_file: a JSON split (else the seeded split of ``cfg.data``);
     max_steps: stop (with a checkpoint) after this many optimiser steps in total; rig: the
-    sessions' combined rig when the caller has read it (else it is read here).
+    sessions' combined rig when the caller has read it (else it is read here); overwrite: a folder
+    holding a finished or started run (model.pt, summary.json, log.csv, last.pt) is replaced (its
+    run files removed once the data are read), else refused.
     Raises TrainingDiverged when the loss becomes NaN/inf (last.pt is left as it was).
     """
     out = Path(out_dir)
-    ckpt = read_checkpoint(out / "last.pt") if resume else None
-    return _launch(cfg, data_dirs, out, ckpt, split_file, max_steps, progress, allow_data_change, rig)
+    ckpt = _read_last(out) if resume else None
+    if ckpt is None and int(os.environ.get("RANK", "0")) == 0:  # (rank 0 writes the folder: the others need not look)
+        check_new_run(out, overwrite)
+    return _launch(cfg, data_dirs, out, ckpt, split_file, max_steps, progress, allow_data_change, rig,
+                   overwrite=overwrite)
 
 
 def _launch(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, ckpt: dict[str, Any] | None,
             split_file: str | Path | None, max_steps: int | None, progress: bool, allow_data_change: bool,
-            rig: D.RigInfo | None) -> RunSummary:
+            rig: D.RigInfo | None, *, overwrite: bool = False) -> RunSummary:
     """Check the run folder and the config, set the process's threads, run (DDP under torchrun)."""
+    refuse_links_out(out, [out / n for n in RUN_FILES], "run folder")  # before the first byte
     if ckpt is not None:
         if TrainConfig.from_dict(ckpt["config"]) != cfg:
             raise CheckpointError(f"{out}/last.pt was trained with another config; resume without changing settings")
         split_file = out / "split.json"
         if not split_file.is_file():
             raise CheckpointError(f"{split_file}: missing; the run cannot resume with the same scenes")
-    elif (out / "last.pt").exists():
+    elif (out / "last.pt").exists() and not overwrite:
         raise TrainError(f"{out} already holds a run (last.pt); resume it with --resume {out} or choose another --out")
     multiple = cfg.model.input_multiple
     if not ImageSize(cfg.data.height, cfg.data.width).divisible_by(multiple):
@@ -397,15 +410,17 @@ def _launch(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, ckpt: 
         torch.set_num_threads(cfg.threads)
     try:
         with distributed_context(cfg.device) as info:
-            return _run(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change, rig)
+            return _run(cfg, data_dirs, out, info, ckpt, split_file, max_steps, progress, allow_data_change, rig,
+                        overwrite)
     finally:  # the Python API leaves the caller's process settings as it found them
         torch.set_num_threads(threads_before)
         torch.backends.cudnn.benchmark = cudnn_benchmark_before
 
 
 def _open_run(out: Path, cfg: TrainConfig, run: RunData, info: DistInfo, ckpt: dict[str, Any] | None,
-              allow_data_change: bool) -> None:
-    """Refuse other data on a resume; a new run's folder gets split.json and train_config.json."""
+              allow_data_change: bool, overwrite: bool = False) -> None:
+    """Refuse other data on a resume; a new run's folder gets split.json and train_config.json
+    (with ``overwrite``, an earlier run's files are removed first: the data have been read)."""
     if ckpt is not None and ckpt.get("data", {}).get("fingerprint") != run.data_meta["fingerprint"] \
             and not allow_data_change:
         raise CheckpointError(f"{out}: the data differ from those the run was trained on (fingerprint); "
@@ -414,16 +429,15 @@ def _open_run(out: Path, cfg: TrainConfig, run: RunData, info: DistInfo, ckpt: d
         out.mkdir(parents=True, exist_ok=True)
         remove_stale_temps(out, "run")  # e.g. a .last.pt.mbrig-*.tmp a kill left, as large as last.pt
         if ckpt is None:
-            for stale in ("log.csv", "val.csv"):  # from a start killed before its first checkpoint
-                (out / stale).unlink(missing_ok=True)
-            D.write_split(out / "split.json", run.split)
+            remove_run_files(out, existing_run_files(out) if overwrite else ["log.csv", "val.csv"], overwrite)
+            D.write_split(out / "split.json", run.split, run.data_meta["sessions"])
             atomic_write_json(out / "train_config.json", cfg.to_dict())
     barrier(info)
 
 
 def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: DistInfo,
          ckpt: dict[str, Any] | None, split_file: str | Path | None, max_steps: int | None,
-         progress: bool, allow_data_change: bool, rig: D.RigInfo | None) -> RunSummary:
+         progress: bool, allow_data_change: bool, rig: D.RigInfo | None, overwrite: bool = False) -> RunSummary:
     t_start = time.perf_counter()
     device = info.device
     if device.type == "cuda":
@@ -431,7 +445,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
     if cfg.amp and device.type != "cuda":
         log.warning("--amp needs CUDA; training in float32 on %s", device)
     run = prepare_run(cfg, data_dirs, info, split_file=split_file, rig=rig)
-    _open_run(out, cfg, run, info, ckpt, allow_data_change)
+    _open_run(out, cfg, run, info, ckpt, allow_data_change, overwrite)
     state = new_state(cfg, run.total_steps, device, rig=run.rig)
     if ckpt is not None:
         load_state(state, ckpt)
@@ -444,7 +458,11 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
         net = torch.nn.parallel.DistributedDataParallel(
             state.model, device_ids=[device.index] if device.type == "cuda" else None)
 
-    logs = RunLogs(out, cfg, info.is_main)
+    try:
+        logs = RunLogs(out, cfg, info.is_main)
+    except ValueError as exc:  # log.csv of another model's columns (CsvLog)
+        raise CheckpointError(f"{exc}: the run folder holds another run's log; resume the run it belongs to, or "
+                              "start a new one with --out") from None
     status = "stopped" if max_steps is not None and state.step >= max_steps else "finished"
     with _stop_on_signals() as stop_flag, contextlib.ExitStack() as stack:
         if logs.tb is not None:

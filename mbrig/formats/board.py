@@ -13,7 +13,7 @@ Board coordinates are in metres in the board frame (x along the columns, y along
 z into the board), origin at the outer chessboard corner, as OpenCV's ``getObjPoints``.
 
 Every spec is checked when it is made (:func:`check_board_fields`): whole square counts of at
-least 3, finite positive sizes with the marker smaller than the square, a predefined ArUco
+least 3, finite sizes with squares of 1..1000 mm and the marker (at least 0.5 mm) smaller than the square, a predefined ArUco
 dictionary (``cv2.aruco.DICT_*``) with a marker for each white square, ``legacy`` true or false.
 A failure is one line naming the field (and the file, from :func:`load_board_spec`).
 """
@@ -31,11 +31,15 @@ import numpy as np
 from mbrig.formats.errors import BoardSpecError
 from mbrig.fileio import parse_toml_or_json
 
-__all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD", "MIN_SQUARES",
+__all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD", "MIN_SQUARES", "SQUARE_MM_RANGE", "MIN_MARKER_MM",
            "check_board_fields", "predefined_dictionaries"]
 
 #: the fewest squares along either side of a board
 MIN_SQUARES = 3
+#: a square's side (mm): about 1 mm to 1 m
+SQUARE_MM_RANGE: tuple[float, float] = (1.0, 1000.0)
+#: the smallest marker side (mm)
+MIN_MARKER_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -113,9 +117,12 @@ def _check_count(name: str, v: Any) -> None:
         raise BoardSpecError(f"{name}: a board needs at least {MIN_SQUARES} squares along each side, got {v}")
 
 
-def _check_length(name: str, v: Any) -> None:
+def _check_length(name: str, v: Any, lo: float = 0.0) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
         raise BoardSpecError(f"{name}: expected a finite positive length in mm, got {v!r}")
+    if not lo <= v <= SQUARE_MM_RANGE[1]:
+        raise BoardSpecError(f"{name}: {v:g} mm is not a printable board's size; give {lo:g}..{SQUARE_MM_RANGE[1]:g} mm "
+                             "(lengths are in millimetres)")
 
 
 def check_board_fields(squares_x: Any, squares_y: Any, square_mm: Any, marker_mm: Any, dictionary: Any, legacy: Any) -> None:
@@ -124,8 +131,8 @@ def check_board_fields(squares_x: Any, squares_y: Any, square_mm: Any, marker_mm
     a predefined ArUco dictionary with a marker for every white square, and a bool ``legacy``."""
     _check_count("squares_x", squares_x)
     _check_count("squares_y", squares_y)
-    _check_length("square_mm", square_mm)
-    _check_length("marker_mm", marker_mm)
+    _check_length("square_mm", square_mm, SQUARE_MM_RANGE[0])
+    _check_length("marker_mm", marker_mm, MIN_MARKER_MM)
     if not marker_mm < square_mm:
         raise BoardSpecError(f"marker_mm: {marker_mm} must be smaller than square_mm ({square_mm})")
     if not isinstance(legacy, bool):

@@ -40,7 +40,7 @@ from mbrig.formats.rectified import RECTIFIED_DIR, RectifiedSet
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session_check import CheckReport, Problem, aside_name, check_session
 from mbrig.formats.session_rules import check_journal_entry, check_meta, check_session_info
-from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, remove_stale_temps
+from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, refuse_links_out, remove_stale_temps
 
 __all__ = [
     "SESSION_FILE",
@@ -147,6 +147,9 @@ class SessionFolder:
     @property
     def session_info(self) -> dict[str, Any]:
         """session.json as a dict; :class:`SessionFormatError` if it is missing or unreadable."""
+        if self.path.exists() and not self.path.is_dir():
+            raise SessionFormatError(f"{self.path}: a file, not a session folder; give the folder that holds "
+                                     f"{SESSION_FILE} and journal.jsonl")
         try:
             info = json.loads(self.session_json.read_text())
         except FileNotFoundError:
@@ -425,6 +428,28 @@ class SessionFolder:
         return [self.move_aside(p, "redo") for p in targets if p.exists()]
 
     # -- check -----------------------------------------------------------------------------
+    def require_ok(self, use: str = "use it") -> None:
+        """Refuse (:class:`SessionFormatError`, one line) a journaled session that ``mbrig session
+        check`` calls NOT OK (duplicate ids, files named twice or outside their capture, missing
+        files, hashes that differ); hashes only, no decoding. ``use``: what the caller was about
+        to do, for the message. A folder without a journal is left to the caller."""
+        if not self.is_journaled():
+            return
+        report = self.check(decode=False)
+        if report.ok:
+            return
+        bad = [p for p in report.problems if p.what not in ("unjournaled", "torn")]
+        more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
+        raise SessionFormatError(f"{self.path}: `mbrig session check` finds it NOT OK ({bad[0].line()}{more}); "
+                                 f"refusing to {use}: run `mbrig session check {self.path}` and fix what it names")
+
+    def writes_inside(self, *paths: str | os.PathLike[str]) -> None:
+        """Refuse (one line naming the link) when the session's own folders, or ``paths`` below
+        it, lead out of the session through a symbolic link: call before the first byte is written."""
+        own = [self.path / name for name in ("scenes", "calib", "calib/intrinsics", "calib/stage", "incomplete",
+                                             RECTIFIED_DIR, SESSION_FILE, JOURNAL_FILE, RIG_FILE, ".lock")]
+        refuse_links_out(self.path, [*own, *paths], "session")
+
     def check(self, decode: bool = True, progress: Callable[[int, int], None] | None = None) -> CheckReport:
         """Verify the folder against its journal (:func:`mbrig.formats.session_check.check_session`):
         every file present, decodable, of the recorded size and hash; unfinished captures; what

@@ -84,7 +84,8 @@ def parse_aside_name(name: str) -> tuple[str, int, str, str | None] | None:
 @dataclass(frozen=True)
 class Problem:
     """One thing ``check`` found wrong: ``what`` is ``missing``, ``corrupt``, ``size``, ``hash``,
-    ``unjournaled``, ``duplicate`` or ``torn``."""
+    ``unjournaled``, ``duplicate`` (an id journaled twice), ``named twice`` (a file two captures
+    list), ``misplaced`` (a capture listing a file outside its own folder) or ``torn``."""
 
     kind: str
     id: int | None
@@ -181,6 +182,9 @@ class CheckReport:
             out.append(f"  {others} other item(s) in incomplete/ (not moved there by mbrig)")
         for kind, ids in self.bad_ids.items():
             out.append(f"  re-capture {kind}s {', '.join(f'{i:04d}' for i in ids)}: their files are missing or corrupt")
+        if any(p.what in _JOURNAL_FAULTS for p in self.problems):
+            out.append(f"  the journal names a capture twice or lists files of another capture (edited or merged by "
+                       f"hand?): restore {_journal_name()} from a backup, or remove the wrong lines")
         if any(p.what == "torn" for p in self.problems):
             out.append("  a torn journal line (power lost while it was written) is ignored: that capture was not counted")
         if any(p.what == "unjournaled" for p in self.problems):
@@ -210,6 +214,48 @@ class CheckReport:
             "unfinished": self.unfinished,
             "stale_temps": self.stale_temps,
         }
+
+
+#: Problems of the journal itself (not of a file it lists).
+_JOURNAL_FAULTS: tuple[str, ...] = ("duplicate", "named twice", "misplaced")
+#: Where each kind's files lie: (folder, whether the capture is a folder NNNN or files NNNN.*).
+_HOMES: dict[str, tuple[str, bool]] = {"scene": ("scenes", True), "stage": ("calib/stage", True),
+                                       "intrinsics": ("calib/intrinsics", False)}
+
+
+def _journal_name() -> str:
+    from mbrig.formats.session import JOURNAL_FILE
+
+    return JOURNAL_FILE
+
+
+def _misplaced(kind: str, i: int, rel: str) -> bool:
+    """Whether ``rel`` (a journaled path) lies outside capture ``i`` of ``kind``'s own place."""
+    home = _HOMES.get(kind)
+    if home is None:
+        return False
+    folder, is_dir = home
+    parts = rel.split("/")
+    depth = folder.count("/") + 1
+    if parts[:depth] != folder.split("/") or len(parts) != depth + (2 if is_dir else 1):
+        return True
+    stem = parts[depth] if is_dir else parts[depth].split(".")[0]
+    return not (stem.isdigit() and int(stem) == i)
+
+
+def _journal_faults(report: "CheckReport", done_by_kind: dict[str, dict[int, dict[str, Any]]]) -> None:
+    """Files two completed captures list, and files outside their capture's own folder."""
+    owner: dict[str, tuple[str, int]] = {}
+    for kind, done in done_by_kind.items():
+        for i, e in done.items():
+            for f in e.get("files", []):
+                rel = f["path"]
+                if rel in owner and owner[rel] != (kind, i):
+                    other = owner[rel]
+                    report.problems.append(Problem(kind, i, rel, "named twice", f"also listed by {other[0]} {other[1]:04d}"))
+                owner.setdefault(rel, (kind, i))
+                if _misplaced(kind, i, rel):
+                    report.problems.append(Problem(kind, i, rel, "misplaced", f"not in the folder of {kind} {i:04d}"))
 
 
 def _labels(entries: list[AsideEntry], limit: int = 8) -> str:
@@ -246,6 +292,7 @@ def check_session(folder: "SessionFolder", decode: bool = True,
         if n > 1:
             report.problems.append(Problem(kind, i, JOURNAL_FILE, "duplicate", f"{n} lines; the last counts"))
     done_by_kind = {kind: folder.completed_entries(kind) for kind in KINDS}
+    _journal_faults(report, done_by_kind)
     total = sum(len(e.get("files", [])) for done in done_by_kind.values() for e in done.values())
     for kind, done in done_by_kind.items():
         report.completed[kind] = list(done)
