@@ -20,13 +20,12 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.rectified import VIEW_NAMES
 from mbrig.formats.rigfile import RIG_FILE, Rig
 
 __all__ = ["float_maps", "Rectification", "compute_rectification", "rectification_from_rig", "rectify_points", "view_maps", "depth_factor_map", "VIEW_NAMES"]
 
 log = logging.getLogger(__name__)
-
-VIEW_NAMES = ("L", "R1", "R2")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ import shutil
 
 import pytest
 
-from mbrig.tools.bench.bench_depth import _range_value
+from mbrig.tools.bench.depth_report import range_value as _range_value
 from mbrig.tools.cli import main
 from mbrig.tools.depth_experiment import full_range_comparison, write_split_file
 from mbrig.train.evaluate import EvalResult, EvalRow
@@ -64,6 +64,10 @@ def test_split_file_holds_out_the_last_scenes_and_keeps_one_for_training(tmp_pat
     (["--size", "64x100"], "divisible by 32"),
     (["--scenes", "4", "--test-scenes", "4"], "1 <= test < scenes"),
     (["--mix-per-scale", "on"], "turn full_res_loss on"),
+    (["--scenes", "6", "--test-scenes", "2", "--val-scenes", "4"], "at least one training scene"),
+    (["--train-seeds", "0,0"], "distinct seeds"),
+    (["--train-seeds", "a"], "comma-separated integers"),
+    (["--jobs", "0"], "--jobs 0"),
 ])
 def test_bad_options_are_one_line(tmp_path, capsys, argv, words):
     assert main(["bench", "depth", "--tiny", "--out", str(tmp_path / "b"), *argv]) == 2
@@ -76,24 +80,24 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     import dataclasses
     import json
 
-    from mbrig.tools.bench import bench_depth
+    from mbrig.tools.bench import bench_depth, depth_plan
     from mbrig.tools.depth_experiment import TrainBudget, _train_config
 
     parser = argparse.ArgumentParser()
     bench_depth.register(parser)
     args = parser.parse_args(["--tiny", "--recipe", "fast", "--min-pairs", "off", "--lr-mult", "2",
                               "--out", str(tmp_path / "b")])
-    plan = bench_depth._settings(args)
+    plan = depth_plan.settings_plan(args)
     assert dict(plan.budget.recipe_switches) == {"lr_mult": 2.0, "min_pairs": False}
     saved = TrainBudget(**json.loads(json.dumps(plan.settings()))["budget_settings"])
     assert saved == plan.budget
-    assert "--recipe fast --lr-mult 2 --min-pairs off" in bench_depth._command(plan)
-    assert "--scenes" not in bench_depth._command(plan)
+    assert "--recipe fast --lr-mult 2 --min-pairs off" in depth_plan.command_line(plan)
+    assert "--scenes" not in depth_plan.command_line(plan)
     args.scenes, args.test_scenes = 6, 1
-    assert " --scenes 6 --test-scenes 1 " in bench_depth._command(bench_depth._settings(args))
-    assert "--models" not in bench_depth._command(plan)
+    assert " --scenes 6 --val-scenes 2 --test-scenes 1 " in depth_plan.command_line(depth_plan.settings_plan(args))
+    assert "--models" not in depth_plan.command_line(plan)
     args.models = "multi,single_wide"
-    assert " --models multi,single_wide --epochs 1 " in bench_depth._command(bench_depth._settings(args))
+    assert " --models multi,single_wide --epochs 1 " in depth_plan.command_line(depth_plan.settings_plan(args))
     args.models = None
     data = tmp_path / "set"
     from mbrig.train.virtual_sets import write_virtual_set
@@ -109,15 +113,15 @@ def test_recipe_switches_reach_every_models_config_and_survive_the_saved_setting
     assert _train_config(plan.models[3], saved, [data]).recipe == Recipe.fast()
     same = dataclasses.replace(saved, oracle_recipe="same")
     assert _train_config(plan.models[3], same, [data]).recipe.lr_mult == 2.0
-    paper = bench_depth._settings(parser.parse_args(["--tiny", "--out", str(tmp_path / "b")]))
+    paper = depth_plan.settings_plan(parser.parse_args(["--tiny", "--out", str(tmp_path / "b")]))
     assert _train_config(paper.models[3], paper.budget, [data]).recipe == Recipe.fast()
-    assert "--oracle-recipe" not in bench_depth._command(paper)
-    assert bench_depth._models_text(paper).endswith("supervised (oracle) (recipe fast)")
+    assert "--oracle-recipe" not in depth_plan.command_line(paper)
+    assert depth_plan.models_text(paper).endswith("supervised (oracle) (recipe fast)")
     assert "oracle" not in paper.budget.describe(6)  # the demo's budget line: it trains no oracle
     same_paper = dataclasses.replace(paper, budget=dataclasses.replace(paper.budget, oracle_recipe="same"))
-    assert bench_depth._models_text(same_paper).endswith("supervised (oracle) (recipe paper)")
+    assert depth_plan.models_text(same_paper).endswith("supervised (oracle) (recipe paper)")
     args.oracle_recipe = "same"
-    assert " --oracle-recipe same" in bench_depth._command(bench_depth._settings(args))
+    assert " --oracle-recipe same" in depth_plan.command_line(depth_plan.settings_plan(args))
     with pytest.raises(SystemExit):
         parser.parse_args(["--min-pairs", "maybe"])
     plain = dataclasses.replace(plan.budget, recipe_switches=())
@@ -150,36 +154,56 @@ def test_prior_comparison_divides_each_model_by_the_best_prior():
 
 @pytest.fixture(scope="module")
 def tiny_bench(tmp_path_factory):
-    """One tiny benchmark (4 scenes, multi and single(wide), plus the references) for the tests below."""
+    """One tiny benchmark (6 scenes: 3 train, 1 validation, 2 test; the three models with training
+    seeds 0 and 1 side by side in two worker processes, plus the references) for the tests below."""
     import torch
 
     torch.set_num_threads(2)
     out = tmp_path_factory.mktemp("bench") / "bench"
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["bench", "depth", "--tiny", "--scenes", "4", "--test-scenes", "1", "--models", "multi,single_wide",
-                   "--out", str(out), "--no-progress", "--threads", "2"])
+        rc = main(["bench", "depth", "--tiny", "--scenes", "6", "--val-scenes", "1", "--test-scenes", "2",
+                   "--train-seeds", "0,1", "--out", str(out), "--no-progress", "--threads", "1"])
     yield out, rc, buf.getvalue()
     shutil.rmtree(out / "runs", ignore_errors=True)  # ~1 GB of checkpoints: not for pytest's kept tmp folders
 
 
-@pytest.mark.timeout(400)
-def test_tiny_bench_trains_with_one_budget_and_ends_with_the_summary_line(tiny_bench):
+JOBS = ("s0/multi", "s0/single_small", "s0/single_wide", "s1/multi", "s1/single_small", "s1/single_wide",
+        "s0/supervised")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_tiny_bench_trains_every_seed_with_one_budget_and_ends_with_the_verdict(tiny_bench):
     out, rc, text = tiny_bench
     assert rc == 0, text[-2000:]
     last = text.strip().splitlines()[-1]
     assert last.startswith("SUMMARY depth: full range 0.1-2 m abs_rel multi ") and "ratio" in last
     assert "vs best prior prior (" in last and "supervised " in last
+    # each of the paper's three goals gets its interval and one word
+    for goal in ("goal 24 % lower: ", "near multi/single(small) ", "far multi/single(wide) "):
+        assert goal in last, last
+    assert last.count("goal ") == 3 and "2 seed(s) x 2 test scenes" in last
+    words = [w.split(")")[0] for w in last.split(": ")[1:] if w.split(")")[0] in ("met", "not met", "undecided")]
+    assert len(words) == 3, last
+    assert "2 training run(s) side by side, 1 thread(s) each" in text
     summary = json.loads((out / "bench_depth.json").read_text())
-    assert summary["images_per_model"] == [3, 3, 3]  # the same budget: 1 epoch of the 3 train scenes each
-    assert summary["comparison"]["ratio"] == pytest.approx(summary["comparison"]["multi"] / summary["comparison"]["best_single"])
-    for name in ("eval.md", "eval.csv", "metrics_table.png", "qualitative.png", "bench_depth.md",
-                 "learning_curves.png", "learning_curves.csv", "learning_curves.json"):
+    assert summary["images_per_model"] == [3] * 7  # the same budget: 1 epoch of the 3 train scenes each
+    assert summary["train_seeds"] == [0, 1] and summary["val_scenes"] == 1
+    for name in ("eval.md", "eval.csv", "scenes.csv", "verdict.md", "metrics_table.png", "qualitative.png",
+                 "bench_depth.md", "learning_curves.png", "learning_curves.csv", "learning_curves.json",
+                 "learning_curves_scenes.csv", "s1/eval.md"):
         assert (out / "eval" / name).is_file(), name
+    for job in JOBS:
+        assert (out / "runs" / job / "model.pt").is_file(), job
     assert "+pp" in (out / "eval" / "eval.md").read_text()
     command = (out / "eval" / "bench_depth.md").read_text().split("Command: `", 1)[1].split("`", 1)[0]
-    assert command.startswith("mbrig bench depth --preset small-objects --tiny") and "--threads 2" in command
+    assert command.startswith("mbrig bench depth --preset small-objects --tiny") and "--threads 1" in command
+    assert "--train-seeds 0,1" in command and "--val-scenes 1" in command
     assert "--no-supervised" not in command  # the oracle ran
+    verdict = (out / "eval" / "verdict.md").read_text()
+    assert "| 0 | " in verdict and "| 1 | " in verdict  # a row per training seed
+    assert "diagnostic, median-scaled" in verdict and "beats the priors" in verdict
 
 
 def test_tiny_bench_table_has_the_prior_and_supervised_rows(tiny_bench):
@@ -191,17 +215,44 @@ def test_tiny_bench_table_has_the_prior_and_supervised_rows(tiny_bench):
     assert "prior,per-pixel median" in csv_text and "supervised,\"oracle" in csv_text
 
 
-def test_tiny_bench_curve_ends_at_the_tables_value(tiny_bench):
+def test_tiny_bench_scene_rows_average_to_the_table_for_every_seed(tiny_bench):
+    out, rc, _ = tiny_bench
+    rows = list(csv.DictReader(io.StringIO((out / "eval" / "scenes.csv").read_text())))
+    split = json.loads((out / "split.json").read_text())
+    assert {r["scene"].split("/")[-1] for r in rows} == set(split["test"])
+    assert {r["seed"] for r in rows} == {"0", "1"}
+    assert {r["median_scaling"] for r in rows if r["run"] == "multi"} == {"0", "1"}  # the diagnostic pass
+    for seed, table in (("0", out / "eval" / "eval.csv"), ("1", out / "eval" / "s1" / "eval.csv")):
+        for t in csv.DictReader(io.StringIO(table.read_text())):
+            mine = [r for r in rows if r["seed"] == seed and r["run"] == t["run"] and r["model"] == t["model"]
+                    and r["pp"] == t["pp"] and r["median_scaling"] == "0" and r["range_min_m"] == t["range_min_m"]
+                    and r["range_max_m"] == t["range_max_m"]]
+            assert len(mine) == int(t["n_images"]), (seed, t["run"])
+            for m in ("abs_rel", "rmse_log", "a1"):
+                assert sum(float(r[m]) for r in mine) / len(mine) == pytest.approx(float(t[m]), rel=1e-12)
+            assert all(int(r["n_pixels"]) > 0 for r in mine)
+
+
+def test_tiny_bench_curves_are_scored_on_the_validation_split(tiny_bench):
+    from mbrig.train.evaluate import evaluate_models, select_scenes
+    from mbrig.train.metrics import parse_ranges
+    from mbrig.train.predict import load_model
+
     out, rc, _ = tiny_bench
     curves = json.loads((out / "eval" / "learning_curves.json").read_text())
-    assert set(curves["curves"]) == {"multi", "single(wide)", "supervised (oracle)"}
+    assert set(curves["curves"]) == {"multi seed 0", "single(small) seed 0", "single(wide) seed 0", "multi seed 1",
+                                     "single(small) seed 1", "single(wide) seed 1", "supervised (oracle) seed 0"}
     assert set(curves["references"]) == {"prior (per-pixel median)", "prior (best constant)"}
-    rows = {(r["run"], r["range_min_m"], r["range_max_m"], r["pp"]): r
-            for r in csv.DictReader(io.StringIO((out / "eval" / "eval.csv").read_text()))}
-    for title, run in (("multi", "multi"), ("single(wide)", "single_wide"), ("supervised (oracle)", "supervised")):
+    split = json.loads((out / "split.json").read_text())
+    data = next((out / "data").iterdir())
+    val = select_scenes([data], "val", out / "split.json")
+    for title, job in (("multi seed 1", "s1/multi"), ("single(wide) seed 0", "s0/single_wide")):
         pts = curves["curves"][title]
         assert [p["step"] for p in pts] == [1, 2] and pts[-1]["images_seen"] == 3
-        assert pts[-1]["ranges"]["0.1-2 m"]["abs_rel"] == float(rows[(run, "0.1", "2", "0")]["abs_rel"])
+        assert {row[0].split("/")[-1] for row in pts[-1]["scenes"]} == set(split["val"])
+        fresh = evaluate_models([load_model(out / "runs" / job)], val, parse_ranges("small-objects"), figure_scenes=0)
+        full = next(r for r in fresh.rows if r.depth_range.label == "0.1-2 m")
+        assert pts[-1]["ranges"]["0.1-2 m"]["abs_rel"] == pytest.approx(full.metrics["abs_rel"], rel=1e-6)
 
 
 def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench, capsys):
@@ -214,22 +265,24 @@ def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench
     assert "only extend" in capsys.readouterr().err
     assert main(["bench", "depth", "--resume", str(out), "--oracle-recipe", "same"]) == 2
     assert "--oracle-recipe cannot change" in capsys.readouterr().err
+    assert main(["bench", "depth", "--resume", str(out), "--train-seeds", "0"]) == 2
+    assert "can only add seeds" in capsys.readouterr().err
 
 
 def test_a_benchmark_saved_before_the_oracle_recipe_field_resumes_with_the_models_recipe(tiny_bench, tmp_path):
     import argparse
     import json
 
-    from mbrig.tools.bench import bench_depth
+    from mbrig.tools.bench import bench_depth, depth_plan
 
-    saved = json.loads((tiny_bench[0] / bench_depth.MARKER).read_text())
+    saved = json.loads((tiny_bench[0] / depth_plan.MARKER).read_text())
     assert saved["settings"]["budget_settings"].pop("oracle_recipe") == "fast"
     old = tmp_path / "old"
     old.mkdir()
-    (old / bench_depth.MARKER).write_text(json.dumps(saved))
+    (old / depth_plan.MARKER).write_text(json.dumps(saved))
     parser = argparse.ArgumentParser()
     bench_depth.register(parser)
-    plan = bench_depth._resume_plan(parser.parse_args(["--resume", str(old)]))
+    plan = depth_plan.resume_plan(parser.parse_args(["--resume", str(old)]))
     assert plan.budget.oracle_recipe == "same" and plan.budget.recipe_for("supervised") == ("paper", ())
 
 
@@ -256,9 +309,9 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
         flags, total = mod.train_flags(out, model, pair)
         args = build_parser().parse_args(["train", *flags, "--out", str(out / "unused")])
         cfg = _build_config(args, _read_rig(args.data))
-        saved = json.loads((out / "runs" / run / "train_config.json").read_text())
+        saved = json.loads((out / "runs" / "s0" / run / "train_config.json").read_text())
         assert cfg.to_dict() == saved, run
-        assert total == run_epochs(out / "runs" / run)[2] == 2  # 1 epoch of 3 training scenes, batch 2
+        assert total == run_epochs(out / "runs" / "s0" / run)[2] == 2  # 1 epoch of 3 training scenes, batch 2
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert mod.main(["--bench", str(out), "--model", "multi", "--run", str(out / "unused"),
@@ -280,7 +333,7 @@ def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
     """The last test of the fixture's folder: it trains single(wide) on to 2 epochs."""
     from mbrig.tools.depth_curves import extend_run, run_epochs
 
-    run_dir = out = tiny_bench[0] / "runs" / "single_wide"
+    run_dir = out = tiny_bench[0] / "runs" / "s0" / "single_wide"
     assert extend_run(run_dir, 2) and run_epochs(run_dir) == (2, 2, 4)
     from mbrig.train.trainer import resume
 
@@ -288,3 +341,21 @@ def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
     assert summary.status == "finished" and summary.steps == 4 and summary.images_seen == 6
     lrs = [float(r["learning_rate"]) for r in csv.DictReader((run_dir / "log.csv").open())]
     assert lrs == [pytest.approx(1e-4), pytest.approx(1e-4), pytest.approx(2.5e-5), pytest.approx(2.5e-5)]
+
+
+def test_score_only_scores_the_finished_seeds_and_names_the_rest(tiny_bench, capsys):
+    out, _, _ = tiny_bench
+    summary = out / "runs" / "s1" / "single_wide" / "summary.json"
+    hidden = summary.with_name("summary.json.hidden")
+    summary.rename(hidden)  # as if s1/single_wide were still training
+    try:
+        assert main(["bench", "depth", "--resume", str(out), "--score-only", "--no-progress"]) == 0
+    finally:
+        hidden.rename(summary)
+    text = capsys.readouterr().out
+    assert "not finished: s1/multi, s1/single_small, s1/single_wide" in text
+    last = text.strip().splitlines()[-1]
+    assert last.startswith("SUMMARY depth:") and "1 seed(s) x 2 test scenes" in last
+    assert not (out / "runs" / "s1" / "single_wide" / "last.pt").stat().st_size == 0  # nothing retrained or removed
+    assert main(["bench", "depth", "--score-only", "--tiny", "--out", str(out)]) == 2
+    assert "give --resume OUT" in capsys.readouterr().err

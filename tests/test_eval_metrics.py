@@ -14,8 +14,6 @@ from mbrig.train.metrics import (
     DepthRange,
     MetricAccumulator,
     compute_depth_errors,
-    depth_to_disp,
-    disp_to_depth,
     image_metrics,
     parse_ranges,
 )
@@ -132,16 +130,21 @@ def test_mean_over_images_not_pixels():
 
 
 def test_disp_depth_round_trip_and_formula():
+    from mbrig.train.errors import DatasetError
+    from mbrig.train.geometry import depth_from_disparity, disparity_from_depth
+
     f_px, b_m, w = 500.0, 0.010, 640
     depth = np.array([0.1, 0.5, 2.0])
-    disp = depth_to_disp(depth, f_px, b_m, w)
+    disp = disparity_from_depth(depth, fx_px=f_px, width_px=w, baseline_m=b_m)
     # d_px = f B / Z: 50 px at 0.1 m
     assert disp[0] * w == pytest.approx(50.0)
-    assert disp_to_depth(disp, f_px, b_m, w) == pytest.approx(depth)
+    assert depth_from_disparity(disp, fx_px=f_px, width_px=w, baseline_m=b_m) == pytest.approx(depth)
     # resolution independence: the same disp_frac at half width with half focal length
-    assert disp_to_depth(disp, f_px / 2, b_m, w // 2) == pytest.approx(depth)
-    with pytest.raises(UsageError):
-        disp_to_depth(disp, 0.0, b_m, w)
+    assert depth_from_disparity(disp, fx_px=f_px / 2, width_px=w // 2, baseline_m=b_m) == pytest.approx(depth)
+    with pytest.raises(DatasetError):
+        depth_from_disparity(disp, fx_px=0.0, width_px=w, baseline_m=b_m)
+    with pytest.raises(TypeError):  # keyword-only: the argument order cannot be mixed up
+        depth_from_disparity(disp, f_px, w, b_m)
 
 
 def test_ranges_parse_and_presets():

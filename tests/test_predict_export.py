@@ -131,8 +131,12 @@ def test_predict_from_a_camera_stream(run_dir, images, tmp_path, capsys):
     out = tmp_path / "cam"
     assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "2", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.glob("*_disp.npy")) == ["frame0000_disp.npy", "frame0001_disp.npy"]
+    # the earlier prediction's files are not replaced without --overwrite
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "8", "--out", str(out)]) == 2
+    assert "--overwrite" in capsys.readouterr().err and {p.name: p.read_bytes() for p in out.iterdir()} == before
     # a video file is read from its first frame; asking past its end names the file and the count
-    assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "8", "--out", str(out)]) == 0
+    assert main(["predict", str(run_dir), "--camera", str(video), "--frames", "8", "--out", str(out), "--overwrite"]) == 0
     assert len(list(out.glob("*_disp.npy"))) == 8
     capsys.readouterr()
     rc = main(["predict", str(run_dir), "--camera", str(video), "--frames", "9", "--out", str(tmp_path / "x")])
@@ -221,10 +225,10 @@ def test_export_needs_a_target(run_dir, capsys):
 
 def test_rectifier_for_a_plain_rig_dict_and_its_errors(images):
     from mbrig.train.errors import DatasetError
-    from mbrig.train.predict import RawImageRectifier, read_rgb
+    from mbrig.train.predict import RawImageRectifier, read_image
 
     K = [[F_PX, 0, 127.5], [0, F_PX, 63.5], [0, 0, 1]]
-    img = read_rgb(images / "img0.png")
+    img = read_image(images / "img0.png")
     # no distortion, no rotation, the same K: rectification is the identity
     same = RawImageRectifier({"K": K, "dist": [0, 0, 0, 0, 0], "K_rect": K, "rect_size": [W, H], "size": [W, H],
                       "baselines_mm": [2.0, 10.0]})

@@ -13,7 +13,6 @@ from mbrig.formats.errors import RigFileError
 from mbrig.formats.rigfile import RIG_FILE, load_rig, migrate_rig_dict, rig_from_dict, save_rig
 from mbrig.imagesize import ImageSize, parse_image_size
 from mbrig.train.geometry import MAX_DEPTH_M, RigGeometry, parse_rig
-from mbrig.train.metrics import disp_to_depth
 
 CALIBRATED = Path(__file__).parent / "data" / "calibrated-rig"
 
@@ -82,7 +81,11 @@ def test_geometry_round_trip_at_width_and_head_ranges():
     small, wide = g.head_ranges(0.3)
     assert small == pytest.approx(2 * 606 / 640 * 2.0 / 1000 / 0.3) and wide == pytest.approx(2 * 606 / 640 * 10.0 / 1000 / 0.3)
     assert g.head_ranges(1e-4) == (0.08, 0.3)
-    # the metrics' conversion floors the disparity at min_disp_frac: the same numbers as before
+    # the one conversion caps the depth of a disparity too small (or <= 0) at max_depth_m
+    from mbrig.train.geometry import depth_from_disparity
+
     d = np.array([0.0, 1e-9, 0.01, 0.2])
-    expect = 606.0 * 0.01 / (np.maximum(d, 1e-6) * 640)
-    np.testing.assert_array_equal(disp_to_depth(d, 606.0, 0.01, 640), expect)
+    cap = 606.0 * 0.01 / (1e-6 * 640)
+    expect = np.minimum(606.0 * 0.01 / (np.maximum(d, 1e-30) * 640), cap)
+    np.testing.assert_array_equal(depth_from_disparity(d, fx_px=606.0, width_px=640, baseline_m=0.01, max_depth_m=cap),
+                                  expect)

@@ -96,12 +96,7 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _load(name: str):
-    try:
-        return importlib.import_module(f"mbrig.tools.cmd_{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name == f"mbrig.tools.cmd_{name}":
-            return None  # not built yet
-        raise
+    return importlib.import_module(f"mbrig.tools.cmd_{name}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -122,8 +117,6 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="CMD")
     for name in COMMANDS:
         mod = _load(name)
-        if mod is None:
-            continue
         p = sub.add_parser(
             name,
             help=mod.HELP,

@@ -21,8 +21,10 @@ DESCRIPTION = (
     "single(small)); no median scaling unless --median-scaling (rows are then marked).\n"
     "Eigen metrics per image on valid ground truth inside each range, predictions clamped to the\n"
     "range, averaged over images. Prints one markdown table (best of each column in bold per\n"
-    "range) and writes OUT/eval.md, OUT/eval.csv and OUT/qualitative.png (input, ground truth,\n"
-    "each model's disparity and depth, zoomed crops of a near boundary and a far region).\n"
+    "range) and writes OUT/eval.md, OUT/eval.csv, OUT/eval_scenes.csv (one row per model x range x\n"
+    "scene: the per-image errors whose means are the table, and the valid-pixel count; what\n"
+    "`mbrig bench verdict` resamples) and OUT/qualitative.png (input, ground truth, each model's\n"
+    "disparity and depth, zoomed crops of a near boundary and a far region).\n"
     "--references adds prior rows that never see the test image, fitted on the training split's\n"
     "depth maps: prior (per-pixel median) and prior (best constant); a run of `mbrig train --model\n"
     "supervised` (trained on the ground-truth disparity) is the oracle row, Method NAME (oracle)."
@@ -82,7 +84,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="also the prior rows: per-pixel median and best constant depth of the training split's "
                              "depth maps (predictors that never see the test image)")
     parser.add_argument("--median-scaling", action="store_true", help="scale each prediction by median(gt)/median(pred) (rows marked)")
-    parser.add_argument("--out", default="eval", metavar="DIR", help="where eval.md, eval.csv and qualitative.png go (default ./eval)")
+    parser.add_argument("--out", default="eval", metavar="DIR", help="where eval.md, eval.csv, eval_scenes.csv and qualitative.png go (default ./eval)")
     parser.add_argument("--figure-scenes", type=int, default=2, metavar="N", help="scenes in the qualitative figure (0: none; default 2)")
     add_model_options(parser)
 
@@ -112,5 +114,5 @@ def run(args: argparse.Namespace) -> int:
     print(report.markdown)
     for n in res.notes:
         print(f"- {n}")
-    print(f"wrote {report.md_path} and {report.csv_path}" + (f" and {report.figure_path}" if report.figure_path else ""))
+    print(f"wrote {report.md_path}, {report.csv_path}, {report.scenes_csv_path}" + (f" and {report.figure_path}" if report.figure_path else ""))
     return 0

@@ -95,14 +95,19 @@ def extend_run(run_dir: Path, epochs: int) -> bool:
     return True
 
 
-def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any], device: str) -> dict[str, dict[str, float]]:
-    """{range label: metrics} of the model in ``run_dir/last.pt`` on ``scenes`` (plain rows)."""
+def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
+                 device: str) -> tuple[dict[str, dict[str, float]], list[list[Any]]]:
+    """({range label: metrics}, per-scene rows) of the model in ``run_dir/last.pt`` on ``scenes``
+    (plain rows); a per-scene row is ``[scene, range label, *METRIC_NAMES, n_pixels]``."""
     from mbrig.train.evaluate import evaluate_models
+    from mbrig.train.metrics import METRIC_NAMES
     from mbrig.train.predict import load_model
 
     model = load_model(Path(run_dir) / "last.pt", device=device)
     res = evaluate_models([model], scenes, ranges, figure_scenes=0)
-    return {r.depth_range.label: {**r.metrics, "n_images": r.n_images} for r in res.rows}
+    per_scene = [[r.scene, r.depth_range.label, *[float(r.metrics.get(k, math.nan)) for k in METRIC_NAMES], r.n_pixels]
+                 for r in res.scene_rows]
+    return {r.depth_range.label: {**r.metrics, "n_images": r.n_images} for r in res.rows}, per_scene
 
 
 def _images_seen(run_dir: Path) -> int:
@@ -122,11 +127,12 @@ def load_points(path: Path) -> dict[str, Any]:
 
 
 def train_with_curve(spec: Any, cfg: Any, sessions: Sequence[Path], split_file: Path, run_dir: Path, *,
-                     test_scenes: Sequence[Any], ranges: Sequence[Any], device: str, points: list[dict[str, Any]],
-                     save: Callable[[], None], say: Say = print, progress: bool = False) -> Any:
+                     scenes: Sequence[Any], ranges: Sequence[Any], device: str, points: list[dict[str, Any]],
+                     save: Callable[[], None], say: Say = print, progress: bool = False,
+                     split_name: str = "test") -> Any:
     """Train ``cfg`` into ``run_dir`` (a new run, or on from its last.pt) up to the config's
     budget, stopping at each :func:`curve_steps` point not yet in ``points`` to score the model on
-    ``test_scenes``; ``points`` (this model's curve) grows in place and ``save()`` is called after
+    ``scenes`` (the validation split; ``split_name`` says which in the output); ``points`` (this model's curve) grows in place and ``save()`` is called after
     each point. Returns the :class:`~mbrig.tools.depth_experiment.TrainedRun`; raises
     KeyboardInterrupt after saving when the training was interrupted."""
     from mbrig.tools.depth_experiment import TrainedRun
@@ -147,7 +153,8 @@ def train_with_curve(spec: Any, cfg: Any, sessions: Sequence[Path], split_file: 
         t0 = time.perf_counter()
         stop = None if target >= total else target
         if run_epochs(run_dir) is None:
-            summary = train(cfg, [str(s) for s in sessions], run_dir, split_file=split_file, max_steps=stop,
+            # the benchmark's own run folder without a checkpoint: a start killed before its first one
+            summary = train(cfg, [str(s) for s in sessions], run_dir, split_file=split_file, max_steps=stop, overwrite=True,
                             progress=progress)
         else:
             summary = resume(run_dir, max_steps=stop, progress=progress)
@@ -157,11 +164,12 @@ def train_with_curve(spec: Any, cfg: Any, sessions: Sequence[Path], split_file: 
             save()
             raise KeyboardInterrupt
         if summary.steps not in done:
-            ranges_metrics = _score_point(run_dir, test_scenes, ranges, device)
-            points.append({"step": summary.steps, "images_seen": summary.images_seen, "ranges": ranges_metrics})
+            ranges_metrics, per_scene = _score_point(run_dir, scenes, ranges, device)
+            points.append({"step": summary.steps, "images_seen": summary.images_seen, "ranges": ranges_metrics,
+                           "scenes": per_scene})
             done.add(summary.steps)
             full = max(ranges, key=lambda r: r.max_m - r.min_m).label
-            say(f"    {spec.title}: {summary.images_seen} images seen, test abs_rel {full} "
+            say(f"    {spec.title}: {summary.images_seen} images seen, {split_name} abs_rel {full} "
                 f"{ranges_metrics.get(full, {}).get('abs_rel', math.nan):.4f}")
             save()
     assert summary is not None
@@ -185,6 +193,20 @@ def _csv(curves: dict[str, list[dict[str, Any]]], refs: dict[str, dict[str, dict
         for label, m in by_range.items():
             lines.append(",".join([name, "reference", "", "", label, *[repr(float(m.get(k, math.nan))) for k in METRIC_NAMES],
                                    str(m.get("n_images", ""))]))
+    return "\n".join(lines) + "\n"
+
+
+def _scenes_csv(curves: dict[str, list[dict[str, Any]]]) -> str:
+    """The curve points' per-scene rows: method, step, images_seen, scene, range, metrics, n_pixels."""
+    from mbrig.train.metrics import METRIC_NAMES
+
+    lines = [",".join(["method", "step", "images_seen", "scene", "range", *METRIC_NAMES, "n_pixels"])]
+    for name, pts in curves.items():
+        for p in pts:
+            for scene, label, *vals in p.get("scenes", []):
+                metrics, n_pixels = vals[:-1], vals[-1]
+                lines.append(",".join([name, str(p["step"]), str(p["images_seen"]), str(scene), label,
+                                       *[f"{float(v):.6g}" for v in metrics], str(int(n_pixels))]))
     return "\n".join(lines) + "\n"
 
 
@@ -235,4 +257,5 @@ def write_curves(out_dir: Path, curves: dict[str, list[dict[str, Any]]], result:
     data = {"status": "done", "full_range": full, "curves": curves, "references": refs, "notes": list(notes)}
     return {"learning_curves.json": atomic_write_json(out / CURVES_JSON, data),
             "learning_curves.csv": atomic_write_text(out / "learning_curves.csv", _csv(curves, refs)),
+            "learning_curves_scenes.csv": atomic_write_text(out / "learning_curves_scenes.csv", _scenes_csv(curves)),
             "learning_curves.png": atomic_write_bytes(out / "learning_curves.png", _png(curves, refs, full, title))}

@@ -32,6 +32,7 @@ __all__ = [
     "SUPERVISED",
     "prior_comparison",
     "write_split_file",
+    "write_three_way_split",
     "train_models",
     "evaluate_test_split",
     "full_range_comparison",
@@ -179,15 +180,26 @@ def write_split_file(path: str | Path, scene_ids: Sequence[str], n_test: int) ->
     """A by-scene split: the last ``n_test`` scene ids are the test set, the rest train.
 
     Returns (train, test). At least one scene stays in each part."""
+    train, _, test = write_three_way_split(path, scene_ids, 0, n_test)
+    return train, test
+
+
+def write_three_way_split(path: str | Path, scene_ids: Sequence[str], n_val: int,
+                          n_test: int) -> tuple[list[str], list[str], list[str]]:
+    """A by-scene split into train, val and test: the last ``n_test`` scene ids (in sorted order)
+    are the test set, the ``n_val`` before them the validation set, the rest train. Returns
+    (train, val, test); train and test keep at least one scene each, val may be empty."""
     ids = sorted(scene_ids)
     if len(ids) < 2:
         from mbrig.errors import UsageError
 
         raise UsageError(f"{len(ids)} scene(s): the comparison needs at least 2 (train and test)")
     n_test = min(max(1, int(n_test)), len(ids) - 1)
-    train, test = ids[: len(ids) - n_test], ids[len(ids) - n_test:]
-    atomic_write_json(path, {"train": train, "val": [], "test": test})
-    return train, test
+    n_val = min(max(0, int(n_val)), len(ids) - 1 - n_test)
+    n_train = len(ids) - n_test - n_val
+    train, val, test = ids[:n_train], ids[n_train:n_train + n_val], ids[n_train + n_val:]
+    atomic_write_json(path, {"train": train, "val": val, "test": test})
+    return train, val, test
 
 
 def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]):

@@ -11,7 +11,11 @@ The data contract (written by ``mbrig rectify``, or by :mod:`mbrig.train.virtual
 
 A scene is named by its key ``<session folder name>/<NNNN>``. A split file is JSON
 ``{"train": [...], "val": [...], "test": [...]}`` whose entries are keys, or bare ``NNNN`` ids
-meaning that scene in every session given. Without a split file the scenes are split by a seed.
+meaning that scene in every session given; the trainer's split.json also lists the sessions'
+names in the order they were given (``"sessions"``). Entries name scenes relative to their
+session: a key whose session name is none of the sessions given is matched to a session the file
+does not name (a renamed or copied session; by position when several are), with one warning, so a
+copied session evaluates with its run. Without a split file the scenes are split by a seed.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ __all__ = [
     "read_rig_info",
     "combine_rig_info",
     "load_split_file",
+    "split_sessions",
+    "SESSIONS_KEY",
     "make_split",
     "resolve_split",
     "write_split",
@@ -60,6 +66,8 @@ log = logging.getLogger(__name__)
 
 VIEWS: tuple[str, ...] = VIEW_NAMES
 SPLITS: tuple[str, ...] = ("train", "val", "test")
+#: a split file's list of the sessions' folder names, in the order they were given
+SESSIONS_KEY = "sessions"
 
 
 @dataclass(frozen=True)
@@ -174,9 +182,12 @@ def load_split_file(path: str | Path) -> dict[str, list[str]]:
     data = _read_json(path)
     if data is None:
         raise DatasetError(f"{path}: no such split file (JSON {{\"train\": [...], \"val\": [...], \"test\": [...]}})")
-    unknown = set(data) - set(SPLITS)
+    unknown = set(data) - set(SPLITS) - {SESSIONS_KEY}
     if unknown:
         raise DatasetError(f"{path}: unknown split names {sorted(unknown)}; use train, val, test")
+    names = data.get(SESSIONS_KEY, [])
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise DatasetError(f"{path}: \"{SESSIONS_KEY}\" must be a list of session folder names")
     out: dict[str, list[str]] = {}
     for name in SPLITS:
         ids = data.get(name, [])
@@ -184,6 +195,39 @@ def load_split_file(path: str | Path) -> dict[str, list[str]]:
             raise DatasetError(f"{path}: \"{name}\" must be a list of scene ids (strings such as \"0007\" or \"SESSION/0007\")")
         out[name] = ids
     return out
+
+
+def split_sessions(path: str | Path) -> list[str]:
+    """The session names a split file records (``"sessions"``, in --data order); [] when none."""
+    data = _read_json(Path(path)) or {}
+    names = data.get(SESSIONS_KEY, [])
+    return [n for n in names if isinstance(n, str)] if isinstance(names, list) else []
+
+
+_RENAME_WARNED: set[tuple[str, str, str]] = set()  # (split file, old name, new name) already said
+
+
+def _renamed_sessions(ids: dict[str, list[str]], recorded: Sequence[str], scenes: Sequence[SceneRef],
+                      split_file: str | Path) -> dict[str, str]:
+    """{session name in the split file: a given session's name} for the sessions the file names
+    that none of the given sessions is (renamed or copied), matched to the given sessions the file
+    does not name: the one to the one, or by position when the file records the sessions' order."""
+    given = list(dict.fromkeys(s.session.name for s in scenes))
+    named = list(dict.fromkeys([*recorded, *(e.split("/", 1)[0] for n in SPLITS for e in ids[n] if "/" in e)]))
+    missing = [n for n in named if n not in given and any(e.startswith(n + "/") for k in SPLITS for e in ids[k])]
+    free = [g for g in given if g not in named]
+    if not missing or len(missing) != len(free) or (len(missing) > 1 and not recorded):
+        return {}
+    if recorded:  # both in the order the sessions were given
+        missing = [n for n in recorded if n in missing]
+    mapping = dict(zip(missing, free))
+    for old, new in mapping.items():
+        if (str(split_file), old, new) in _RENAME_WARNED:
+            continue
+        _RENAME_WARNED.add((str(split_file), old, new))
+        log.warning("%s: session %r is none of the sessions given; its scenes are taken from %r (renamed or copied)",
+                    split_file, old, new)
+    return mapping
 
 
 def _hash_unit(seed: int, key: str) -> str:
@@ -221,6 +265,9 @@ def resolve_split(scenes: Sequence[SceneRef], split_file: str | Path | None = No
     if split_file is None:
         return make_split(scenes, seed, val_fraction, test_fraction)
     ids = load_split_file(split_file)
+    renamed = _renamed_sessions(ids, split_sessions(split_file), scenes, split_file)
+    if renamed:
+        ids = {name: [_renamed_key(e, renamed) for e in entries] for name, entries in ids.items()}
     by_key = {s.key: s for s in scenes}
     by_id: dict[str, list[SceneRef]] = {}
     for s in scenes:
@@ -246,9 +293,18 @@ def resolve_split(scenes: Sequence[SceneRef], split_file: str | Path | None = No
     return out
 
 
-def write_split(path: str | Path, split: dict[str, list[SceneRef]]) -> Path:
-    """Write a split as a split file (keys), atomically; :func:`load_split_file` reads it back."""
-    return atomic_write_json(path, {name: [s.key for s in split.get(name, [])] for name in SPLITS})
+def _renamed_key(entry: str, renamed: dict[str, str]) -> str:
+    session, sep, scene = entry.partition("/")
+    return f"{renamed[session]}/{scene}" if sep and session in renamed else entry
+
+
+def write_split(path: str | Path, split: dict[str, list[SceneRef]], sessions: Sequence[str | Path] | None = None) -> Path:
+    """Write a split as a split file (keys, and ``sessions``: the session names in the order
+    given, when known), atomically; :func:`load_split_file` reads it back."""
+    out: dict[str, Any] = {name: [s.key for s in split.get(name, [])] for name in SPLITS}
+    if sessions:
+        out[SESSIONS_KEY] = [Path(d).resolve().name for d in sessions]
+    return atomic_write_json(path, out)
 
 
 def data_fingerprint(scenes: Sequence[SceneRef]) -> str:
@@ -263,11 +319,12 @@ def data_fingerprint(scenes: Sequence[SceneRef]) -> str:
 
 # ----------------------------------------------------------------------------------- reading
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """An 8-bit image as (H, W, 3) uint8 RGB; a missing or undecodable file is a DatasetError."""
+def read_rgb(path: str | Path, hint: str = "re-run `mbrig rectify` for its session") -> np.ndarray:
+    """An 8-bit image as (H, W, 3) uint8 RGB; a missing or undecodable file is a DatasetError that
+    ends with ``hint`` (what to do)."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
-        raise DatasetError(f"{path}: missing or not a decodable image; re-run `mbrig rectify` for its session")
+        raise DatasetError(f"{path}: missing or not a decodable image; {hint}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -18,14 +18,17 @@ from typing import Any
 from mbrig.formats.session import SessionFolder
 from mbrig.fileio import atomic_write_text
 from mbrig.train.errors import DatasetError
-from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv
+from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv, write_scene_csv
 from mbrig.train.metrics import DepthRange, ranges_for_preset
 from mbrig.train.predict import LoadedModel, load_model
 from mbrig.train.references import PriorReference, priors_from_scenes
 
-__all__ = ["EvalReport", "default_ranges", "evaluate_runs", "fit_references"]
+__all__ = ["EvalReport", "SCENES_CSV", "default_ranges", "evaluate_runs", "fit_references"]
 
 log = logging.getLogger(__name__)
+
+#: The per-scene rows beside eval.csv (:func:`mbrig.train.evaluate.format_scene_csv`).
+SCENES_CSV = "eval_scenes.csv"
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,7 @@ class EvalReport:
     figure_path: Path | None
     split_file: Path | None
     n_scenes: int
+    scenes_csv_path: Path | None = None
 
 
 def default_ranges(sessions: Sequence[str | Path]) -> tuple[DepthRange, ...]:
@@ -137,7 +141,8 @@ def evaluate_runs(
     md_path = atomic_write_text(out / "eval.md", f"# {title} ({split} split: {split_note}, {len(scenes)} scenes)\n\n"
                                                  f"{table}\n{notes}")
     csv_path = write_csv(result, out / "eval.csv")
+    scenes_path = write_scene_csv(result, out / SCENES_CSV)
     fig = None
     if result.figure_samples:
         fig = write_figure(result.figure_samples, [f"{m.label} ({m.description})" for m in models], out / "qualitative.png")
-    return EvalReport(result, table, md_path, csv_path, fig, used, len(scenes))
+    return EvalReport(result, table, md_path, csv_path, fig, used, len(scenes), scenes_path)

@@ -42,6 +42,7 @@ from mbrig.train.references import GT_SATURATED_M, PriorReference
 
 __all__ = [
     "EvalRow",
+    "SceneRow",
     "EvalResult",
     "FigureSample",
     "session_geometry",
@@ -50,6 +51,9 @@ __all__ = [
     "format_markdown",
     "format_csv",
     "write_csv",
+    "SCENE_CSV_FIELDS",
+    "format_scene_csv",
+    "write_scene_csv",
     "METRIC_HEADERS",
     "GT_SATURATED_M",
 ]
@@ -94,6 +98,23 @@ class EvalRow:
 
 
 @dataclass(frozen=True)
+class SceneRow:
+    """One model variant's errors on one scene in one depth range: the per-image metrics whose
+    mean over scenes is the table's :class:`EvalRow` (``n_pixels``: the valid ground-truth pixels
+    of the range in that image). The rows a paired bootstrap resamples
+    (:mod:`mbrig.train.paired_bootstrap`)."""
+
+    label: str
+    model: str
+    pp: bool
+    median_scaling: bool
+    depth_range: DepthRange
+    scene: str
+    metrics: dict[str, float]
+    n_pixels: int
+
+
+@dataclass(frozen=True)
 class FigureSample:
     """What the qualitative figure shows for one scene: the input, the ground truth, and for each
     model (by index) the disparity (fraction of width) and the depth (m), at the image size."""
@@ -116,6 +137,7 @@ class EvalResult:
     models: list[str]
     figure_samples: list[FigureSample] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    scene_rows: list[SceneRow] = field(default_factory=list)
 
 
 def session_geometry(session: str | Path, width_hint: int | None = None,
@@ -190,9 +212,28 @@ def _scene_inputs(scene: SceneRef, geo_cache: dict[Path, RigGeometry], fx_px: fl
     return image, gt, geo_cache[scene.session].at_width(gt.shape[1])
 
 
+def _valid_pixels(gt: np.ndarray, r: DepthRange) -> int:
+    """The ground-truth pixels :func:`mbrig.train.metrics.image_metrics` scores in range ``r``."""
+    return int(np.count_nonzero(np.isfinite(gt) & (gt > 0) & (gt >= r.min_m) & (gt <= r.max_m)))
+
+
+class _SceneAcc:
+    """The table's accumulator plus the per-scene record: ``add(key, scene, gt, range, metrics)``."""
+
+    def __init__(self) -> None:
+        self.acc = MetricAccumulator()
+        self.per_scene: list[tuple[Any, str, DepthRange, dict[str, float], int]] = []
+
+    def add(self, key: Any, scene: str, gt: np.ndarray, r: DepthRange, metrics: dict[str, float] | None) -> None:
+        self.acc.add(key, metrics)
+        if metrics is not None:
+            m = {k: v for k, v in metrics.items() if k != "scale"}
+            self.per_scene.append((key, scene, r, m, _valid_pixels(gt, r)))
+
+
 def _score_models(models: Sequence[LoadedModel], image: np.ndarray, gt: np.ndarray, geo_gt: RigGeometry,
                   ranges: Sequence[DepthRange], pp_modes: Sequence[bool], median_scaling: bool,
-                  size: tuple[int, int] | None, acc: MetricAccumulator,
+                  size: tuple[int, int] | None, acc: "_SceneAcc", scene: str,
                   keep: bool) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
     """Add every model variant's metrics of one scene to ``acc`` (keys (model index, pp, range));
     with ``keep``, return the plain variants' (disparities, depths) for the figure."""
@@ -205,7 +246,7 @@ def _score_models(models: Sequence[LoadedModel], image: np.ndarray, gt: np.ndarr
                 disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
             depth = geo_gt.depth(disp, m.depth_pair)
             for r in ranges:
-                acc.add((mi, pp, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
+                acc.add((mi, pp, r), scene, gt, r, image_metrics(depth, gt, r, median_scaling=median_scaling))
             if keep and not pp:
                 fig_disp.append(disp)
                 fig_depth.append(depth)
@@ -244,7 +285,8 @@ def evaluate_models(
     if not models and not references:
         raise DatasetError("no model to evaluate: pass at least one RUN")
     ranges = tuple(ranges)
-    acc = MetricAccumulator()
+    rec = _SceneAcc()
+    acc = rec.acc
     geo_cache: dict[Path, RigGeometry] = {}
     n = len(scenes)
     pick = set(np.linspace(0, n - 1, num=min(figure_scenes, n)).round().astype(int).tolist()) if figure_scenes > 0 and models else set()
@@ -254,11 +296,12 @@ def evaluate_models(
         it = progress(it)
     for i, scene in it:
         image, gt, geo_gt = _scene_inputs(scene, geo_cache, fx_px, baselines_mm)
-        fig = _score_models(models, image, gt, geo_gt, ranges, pp_modes, median_scaling, size, acc, i in pick)
+        fig = _score_models(models, image, gt, geo_gt, ranges, pp_modes, median_scaling, size, rec, scene.key,
+                            i in pick)
         for ri, ref in enumerate(references):
             depth = ref.predict(gt.shape)
             for r in ranges:
-                acc.add(("ref", ri, r), image_metrics(depth, gt, r, median_scaling=median_scaling))
+                rec.add(("ref", ri, r), scene.key, gt, r, image_metrics(depth, gt, r, median_scaling=median_scaling))
         if fig is not None:
             samples.append(FigureSample(scene.key, image, gt, fig[0], fig[1], geo_gt))
     rows = [_mean_row(acc, (mi, pp, r), m.label, m.description, pp, median_scaling, r, m.source)
@@ -266,7 +309,23 @@ def evaluate_models(
     rows += [_mean_row(acc, ("ref", ri, r), ref.label, ref.model, False, median_scaling, r, ref.source)
              for ri, ref in enumerate(references) for r in ranges]
     return EvalResult(rows, ranges, [s.key for s in scenes], [m.label for m in models], samples,
-                      _notes(acc, geo_cache, ranges, models, references, median_scaling))
+                      _notes(acc, geo_cache, ranges, models, references, median_scaling),
+                      _scene_rows(rec, models, references, median_scaling))
+
+
+def _scene_rows(rec: "_SceneAcc", models: Sequence[LoadedModel], references: Sequence[PriorReference],
+                median_scaling: bool) -> list[SceneRow]:
+    """The per-scene record as rows, in the table's row order (model, variant, range), then scene order."""
+    def who(key: Any) -> tuple[str, str, bool]:
+        if key[0] == "ref":
+            ref = references[key[1]]
+            return ref.label, ref.model, False
+        m = models[key[0]]
+        return m.label, m.description, bool(key[1])
+
+    order = {k: i for i, k in enumerate(dict.fromkeys(k for k, *_ in rec.per_scene))}
+    ranked = sorted(enumerate(rec.per_scene), key=lambda t: (order[t[1][0]], t[0]))
+    return [SceneRow(*who(key), median_scaling, r, scene, m, n) for _, (key, scene, r, m, n) in ranked]
 
 
 def _notes(acc: MetricAccumulator, geo_cache: dict[Path, RigGeometry], ranges: Sequence[DepthRange],
@@ -345,3 +404,27 @@ def format_csv(result: EvalResult) -> str:
 def write_csv(result: EvalResult, path: str | Path) -> Path:
     """Write :func:`format_csv` atomically."""
     return atomic_write_text(path, format_csv(result))
+
+
+SCENE_CSV_FIELDS: tuple[str, ...] = ("run", "model", "pp", "median_scaling", "range_min_m", "range_max_m", "scene",
+                                     *METRIC_NAMES, "n_pixels")
+
+
+def format_scene_csv(result: EvalResult, extra: dict[str, str] | None = None) -> str:
+    """The per-scene rows as CSV (one line per model variant x range x scene, full precision); the
+    mean of a metric over the scenes of one (run, model, pp, median_scaling, range) is the table's
+    value. ``extra``: constant columns put first (e.g. {"seed": "0"})."""
+    extra = dict(extra or {})
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([*extra, *SCENE_CSV_FIELDS])
+    for row in result.scene_rows:
+        w.writerow([*extra.values(), row.label, row.model, int(row.pp), int(row.median_scaling),
+                    f"{row.depth_range.min_m:g}", f"{row.depth_range.max_m:g}", row.scene,
+                    *[repr(float(row.metrics.get(m, float("nan")))) for m in METRIC_NAMES], row.n_pixels])
+    return buf.getvalue()
+
+
+def write_scene_csv(result: EvalResult, path: str | Path, extra: dict[str, str] | None = None) -> Path:
+    """Write :func:`format_scene_csv` atomically."""
+    return atomic_write_text(path, format_scene_csv(result, extra))

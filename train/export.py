@@ -189,8 +189,3 @@ def export_onnx(loaded: LoadedModel, path: str | Path, size: tuple[int, int] | N
         Path(tmp).unlink(missing_ok=True)
     atomic_write_bytes(path, data)
     return _checked(loaded, path, "onnx", tuple(x.shape), run_onnx(path, x), x, "; try another opset")
-
-
-def inference_graph(loaded: LoadedModel) -> nn.Module:
-    """The module that is exported."""
-    return loaded.module

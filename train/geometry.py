@@ -108,13 +108,14 @@ class RigGeometry:
     def depth(self, disp_frac: Any, pair: str = "wide", max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
         """Depth (m, float32, the shape of ``disp_frac``) from disparity as a fraction of width of
         images at ``width_px``, for ``pair``'s baseline; clamped as :func:`depth_from_disparity`."""
-        return depth_from_disparity(disp_frac, self.fx_px, self.width_px, self.baseline_mm(pair) / 1000.0,
-                                    max_depth_m).astype(np.float32)
+        return depth_from_disparity(disp_frac, fx_px=self.fx_px, width_px=self.width_px,
+                                    baseline_m=self.baseline_mm(pair) / 1000.0, max_depth_m=max_depth_m).astype(np.float32)
 
     def disparity(self, depth_m: Any, pair: str = "wide") -> np.ndarray:
         """Disparity (fraction of width, float64, the shape of ``depth_m``) of depths in m for
         ``pair``; 0 where the depth is not finite or not > 0 (:func:`disparity_from_depth`)."""
-        return disparity_from_depth(depth_m, self.fx_px, self.width_px, self.baseline_mm(pair) / 1000.0)
+        return disparity_from_depth(depth_m, fx_px=self.fx_px, width_px=self.width_px,
+                                    baseline_m=self.baseline_mm(pair) / 1000.0)
 
     def head_ranges(self, near_m: float, margin: float = 2.0) -> tuple[float, float]:
         """Disparity head ranges (small, wide) as fractions of the width for a nearest depth ``near_m`` (m).
@@ -198,15 +199,23 @@ class RigInfo:
 
 # ------------------------------------------------------------------------------ conversions
 
-def depth_from_disparity(disp_frac: Any, fx_px: float, width_px: int, baseline_m: float,
+def _check_camera(fx_px: float, width_px: int, baseline_m: float) -> None:
+    if not (fx_px > 0 and width_px > 0 and baseline_m > 0):
+        raise DatasetError(f"disparity <-> depth needs fx_px > 0, width_px > 0 and baseline_m > 0 (got {fx_px}, "
+                           f"{width_px}, {baseline_m})")
+
+
+def depth_from_disparity(disp_frac: Any, *, fx_px: float, width_px: int, baseline_m: float,
                          max_depth_m: float = MAX_DEPTH_M) -> np.ndarray:
-    """Depth (m, float64, the shape of ``disp_frac``) from disparity as a fraction of width.
+    """Depth (m, float64, the shape of ``disp_frac``) from disparity as a fraction of width: the one
+    conversion (keyword arguments, so that the focal length, width and baseline cannot be swapped).
 
     ``fx_px``: focal length in px at image width ``width_px``; ``baseline_m``: the baseline the
     disparity belongs to. ``depth = fx_px * baseline_m / (disp_frac * width_px)``; the one clamping
     rule: where the disparity is not finite or not > 0, or the depth exceeds ``max_depth_m``, the
     depth is ``max_depth_m``.
     """
+    _check_camera(fx_px, width_px, baseline_m)
     d = np.asarray(disp_frac.detach().cpu().numpy() if hasattr(disp_frac, "detach") else disp_frac, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         z = fx_px * baseline_m / (d * width_px)
@@ -214,9 +223,10 @@ def depth_from_disparity(disp_frac: Any, fx_px: float, width_px: int, baseline_m
     return np.minimum(z, max_depth_m)
 
 
-def disparity_from_depth(depth_m: Any, fx_px: float, width_px: int, baseline_m: float) -> np.ndarray:
+def disparity_from_depth(depth_m: Any, *, fx_px: float, width_px: int, baseline_m: float) -> np.ndarray:
     """Inverse of :func:`depth_from_disparity`: disparity (fraction of width, float64) of depths in
     m; 0 where the depth is not finite or not > 0."""
+    _check_camera(fx_px, width_px, baseline_m)
     z = np.asarray(depth_m.detach().cpu().numpy() if hasattr(depth_m, "detach") else depth_m, dtype=np.float64)
     out = np.zeros_like(z)
     ok = np.isfinite(z) & (z > 0)
@@ -232,7 +242,8 @@ def _check_order(small: float, wide: float, what: str, source: str) -> tuple[flo
     return small, wide
 
 
-def _number(v: Any) -> float | None:
+def _finite(v: Any) -> float | None:
+    """A finite int or float as float, else None (bool and other types too)."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return None
     f = float(v)
@@ -241,7 +252,7 @@ def _number(v: Any) -> float | None:
 
 def _rig_baselines(rig: Rig, source: str) -> tuple[float, float] | None:
     """(R1, R2) baselines in mm: the first two of the rig's per-view ``baselines_mm``, or None."""
-    nums = [_number(b) for b in (rig.baselines_mm or [])]
+    nums = [_finite(b) for b in (rig.baselines_mm or [])]
     if len(nums) < 2 or any(n is None or n == 0.0 for n in nums[:2]):
         return None
     if len(nums) > 2:
@@ -257,7 +268,7 @@ def _plan_baselines(session: Mapping[str, Any], source: str) -> tuple[float, flo
         positions = plan.get("positions_mm")
     if not isinstance(positions, (list, tuple)) or len(positions) < 3:
         return None
-    p = [_number(x) for x in positions[:3]]
+    p = [_finite(x) for x in positions[:3]]
     if any(x is None for x in p):
         return None
     b1, b2 = abs(p[1] - p[0]), abs(p[2] - p[0])  # type: ignore[operator]

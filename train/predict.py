@@ -31,6 +31,7 @@ from torch import nn
 from mbrig.fileio import atomic_write_image, atomic_write_npy
 from mbrig.imagesize import ImageSize
 from mbrig.formats.rectified import encode_depth_mm
+from mbrig.train.data import read_rgb
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError
 from mbrig.train.geometry import RigGeometry, baseline_mm_for_model, geometry_from_rig_dict, pair_for_model
 from mbrig.train.postprocess import infer_with_pp
@@ -280,6 +281,58 @@ class PredictionFiles:
     depth_png: Path | None
 
 
+#: An input smaller than this on a side (px) is refused: nothing a depth network could read.
+MIN_IMAGE_PX = 32
+
+
+def prediction_paths(out_dir: str | Path, stem: str, depth: bool) -> list[Path]:
+    """The files :func:`write_prediction` writes for ``stem`` (the depth ones with ``depth``)."""
+    out_dir = Path(out_dir)
+    names = ["disp.npy", "color.png"] + (["depth.npy", "depth.png"] if depth else [])
+    return [out_dir / f"{stem}_{n}" for n in names]
+
+
+def output_stems(images: Sequence[str | Path]) -> list[str]:
+    """One output stem per input, all different: the file's stem, or its whole name where two
+    inputs share a stem (``a.png`` and ``a.jpg`` -> ``a.png``, ``a.jpg``), said in one warning."""
+    paths = [Path(p) for p in images]
+    counts: dict[str, int] = {}
+    for p in paths:
+        counts[p.stem] = counts.get(p.stem, 0) + 1
+    stems = [p.name if counts[p.stem] > 1 else p.stem for p in paths]
+    shared = sorted({p.stem for p in paths if counts[p.stem] > 1})
+    if shared:
+        log.warning("%d input name(s) share a stem (%s): their outputs keep the extension in the name, e.g. %s_disp.npy",
+                    len(shared), ", ".join(shared[:4]) + (" ..." if len(shared) > 4 else ""),
+                    next(s for p, s in zip(paths, stems) if p.stem == shared[0]))
+    seen: dict[str, int] = {}
+    for i, stem in enumerate(stems):  # a name that still collides (a.png beside a.png.jpg) gets a number
+        if stem in seen:
+            seen[stem] += 1
+            stems[i] = f"{stem}~{seen[stem]}"
+        else:
+            seen[stem] = 0
+    return stems
+
+
+def check_outputs(out_dir: str | Path, stems: Sequence[str], depth: bool, overwrite: bool = False) -> None:
+    """Before anything is written: refuse an ``out_dir`` that is a file, a symbolic link leading
+    out of it, and (unless ``overwrite``) an earlier prediction's file that would be replaced."""
+    from mbrig.fileio import refuse_links_out
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DatasetError(f"--out {out_dir}: a file, not a folder; choose another --out")
+    paths = [p for stem in stems for p in prediction_paths(out_dir, stem, depth)]
+    refuse_links_out(out_dir, paths, "output folder")
+    if not overwrite:
+        there = [p for p in paths if p.exists()]
+        if there:
+            more = f" and {len(there) - 1} more" if len(there) > 1 else ""
+            raise DatasetError(f"{there[0]}{more}: already there (an earlier prediction); pass --overwrite to replace "
+                               "them, or choose another --out")
+
+
 def write_prediction(out_dir: str | Path, stem: str, disp_frac: np.ndarray, depth_m: np.ndarray | None) -> PredictionFiles:
     """Write the npy/png outputs of one image atomically."""
     out_dir = Path(out_dir)
@@ -309,15 +362,22 @@ def list_images(path: str | Path) -> list[Path]:
     raise DatasetError(f"{path}: no such image or folder")
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB; a clear error when it does not decode."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: not a readable image (corrupt or unsupported format)")
-    return np.ascontiguousarray(img[:, :, ::-1])
+def read_image(path: str | Path) -> np.ndarray:
+    """An input image as (H, W, 3) uint8 RGB (:func:`mbrig.train.data.read_rgb`); a clear error when it
+    does not decode or is smaller than :data:`MIN_IMAGE_PX` on a side."""
+    img = read_rgb(path, hint="corrupt or unsupported format")
+    check_image_size(img.shape[:2], str(path))
+    return img
 
 
-__all__ += ["read_rgb"]
+def check_image_size(image_hw: tuple[int, ...], what: str) -> None:
+    """Refuse an input smaller than :data:`MIN_IMAGE_PX` on a side (DatasetError naming ``what``)."""
+    h, w = int(image_hw[0]), int(image_hw[1])
+    if min(h, w) < MIN_IMAGE_PX:
+        raise DatasetError(f"{what}: the image is {w}x{h} px; predict needs at least {MIN_IMAGE_PX}x{MIN_IMAGE_PX} px")
+
+
+__all__ += ["read_image", "check_image_size", "MIN_IMAGE_PX", "prediction_paths", "output_stems", "check_outputs"]
 
 
 def _predict_one(loaded: LoadedModel, image_rgb: np.ndarray, out_dir: Path, stem: str,
@@ -337,21 +397,26 @@ def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: s
                    rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
                    pp: bool = False, size: tuple[int, int] | None = None,
                    progress: Callable[[Iterator[Any]], Iterator[Any]] | None = None,
-                   failures: list[str] | None = None) -> list[PredictionFiles]:
-    """Predict each image file into ``out_dir`` (stems keep the input names).
+                   failures: list[str] | None = None, overwrite: bool = False) -> list[PredictionFiles]:
+    """Predict each image file into ``out_dir`` (stems keep the input names; inputs sharing a stem
+    keep their extension too: :func:`output_stems`).
 
-    ``failures``: when given, an unreadable image is skipped (one WARNING line) and its
-    ``"PATH: why"`` appended there, so a folder goes on past it; else it raises. Without a
-    ``rectifier``, an image whose size is far from the training size is warned about once per size
-    (:func:`size_warning`)."""
+    Before anything is written, an earlier prediction's file that would be replaced is refused
+    unless ``overwrite`` (:func:`check_outputs`). ``failures``: when given, an unreadable or too
+    small image is skipped (one WARNING line) and its ``"PATH: why"`` appended there, so a folder
+    goes on past it; else it raises. Without a ``rectifier``, an image whose size is far from the
+    training size is warned about once per size (:func:`size_warning`)."""
     out_dir = Path(out_dir)
+    stems = dict(zip((str(p) for p in images), output_stems(images)))
+    check_outputs(out_dir, list(stems.values()), geometry is not None, overwrite)
     results = []
     warned: set[tuple[int, int]] = set()
     it: Any = images if progress is None else progress(iter(images))
     for p in it:
+        stem = stems[str(p)]
         p = Path(p)
         try:
-            image = read_rgb(p)
+            image = read_image(p)
         except DatasetError as exc:
             if failures is None:
                 raise
@@ -363,7 +428,7 @@ def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: s
             message = size_warning(image.shape[:2], loaded, geometry)
             if message:
                 log.warning("%s: %s", p, message)
-        results.append(_predict_one(loaded, image, out_dir, p.stem, rectifier, geometry, pp, size))
+        results.append(_predict_one(loaded, image, out_dir, stem, rectifier, geometry, pp, size))
     return results
 
 
@@ -391,12 +456,14 @@ def size_warning(image_hw: tuple[int, int], loaded: LoadedModel, geometry: RigGe
 
 def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames: int = 1,
                    flush: int = 5, rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
-                   pp: bool = False, size: tuple[int, int] | None = None) -> list[PredictionFiles]:
+                   pp: bool = False, size: tuple[int, int] | None = None, overwrite: bool = False) -> list[PredictionFiles]:
     """Grab ``frames`` frames from a camera (index, device path or video file) and predict each.
 
     ``flush`` frames are read and discarded first from a camera (UVC buffers deliver stale
-    frames), none from a video file, which is read from its first frame.
+    frames), none from a video file, which is read from its first frame. Earlier outputs are
+    refused unless ``overwrite`` (:func:`check_outputs`).
     """
+    check_outputs(out_dir, [f"frame{i:04d}" for i in range(frames)], geometry is not None, overwrite)
     src: int | str = int(camera) if camera.isdigit() else camera
     is_file = isinstance(src, str) and Path(src).is_file()
     cap = cv2.VideoCapture(src)
@@ -418,6 +485,7 @@ def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames
                     raise DatasetError(f"video {camera}: ended after {i} frame(s) of the {frames} asked; pass --frames {i} or fewer"
                                        if i else f"video {camera}: no frame could be decoded; check the file with another player")
                 raise DatasetError(f"camera {camera!r}: delivered no frame {i}; check the cable or that no other program holds it")
+            check_image_size(frame.shape[:2], f"camera {camera!r} frame {i}")
             rgb = np.ascontiguousarray(frame[:, :, ::-1])
             results.append(_predict_one(loaded, rgb, Path(out_dir), f"frame{i:04d}", rectifier, geometry, pp, size))
         return results

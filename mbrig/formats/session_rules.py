@@ -23,21 +23,13 @@ from typing import Any
 
 from mbrig.formats.errors import SessionFormatError
 
-__all__ = ["CAPTURE_KINDS", "check_rel_path", "check_journal_entry", "check_session_info", "check_meta"]
+__all__ = ["CAPTURE_KINDS", "check_journal_entry", "check_session_info", "check_meta"]
 
 CAPTURE_KINDS: tuple[str, ...] = ("scene", "intrinsics", "stage")
 
 
 class _Bad(ValueError):
     """One field's problem (the caller adds where it is)."""
-
-
-def check_rel_path(value: Any, root: Path, where: str) -> str:
-    """``value`` as a path inside ``root``, or :class:`SessionFormatError` naming ``where``."""
-    try:
-        return _rel_path(value, root)
-    except _Bad as exc:
-        raise SessionFormatError(f"{where}: {exc}; the session's records may only name files inside {root}") from None
 
 
 def _rel_path(value: Any, root: Path) -> str:

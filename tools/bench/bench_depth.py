@@ -37,21 +37,37 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
-import math
+import os
 import shutil
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mbrig.errors import UsageError
-from mbrig.imagesize import ImageSize
-from mbrig.tools.args import parse_size
-from mbrig.tools.recipe_flags import SWITCHES, add_switches, given_switches
+from mbrig.sim.stats import summary_line, virtual_set_stats
+from mbrig.tools.bench.depth_jobs import Job, default_parallel, finished_run, job_list, load_curves, run_jobs
+from mbrig.tools.bench.depth_plan import (
+    MARKER,
+    PRESET_POSITIONS_MM,
+    Plan,
+    data_dir,
+    models_text,
+    resume_plan,
+    settings_plan,
+)
+from mbrig.tools.bench.depth_report import evaluate_seeds, report
+from mbrig.tools.cmd_eval import pick_device
+from mbrig.tools.depth_curves import write_curves
+from mbrig.tools.depth_experiment import SUPERVISED, write_three_way_split
+from mbrig.tools.recipe_flags import add_switches
+from mbrig.train.eval_report import fit_references
+from mbrig.train.virtual_sets import write_virtual_set
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "BUDGETS", "PRESET_POSITIONS_MM", "PRESET_NEAR_M", "Plan"]
+from mbrig.errors import UsageError
+from mbrig.fileio import atomic_write_json
+from mbrig.formats.rectified import RectifiedSet
+
+__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -65,24 +81,6 @@ examples:
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
 """
 
-PRESET_POSITIONS_MM: dict[str, tuple[float, float, float]] = {"small-objects": (0.0, 2.0, 10.0),
-                                                               "street": (0.0, 100.0, 540.0)}
-
-#: name -> (scenes, test scenes, TrainBudget fields)
-BUDGETS: dict[str, tuple[int, int, dict[str, Any]]] = {
-    "tiny": (8, 2, dict(encoder="resnet18", height=64, width=128, epochs=1, batch=2, workers=0)),
-    # 1000 train scenes x 10 epochs = 10000 images per model, the "about 90 min of training" of issue 12:
-    # measured on 2 idle cores (AMD EPYC with AVX-512, ResNet-18 at 128x256, 2 threads), multi 2052 s, single(small)
-    # 1057 s, single(wide) 1208 s and the oracle 934 s; rendering 134 s. Fewer images do not reach the
-    # models' depth (docs/bench/depth-small-objects-cpu-10k.md: at 4000 images every model is at 0.7-0.8 of
-    # the best prior), and at 10000 images 200 scenes would be seen 50 times each.
-    "cpu": (1040, 40, dict(encoder="resnet18", height=128, width=256, epochs=10, batch=4, workers=0)),
-    "gpu": (2000, 200, dict(encoder="vgg", height=256, width=512, epochs=30, batch=8, workers=4)),
-}
-#: the nearest depth each preset's scenes hold: the disparity heads are sized to it (--near-m)
-PRESET_NEAR_M: dict[str, float] = {"small-objects": 0.15, "street": 1.6}  # street: presets.STREET_NEAREST_M
-MARKER = "bench_depth.json"
-
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
@@ -93,7 +91,14 @@ def register(parser: argparse.ArgumentParser) -> None:
                              "(default: gpu with CUDA, else cpu)")
     parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
-    parser.add_argument("--test-scenes", type=int, help="of those, the test set")
+    parser.add_argument("--val-scenes", type=int, help="of those, the validation set (learning curves, tuning)")
+    parser.add_argument("--test-scenes", type=int, help="of those, the test set (scored once, at the end)")
+    parser.add_argument("--train-seeds", metavar="S,S,...", default=None,
+                        help="training seeds: each model is trained once per seed on the same data and split "
+                             "(default: --seed); with --resume, more seeds extend the set")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="training runs side by side in worker processes (default on the CPU: one per core, "
+                             "1 thread each, the faster way measured on 2 cores; on CUDA 1)"),
     parser.add_argument("--epochs", type=int, help="epochs per model (with --resume: extend the runs to this many)")
     parser.add_argument("--batch", type=int, help="batch size")
     parser.add_argument("--size", metavar="HxW", help="training size (and render size)")
@@ -114,8 +119,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_switches(parser.add_argument_group(
         "recipe switches", "each sets one field of mbrig.train.recipe.Recipe on top of --recipe, for every model "
         "(as in mbrig train)"))
-    parser.add_argument("--seed", type=int, default=None, help="seed of the scenes and the training (default 0)")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the scenes (scene i is the preset's scene "
+                        "seed+i) and the default training seed (default 0)")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch CPU threads of each training run (default: the cores over --jobs)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--amp", action="store_true", help="mixed precision (CUDA)")
     parser.add_argument("--out", default="out/bench-depth", metavar="DIR",
@@ -124,114 +131,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="continue the benchmark in OUT (interrupted, or finished with --epochs N for more); "
                              "its settings are the saved ones")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-@dataclass(frozen=True)
-class Plan:
-    """What a benchmark run does: the budget name, preset, scene counts, the training budget, the
-    models (the compared ones, then the supervised reference), the output folder; ``resumed``."""
-
-    name: str
-    preset: str
-    scenes: int
-    test: int
-    budget: Any
-    models: list[Any]
-    out: Path
-    tiny: bool = False
-    resumed: bool = False
-
-    def settings(self) -> dict[str, Any]:
-        return {"budget": self.name, "preset": self.preset, "scenes": self.scenes, "test_scenes": self.test,
-                "budget_settings": dataclasses.asdict(self.budget), "tiny": self.tiny,
-                "models": [dataclasses.asdict(m) for m in self.models]}
-
-
-def _models(text: str | None, supervised: bool) -> list[Any]:
-    from mbrig.tools.depth_experiment import MODELS_ALL, SUPERVISED
-
-    by_name = {m.name: m for m in MODELS_ALL}
-    models = []
-    for m in (s.strip() for s in (text or "multi,single_small,single_wide").split(",") if s.strip()):
-        if m not in by_name:
-            raise UsageError(f"--models: {m!r} is unknown; use multi, single_small, single_wide")
-        models.append(by_name[m])
-    if not any(m.kind == "multi" for m in models) or not any(m.kind == "single" for m in models):
-        raise UsageError("--models needs multi and at least one single model (the comparison)")
-    return models + ([SUPERVISED] if supervised else [])
-
-
-def _check_budget(budget: Any) -> None:
-    from mbrig.tools.recipe_flags import recipe_with_switches
-    from mbrig.train.config import ConfigError, input_multiple
-
-    if budget.epochs < 1 or budget.batch < 1:
-        raise UsageError("--epochs and --batch must be >= 1")
-    try:
-        recipe_with_switches(budget.recipe, budget.recipe_switches)
-    except ConfigError as exc:
-        raise UsageError(f"recipe {budget.recipe_text}: {exc}") from None
-    multiple = input_multiple(budget.encoder)
-    if not ImageSize(budget.height, budget.width).divisible_by(multiple):
-        raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides "
-                         f"divisible by {multiple}")
-
-
-def _settings(args: argparse.Namespace) -> Plan:
-    import torch
-
-    from mbrig.tools.depth_experiment import TrainBudget, replace_budget
-
-    name = "tiny" if args.tiny else (args.budget or ("gpu" if torch.cuda.is_available() else "cpu"))
-    preset = args.preset or "small-objects"
-    scenes, test, fields = BUDGETS[name]
-    scenes = args.scenes if args.scenes is not None else scenes
-    test = args.test_scenes if args.test_scenes is not None else min(test, max(1, scenes // 4))
-    if scenes < 2 or not 1 <= test < scenes:
-        raise UsageError(f"--scenes {scenes} / --test-scenes {test}: need >= 2 scenes and 1 <= test < scenes")
-    size = parse_size(args.size)
-    budget = replace_budget(TrainBudget(**fields), epochs=args.epochs, batch=args.batch, encoder=args.encoder,
-                            height=size[0] if size else None, width=size[1] if size else None, threads=args.threads,
-                            device=args.device, amp=args.amp or None, seed=args.seed)
-    near_m = PRESET_NEAR_M[preset] if args.near_m is None else args.near_m
-    if near_m < 0:
-        raise UsageError(f"--near-m {near_m}: give the nearest depth in m (> 0), or 0 for the official head ranges")
-    budget = dataclasses.replace(budget, near_m=near_m or None, recipe=args.recipe or "paper",
-                                 recipe_switches=tuple(given_switches(args).items()),
-                                 oracle_recipe=args.oracle_recipe or budget.oracle_recipe)
-    _check_budget(budget)
-    return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
-                tiny=bool(args.tiny))
-
-
-_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "batch", "size", "encoder", "models", "near_m", "seed",
-                 "recipe", "oracle_recipe")
-
-
-def _resume_plan(args: argparse.Namespace) -> Plan:
-    """The saved plan of ``--resume OUT``, with --epochs (never fewer), --threads and --device."""
-    from mbrig.tools.depth_experiment import ModelSpec, TrainBudget, replace_budget
-
-    given = [f"--{k.replace('_', '-')}" for k in _RESUME_FIXED if getattr(args, k) is not None]
-    given += [s.flag for s in SWITCHES if getattr(args, s.dest, None) is not None]
-    given += [f for f, on in (("--tiny", args.tiny), ("--no-supervised", args.no_supervised), ("--amp", args.amp)) if on]
-    if given:
-        raise UsageError(f"--resume takes the benchmark's saved settings; {', '.join(given)} cannot change them "
-                         "(only --epochs, --threads, --device and --no-progress may be given)")
-    out = Path(args.resume)
-    try:
-        saved = json.loads((out / MARKER).read_text(encoding="utf-8"))["settings"]
-        budget = TrainBudget.from_saved(saved["budget_settings"])
-        models = [ModelSpec(**m) for m in saved["models"]]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise UsageError(f"--resume {out}: no benchmark settings in {out / MARKER} ({type(exc).__name__}); "
-                         "start it without --resume") from None
-    if args.epochs is not None and args.epochs < budget.epochs:
-        raise UsageError(f"--epochs {args.epochs}: {out} was run with {budget.epochs} epochs; a resume can only extend it")
-    budget = replace_budget(budget, epochs=args.epochs, threads=args.threads, device=args.device)
-    _check_budget(budget)
-    return Plan(saved["budget"], saved["preset"], int(saved["scenes"]), int(saved["test_scenes"]), budget, models,
-                out, tiny=bool(saved.get("tiny")), resumed=True)
+    parser.add_argument("--score-only", action="store_true",
+                        help="with --resume: train nothing; score the training seeds whose runs have all finished "
+                             "(the others are listed) and write the tables and the verdict")
 
 
 def _prepare(out: Path) -> None:
@@ -246,31 +148,11 @@ def _prepare(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
 
 
-def _range_value(result: Any, model_prefix: str, which: str, pp: bool = False) -> tuple[str, float] | None:
-    """abs_rel of the first model whose description starts with ``model_prefix`` in the nearest
-    ("near") or the farthest ("far") range."""
-    ranges = sorted(result.ranges, key=lambda r: (r.max_m - r.min_m, r.min_m))
-    if len(ranges) < 2:
-        return None
-    parts = sorted(ranges[:-1], key=lambda r: r.min_m)  # the partial ranges; the widest is the full one
-    r = parts[0] if which == "near" else parts[-1]
-    for row in result.rows:
-        if row.depth_range == r and row.pp == pp and row.model.startswith(model_prefix):
-            return r.label, float(row.metrics.get("abs_rel", math.nan))
-    return None
 
-
-def data_dir(out: Path, preset: str, budget: Any) -> Path:
-    """The benchmark's rendered set in its folder ``out``."""
-    return Path(out) / "data" / f"{preset}-{budget.width}x{budget.height}-seed{budget.seed}"
-
-
-def _data(plan: Plan, progress: bool) -> tuple[Path, Path, float]:
-    """Render (or reuse) the scenes and write the split: (data folder, split file, seconds)."""
-    from mbrig.formats.rectified import RectifiedSet
-    from mbrig.tools.depth_experiment import write_split_file
-    from mbrig.train.virtual_sets import write_virtual_set
-
+def _data(plan: Plan, progress: bool) -> tuple[Path, tuple[Path, Path], float]:
+    """Render (or reuse) the scenes and write the splits: (data folder, (the trainer's split file:
+    train and test, no val, so that the trainer runs no validation pass; the three-way split
+    file), seconds)."""
     t0 = time.perf_counter()
     b = plan.budget
     data = data_dir(plan.out, plan.preset, b)
@@ -278,173 +160,103 @@ def _data(plan: Plan, progress: bool) -> tuple[Path, Path, float]:
                       positions_mm=PRESET_POSITIONS_MM[plan.preset], progress=progress, workers=None)
     ids = RectifiedSet(data).scene_names(digits_only=True)[:plan.scenes]
     split = plan.out / "split.json"
-    write_split_file(split, ids, plan.test)
+    train, val, test = write_three_way_split(split, ids, plan.val, plan.test)
+    train_split = atomic_write_json(plan.out / "train_split.json", {"train": train, "val": [], "test": test})
     seconds = time.perf_counter() - t0
     print(f"  rendered / reused {len(ids)} scenes in {seconds:.1f} s: {data}")
-    return data, split, seconds
+    stats = virtual_set_stats(data, [int(i) for i in train])
+    print(f"  training scenes: {summary_line(stats)}, nearest {stats.depth_min_m:.3f} m (mbrig sim stats)")
+    print(f"  split by scene: {len(train)} train ({train[0]}-{train[-1]}), {len(val)} validation"
+          + (f" ({val[0]}-{val[-1]})" if val else "") + f", {len(test)} test ({test[0]}-{test[-1]}): {split}")
+    return data, (train_split, split), seconds
 
 
-def _train_all(plan: Plan, data: Path, split: Path, progress: bool) -> tuple[list[Any], dict[str, Any], list[str]]:
-    """Train every model in segments, scoring each on the test split along the way: (runs, curves
-    {title: points}, notes). The curve file is rewritten after each point, so --resume goes on."""
-    from mbrig.fileio import atomic_write_json
-    from mbrig.tools.depth_curves import CURVES_JSON, EXTENSION_NOTE, extend_run, load_points, run_epochs, train_with_curve
-    from mbrig.tools.cmd_eval import pick_device
-    from mbrig.tools.depth_experiment import _train_config
-    from mbrig.train.evaluate import select_scenes
-    from mbrig.train.metrics import parse_ranges
-
-    curves_path = plan.out / "eval" / CURVES_JSON
-    saved = load_points(curves_path) if plan.resumed else {"curves": {}}
-    curves: dict[str, list[dict[str, Any]]] = saved["curves"]
-    notes: list[str] = list(saved.get("notes", []))
-    test_scenes = select_scenes([data], "test", split)
-    ranges, device = parse_ranges(plan.preset), pick_device(plan.budget.device)
-
-    def save() -> None:
-        atomic_write_json(curves_path, {"status": "running", "curves": curves, "notes": notes})
-
-    runs = []
-    for spec in plan.models:
-        cfg = _train_config(spec, plan.budget, [data])
-        run_dir = plan.out / "runs" / spec.name
-        have = run_epochs(run_dir)
-        if have is not None and extend_run(run_dir, plan.budget.epochs):
-            note = f"{spec.title}: {EXTENSION_NOTE} ({have[0]} -> {plan.budget.epochs} epochs, schedule total {have[2]} steps)"
-            print(f"  {note}")
-            notes.append(note)
-        print(f"  training {spec.title} (baseline ratio {cfg.model.baseline_ratio:.3f}) into {run_dir}"
-              + (f", on from step {have[1]}" if have else "") + " ...")
-        run = train_with_curve(spec, cfg, [data], split, run_dir, test_scenes=test_scenes, ranges=ranges,
-                               device=device, points=curves.setdefault(spec.title, []), save=save, progress=progress)
-        print("  " + run.line())
-        runs.append(run)
-    return runs, curves, notes
+def _parallel(plan: Plan, n_jobs: int) -> tuple[int, Any, str]:
+    """(worker processes, the budget with its threads per run, the line that says which way)."""
+    device = pick_device(plan.budget.device)
+    workers, threads = default_parallel(n_jobs, device)
+    if plan.jobs:
+        workers = min(plan.jobs, n_jobs)
+        threads = 0 if device.startswith("cuda") else max(1, (os.cpu_count() or 1) // workers)
+    if plan.budget.threads:
+        threads = plan.budget.threads
+    budget = dataclasses.replace(plan.budget, threads=threads)
+    how = (f"{workers} training run(s) side by side, {threads or 'default'} thread(s) each"
+           + (" (the default on the CPU: two 1-thread runs side by side trained 1.13x more images/s than one 2-thread "
+              "run on 2 cores)" if not plan.jobs and workers > 1 else ""))
+    return workers, budget, how
 
 
-def _prior_text(result: Any) -> tuple[str, dict[str, Any] | None]:
-    """The SUMMARY's distance of each model from the best prior."""
-    from mbrig.tools.depth_experiment import prior_comparison
-
-    pc = prior_comparison(result)
-    if pc is None:
-        return "", None
-    parts = ", ".join(f"{m} {v:.3f}" for m, v in pc["ratios"].items())
-    return f"; vs best prior {pc['best_prior_name']} {pc['best_prior']:.4f}: ratio {parts}", pc
-
-
-def _near_far(result: Any) -> list[str]:
-    near_m, near_s = _range_value(result, "multi", "near"), _range_value(result, "single(small)", "near")
-    far_m, far_w = _range_value(result, "multi", "far"), _range_value(result, "single(wide)", "far")
-    extra = []
-    if near_m and near_s and near_s[1] > 0:
-        extra.append(f"near {near_m[0]}: multi/single(small) {near_m[1] / near_s[1]:.3f} (target <= 1.05)")
-    if far_m and far_w and far_w[1] > 0:
-        extra.append(f"far {far_m[0]}: multi/single(wide) {far_m[1] / far_w[1]:.3f} (target <= 1.05)")
-    return extra
+def _train_all(plan: Plan, data: Path, splits: tuple[Path, Path], progress: bool) -> tuple[list[Any], dict[str, Any], list[str]]:
+    """Train every job (model x training seed, :mod:`mbrig.tools.bench.depth_jobs`), each scored on
+    the validation split along the way: (runs in job order, curves {job title: points}, notes)."""
+    jobs = job_list(plan.models, plan.train_seeds)
+    workers, budget, how = _parallel(plan, len(jobs))
+    print(f"  {len(jobs)} training jobs ({', '.join(j.name for j in jobs)}): {how}")
+    runs, notes = run_jobs(jobs, budget, data, splits, plan.out, ranges=plan.preset,
+                           device=pick_device(plan.budget.device), workers=workers, progress=progress)
+    return runs, load_curves(plan.out, jobs), notes
 
 
-def _models_text(plan: Plan) -> str:
-    """The models' titles; the supervised oracle's with its own recipe."""
-    return ", ".join(f"{m.title} (recipe {plan.budget.oracle_recipe_text})" if m.kind == "supervised" else m.title
-                     for m in plan.models)
-
-
-def _command(plan: Plan) -> str:
-    from mbrig.tools.depth_experiment import MODELS_ALL, SUPERVISED
-
-    scenes, test, _ = BUDGETS["tiny" if plan.tiny else plan.name]
-    counts = "" if (plan.scenes, plan.test) == (scenes, test) else f" --scenes {plan.scenes} --test-scenes {plan.test}"
-    trained = [m for m in plan.models if m != SUPERVISED]
-    models = "" if trained == list(MODELS_ALL) else " --models " + ",".join(m.name for m in trained)
-    return (f"mbrig bench depth --preset {plan.preset}" + (" --tiny" if plan.tiny else f" --budget {plan.name}")
-            + counts + models + f" --epochs {plan.budget.epochs}" + ("" if plan.budget.recipe_text == "paper" else f" --recipe {plan.budget.recipe_text}")
-            + ("" if SUPERVISED in plan.models else " --no-supervised")
-            + ("" if SUPERVISED not in plan.models or plan.budget.oracle_recipe == "fast"
-               else f" --oracle-recipe {plan.budget.oracle_recipe}")
-            + (f" --threads {plan.budget.threads}" if plan.budget.threads else ""))
+def _finished(plan: Plan) -> tuple[Plan, list[Any], dict[str, Any], list[str]]:
+    """``--score-only``: the plan cut to the training seeds whose compared runs have all finished
+    (and the oracle when it has), their runs, their curves and a note naming what was left out."""
+    compared = [m for m in plan.models if m != SUPERVISED]
+    seeds = tuple(s for s in plan.train_seeds if all(finished_run(plan.out, Job(s, m)) for m in compared))
+    if not seeds:
+        raise UsageError(f"--score-only: no training seed of {plan.out} has all of its runs finished "
+                         "(continue it with --resume)")
+    models = compared + ([SUPERVISED] if SUPERVISED in plan.models and finished_run(
+        plan.out, Job(seeds[0], SUPERVISED)) else [])
+    cut = dataclasses.replace(plan, train_seeds=seeds, models=models)
+    jobs = job_list(cut.models, seeds)
+    left = [j.name for j in job_list(plan.models, plan.train_seeds) if j not in jobs]
+    notes = [f"scored the finished seeds {','.join(map(str, seeds))} only; not finished: {', '.join(left)}"] if left else []
+    for n in notes:
+        print(f"  {n}")
+    runs = [finished_run(plan.out, j) for j in jobs]
+    return cut, runs, load_curves(plan.out, jobs), notes
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.fileio import atomic_write_json
-    from mbrig.tools.depth_curves import write_curves
-    from mbrig.tools.depth_experiment import evaluate_test_split
-    from mbrig.train.eval_report import fit_references
-
-    plan = _resume_plan(args) if args.resume else _settings(args)
+    if args.score_only and not args.resume:
+        raise UsageError("--score-only scores the finished runs of a benchmark: give --resume OUT")
+    plan = resume_plan(args) if args.resume else settings_plan(args)
     if not plan.resumed:
         _prepare(plan.out)
     elif not (plan.out / MARKER).is_file():
         raise UsageError(f"--resume {plan.out}: not a benchmark folder")
     out, budget, progress = plan.out, plan.budget, not args.no_progress
     atomic_write_json(out / MARKER, {"status": "running", "settings": plan.settings()})
-    n_train = plan.scenes - plan.test
+    n_train = plan.scenes - plan.test - plan.val
     print(f"bench depth: preset {plan.preset} (stage positions {', '.join(f'{p:g}' for p in PRESET_POSITIONS_MM[plan.preset])} mm), "
           f"budget {plan.name}" + (f", resumed from {out}" if plan.resumed else ""))
-    print(f"  data: {plan.scenes} virtual-rig scenes ({n_train} train, {plan.test} test, split by scene), rendered at "
-          f"{budget.width}x{budget.height} with an ideal mount (rectified by construction) and exact depth")
-    print(f"  training, the same for every model: {budget.describe(n_train)}")
-    print(f"  models: {_models_text(plan)}; device {budget.device}")
-    data, split, t_render = _data(plan, progress)
+    print(f"  data: {plan.scenes} virtual-rig scenes ({n_train} train, {plan.val} validation, {plan.test} test, split by "
+          f"scene), rendered at {budget.width}x{budget.height} with an ideal mount (rectified by construction) and exact depth")
+    print(f"  training, the same for every model: {budget.describe(n_train)}; training seeds "
+          f"{','.join(map(str, plan.train_seeds))}")
+    print(f"  models: {models_text(plan)}; device {budget.device}")
+    data, splits, t_render = _data(plan, progress)
+    split = splits[1]
     priors = fit_references([data], split)
     print(f"  references: {', '.join(p.method for p in priors)} fitted on the {n_train} training depth maps "
           f"(best constant {priors[1].constant:.4g} m)")
     t1 = time.perf_counter()
-    try:
-        runs, curves, notes = _train_all(plan, data, split, progress)
-    except KeyboardInterrupt:
-        print(f"interrupted: continue with `mbrig bench depth --resume {out}`")
-        raise
+    if args.score_only:
+        plan, runs, curves, notes = _finished(plan)
+    else:
+        try:
+            runs, curves, notes = _train_all(plan, data, splits, progress)
+        except KeyboardInterrupt:
+            print(f"interrupted: continue with `mbrig bench depth --resume {out}`")
+            raise
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     title = f"bench depth ({plan.preset}, budget {plan.name})"
-    outcome = evaluate_test_split(runs, [data], split, out / "eval", ranges=plan.preset, pp=True, figure_scenes=2,
-                                  device=budget.device, title=title, progress=progress, references=priors)
+    outcome, scene_csv = evaluate_seeds(plan, runs, data, split, priors, title, progress)
+    outcome.files["scenes.csv"] = scene_csv
     outcome.files.update(write_curves(out / "eval", curves, outcome.result, title=title, notes=notes))
     t_eval = time.perf_counter() - t2
-    return _report(plan, outcome, runs, notes, (t_render, t_train, t_eval))
+    return report(plan, outcome, runs, notes, (t_render, t_train, t_eval))
 
 
-def _report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: tuple[float, float, float]) -> int:
-    """Print and write the table, the notes, the timing and the SUMMARY line; 0, or 1 without a comparison."""
-    from mbrig.fileio import atomic_write_json, atomic_write_text
-    from mbrig.tools.depth_experiment import full_range_comparison
-
-    t_render, t_train, t_eval = times
-    print("")
-    print(outcome.table_md)
-    for n in outcome.notes + notes:
-        print(f"- {n}")
-    print(f"timing: render {t_render:.0f} s, training and learning curves {t_train:.0f} s "
-          f"({', '.join(f'{r.spec.title} {r.seconds:.0f} s' for r in runs)}), evaluation {t_eval:.0f} s")
-    for path in outcome.files.values():
-        print(f"wrote {path}")
-    cmp = full_range_comparison(outcome.result)
-    cmp_pp = full_range_comparison(outcome.result, pp=True)
-    extra = _near_far(outcome.result)
-    for line in extra:
-        print(line)
-    prior_text, pc = _prior_text(outcome.result)
-    n_train = plan.scenes - plan.test
-    summary = {**plan.settings(), "images_per_model": [r.images_seen for r in runs],
-               "seconds": {"render": t_render, "train": t_train, "eval": t_eval}, "comparison": cmp,
-               "comparison_pp": cmp_pp, "prior_comparison": pc, "near_far": extra, "notes": notes,
-               "status": "done", "settings": plan.settings()}
-    atomic_write_json(plan.out / MARKER, summary)
-    md = (f"# bench depth: {plan.preset}, budget {plan.name}\n\nCommand: `{_command(plan)}`\n\n"
-          f"{n_train} train / {plan.test} test scenes; {plan.budget.describe(n_train)}; models: {_models_text(plan)}.\n\n"
-          f"{outcome.table_md}\n" + "".join(f"- {n}\n" for n in outcome.notes + notes + extra)
-          + "\nLearning curves: learning_curves.png (points in learning_curves.csv / .json).\n")
-    atomic_write_text(plan.out / "eval" / "bench_depth.md", md)
-    images = runs[0].images_seen if runs else 0
-    if cmp is None:
-        print(f"SUMMARY depth: no comparison (no finite full-range abs_rel){prior_text}; budget {plan.name}, {plan.preset}")
-        return 1
-    pp_text = "" if cmp_pp is None else f"; +pp ratio {cmp_pp['ratio']:.3f}"
-    pct = cmp["lower_pct"]
-    change = f"{pct:.1f} % lower" if pct >= 0 else f"{-pct:.1f} % higher"
-    print(f"SUMMARY depth: full range {cmp['range']} abs_rel multi {cmp['multi']:.4f} vs best single "
-          f"{cmp['best_single_name']} {cmp['best_single']:.4f}: ratio {cmp['ratio']:.3f} "
-          f"({change}; target >= 24 % lower){pp_text}{prior_text}; {plan.preset}, budget {plan.name}, "
-          f"{images} images per model")
-    return 0

@@ -20,7 +20,7 @@ import torch
 from mbrig.train.checkpoint import load_checkpoint
 from mbrig.train.data import read_depth_m, read_rgb
 from mbrig.train.evaluate import select_scenes, session_geometry
-from mbrig.train.metrics import depth_to_disp
+from mbrig.train.geometry import disparity_from_depth
 from mbrig.train.references import valid_depth
 from mbrig.train.warp import occlusion_mask
 
@@ -47,7 +47,8 @@ def decoder_ratios(run: str, data: str, split_file: str, edges: Sequence[float])
         gt = read_depth_m(scene.depth)
         valid = valid_depth(gt)
         geo = geometry.at_width(gt.shape[1])
-        true = depth_to_disp(np.where(valid, gt, 1.0), geo.fx_px, geo.baselines_mm[1] / 1000.0, gt.shape[1])
+        true = disparity_from_depth(np.where(valid, gt, 1.0), fx_px=geo.fx_px, width_px=gt.shape[1],
+                                    baseline_m=geo.baselines_mm[1] / 1000.0)
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
         with torch.no_grad():
             out = model(x)

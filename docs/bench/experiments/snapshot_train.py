@@ -24,7 +24,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from mbrig.tools.bench.bench_depth import data_dir
+from mbrig.tools.bench.depth_plan import data_dir
 from mbrig.tools.depth_curves import curve_steps
 from mbrig.tools.depth_experiment import TrainBudget
 from mbrig.tools.recipe_flags import switches_text
@@ -35,11 +35,13 @@ def train_flags(bench: Path, model: str, pair: str | None) -> tuple[list[str], i
     oracle with its own recipe, as the benchmark trains it), and the run's total optimiser steps."""
     saved = json.loads((bench / "bench_depth.json").read_text(encoding="utf-8"))["settings"]
     b = TrainBudget.from_saved(saved["budget_settings"])
-    n_train = len(json.loads((bench / "split.json").read_text(encoding="utf-8"))["train"])
+    split = bench / "train_split.json"  # the trainer's split (no val pass); benchmarks before three splits: split.json
+    split = split if split.is_file() else bench / "split.json"
+    n_train = len(json.loads(split.read_text(encoding="utf-8"))["train"])
     recipe, switches = b.recipe_for(model)
     flags = ["--data", str(data_dir(bench, saved["preset"], b)), "--model", model, *(["--pair", pair] if pair else []),
              "--encoder", b.encoder, "--size", f"{b.height}x{b.width}", "--batch", str(b.batch),
-             "--epochs", str(b.epochs), "--near-m", str(b.near_m), "--split", str(bench / "split.json"),
+             "--epochs", str(b.epochs), "--near-m", str(b.near_m), "--split", str(split),
              "--val-fraction", "0", "--test-fraction", "0", "--workers", str(b.workers), "--threads", str(b.threads),
              "--recipe", recipe, *switches_text(switches).split(), "--log-every", "1", "--seed", str(b.seed)]
     return flags, b.epochs * math.ceil(n_train / b.batch)

@@ -1,0 +1,209 @@
+"""The training jobs of ``mbrig bench depth``: every model x training seed, on the same data and split,
+run one after another or side by side in worker processes, each scored along the way on the
+validation split (its learning curve).
+
+A job is one (training seed, model). Its run folder is ``OUT/runs/s{seed}/{model}`` and its curve
+``OUT/runs/s{seed}/{model}/curve.json`` (points with their per-scene rows), written after each
+point, so an interrupted set goes on with ``--resume`` and finished jobs are not trained again.
+The jobs are ordered seed by seed (multi, single(small), single(wide) of the first seed, then the
+next seed's), the supervised oracle last and for the first seed only: whatever is cut short, the
+finished seeds are complete sets.
+
+Side by side: ``jobs`` worker processes (spawned), each with ``threads`` torch threads. On a 2-core
+machine two 1-thread runs side by side trained 1.13x more images per second than one 2-thread run
+(measured with ``mbrig bench train``: 3.13 + 3.08 against 5.51 images/s for multi at 128x256,
+batch 4, on a 2-core AMD EPYC with AVX-512), so on the CPU the default is one job per core with 1
+thread each (:func:`default_parallel`). The thread count changes the float rounding, so each run
+records its own (train_config.json) and a run repeats bit for bit only with the same count.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from mbrig.tools.depth_curves import EXTENSION_NOTE, extend_run, load_points, run_epochs, train_with_curve
+from mbrig.tools.depth_experiment import SUPERVISED, ModelSpec, TrainBudget, TrainedRun, _train_config
+
+from mbrig.fileio import atomic_write_json
+
+__all__ = ["Job", "CURVE_FILE", "job_list", "job_dir", "default_parallel", "run_jobs", "load_curves", "finished_run"]
+
+log = logging.getLogger(__name__)
+
+CURVE_FILE = "curve.json"
+
+
+@dataclass(frozen=True)
+class Job:
+    """One model trained with one training seed."""
+
+    seed: int
+    spec: ModelSpec
+
+    @property
+    def name(self) -> str:
+        """``s0/multi``: the run's folder under OUT/runs."""
+        return f"s{self.seed}/{self.spec.name}"
+
+    @property
+    def title(self) -> str:
+        """``multi seed 0``: the curve's and the output's label."""
+        return f"{self.spec.title} seed {self.seed}"
+
+
+def job_list(models: Sequence[ModelSpec], seeds: Sequence[int]) -> list[Job]:
+    """Seed by seed, the compared models in their order; the supervised oracle once (first seed), last."""
+    compared = [m for m in models if m != SUPERVISED]
+    jobs = [Job(int(s), m) for s in seeds for m in compared]
+    if SUPERVISED in models:
+        jobs.append(Job(int(seeds[0]), SUPERVISED))
+    return jobs
+
+
+def job_dir(out: Path, job: Job) -> Path:
+    return Path(out) / "runs" / f"s{job.seed}" / job.spec.name
+
+
+def default_parallel(n_jobs: int, device: str, cpu_count: int | None = None) -> tuple[int, int]:
+    """(worker processes, torch threads each) when neither is given: on CUDA one job at a time;
+    on the CPU one job per core, 1 thread each (the measured faster way on 2 cores, module doc)."""
+    if device.startswith("cuda"):
+        return 1, 0
+    cores = max(1, int(cpu_count or os.cpu_count() or 1))
+    jobs = max(1, min(int(n_jobs), cores))
+    return jobs, max(1, cores // jobs)
+
+
+@dataclass(frozen=True)
+class _JobInputs:
+    """What a worker needs to train and score one job (picklable)."""
+
+    job: Job
+    budget: TrainBudget
+    data: Path
+    train_split: Path
+    eval_split: Path
+    out: Path
+    ranges: str
+    device: str
+    progress: bool
+
+
+def _curve_path(out: Path, job: Job) -> Path:
+    return job_dir(out, job) / CURVE_FILE
+
+
+def _run_job(inputs: _JobInputs) -> dict[str, Any]:
+    """Train one job to its budget (or on from its checkpoint), scoring it on the validation split
+    at the curve points; returns the TrainedRun's fields and the notes (worker process entry)."""
+    import torch
+    from mbrig.train.evaluate import select_scenes
+    from mbrig.train.metrics import parse_ranges
+
+    job, budget = inputs.job, inputs.budget
+    if budget.threads:
+        torch.set_num_threads(budget.threads)  # also for the scoring between segments
+
+    def say(text: str) -> None:
+        print(f"[{job.name}] {text.strip()}", flush=True)
+
+    cfg = _train_config(job.spec, _seeded(budget, job.seed), [inputs.data])
+    run_dir = job_dir(inputs.out, job)
+    notes = []
+    have = run_epochs(run_dir)
+    if have is not None and extend_run(run_dir, budget.epochs):
+        notes.append(f"{job.title}: {EXTENSION_NOTE} ({have[0]} -> {budget.epochs} epochs, schedule total {have[2]} steps)")
+        say(notes[-1])
+    curve_path = _curve_path(inputs.out, job)
+    saved = load_points(curve_path)
+    points = saved.get("curves", {}).get(job.title, [])
+    scenes = select_scenes([inputs.data], "val", inputs.eval_split)
+    say(f"training {job.title} (baseline ratio {cfg.model.baseline_ratio:.3f}, {budget.threads or 'default'} "
+        f"thread(s)) into {run_dir}" + (f", on from step {have[1]}" if have else ""))
+
+    def save() -> None:
+        atomic_write_json(curve_path, {"curves": {job.title: points}, "seed": job.seed, "model": job.spec.name})
+
+    run = train_with_curve(job.spec, cfg, [inputs.data], inputs.train_split, run_dir, scenes=scenes,
+                           ranges=parse_ranges(inputs.ranges), device=inputs.device, points=points, save=save,
+                           say=say, progress=inputs.progress, split_name="val")
+    say(run.line())
+    return {"run": run, "notes": notes}
+
+
+def _seeded(budget: TrainBudget, seed: int) -> TrainBudget:
+    import dataclasses
+
+    return dataclasses.replace(budget, seed=int(seed))
+
+
+def run_jobs(jobs: Sequence[Job], budget: TrainBudget, data: Path, splits: tuple[Path, Path], out: Path, *,
+             ranges: str, device: str, workers: int, progress: bool) -> tuple[list[TrainedRun], list[str]]:
+    """Train ``jobs`` (``workers`` at a time; 1: in this process) on ``data``; ``splits``: (the
+    trainer's split file, the three-way one whose val split scores the curves). Returns the runs in
+    job order and the notes. An interrupted job raises KeyboardInterrupt after its checkpoint."""
+    train_split, eval_split = splits
+    inputs = [_JobInputs(j, budget, Path(data), train_split, eval_split, Path(out), ranges, device,
+                         progress and workers == 1) for j in jobs]
+    if workers <= 1:
+        results = [_run_job(i) for i in inputs]
+    else:
+        results = _in_workers(inputs, workers)
+    runs = [r["run"] for r in results]
+    notes = [n for r in results for n in r["notes"]]
+    return runs, notes
+
+
+def _in_workers(inputs: Sequence[_JobInputs], workers: int) -> list[dict[str, Any]]:
+    """The jobs in ``workers`` spawned processes, longest-queued first in the given order."""
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_run_job, i) for i in inputs]
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        for f in done:
+            exc = f.exception()
+            if exc is not None:
+                for other in futures:
+                    other.cancel()
+                raise exc
+        results = [f.result() for f in futures]
+    log.info("%d jobs in %d workers: %.0f s", len(inputs), workers, time.perf_counter() - t0)
+    return results
+
+
+def load_curves(out: Path, jobs: Sequence[Job]) -> dict[str, list[dict[str, Any]]]:
+    """{job title: points} of every job's curve file that exists (finished or not)."""
+    curves: dict[str, list[dict[str, Any]]] = {}
+    for job in jobs:
+        path = _curve_path(out, job)
+        if path.is_file():
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            pts = data.get("curves", {}).get(job.title)
+            if isinstance(pts, list):
+                curves[job.title] = sorted(pts, key=lambda p: p["step"])
+    return curves
+
+
+def finished_run(out: Path, job: Job) -> TrainedRun | None:
+    """The job's run as its summary.json records it when it finished (model.pt written), else None."""
+    folder = job_dir(out, job)
+    try:
+        data = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if data.get("status") != "finished" or not (folder / "model.pt").is_file():
+        return None
+    return TrainedRun(job.spec, folder, "finished", int(data.get("steps", 0)), int(data.get("images_seen", 0)),
+                      float(data.get("seconds", 0.0)), float(data.get("images_per_s", 0.0)), data.get("last_loss"))
