@@ -27,7 +27,9 @@ LAYERS: dict[str, tuple[str, int]] = {
 #: the entry point ``python -m mbrig`` is the command line's, not the base layer's
 ENTRY_POINTS = {ROOT / "mbrig" / "__main__.py"}
 
-ON_DISK_NAMES = ("rig.json", "session.json", "journal.jsonl", "meta.json", "rectified")
+ON_DISK_NAMES = ("rig.json", "session.json", "journal.jsonl", "meta.json", "rectified",
+                 # the run folder's (mbrig/formats/run.py)
+                 "last.pt", "model.pt", "summary.json", "log.csv", "val.csv", "split.json", "train_config.json")
 
 
 def _product_files() -> list[Path]:

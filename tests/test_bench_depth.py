@@ -359,3 +359,12 @@ def test_score_only_scores_the_finished_seeds_and_names_the_rest(tiny_bench, cap
     assert not (out / "runs" / "s1" / "single_wide" / "last.pt").stat().st_size == 0  # nothing retrained or removed
     assert main(["bench", "depth", "--score-only", "--tiny", "--out", str(out)]) == 2
     assert "give --resume OUT" in capsys.readouterr().err
+
+
+def test_a_finished_benchmark_is_replaced_only_with_overwrite(tiny_bench, capsys):
+    out, _, _ = tiny_bench
+    before = (out / "eval" / "eval.md").read_bytes()
+    assert main(["bench", "depth", "--tiny", "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds a benchmark" in err[0] and f"--resume {out}" in err[0] and "--overwrite" in err[0]
+    assert (out / "eval" / "eval.md").read_bytes() == before and (out / "runs" / "s0" / "multi" / "model.pt").is_file()

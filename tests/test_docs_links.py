@@ -65,3 +65,10 @@ def test_every_relative_link_resolves_to_a_file_in_the_repository(doc: Path):
         if not resolved.exists() or ROOT not in (resolved, *resolved.parents):
             missing.append(f"{doc.relative_to(ROOT)}:{number}: {target}")
     assert not missing, "links to nothing in the repository:\n" + "\n".join(missing)
+
+
+def test_the_readme_stays_a_newcomers_page():
+    """The README is for a newcomer (under 12 KB, its walk-through first); figures and logs live in docs/bench."""
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert len(readme.encode("utf-8")) < 12 * 1000, "README.md over 12 KB: move detail into docs/"
+    assert readme.index("## Quickstart") < readme.index("## Headline figures")

@@ -153,6 +153,24 @@ def test_mbrig_eval_on_a_virtual_rig_set(tmp_path, capsys):
             assert 0 <= float(r["a1"]) <= 1 and float(r["abs_rel"]) >= 0
     fig = cv2.imread(str(out / "qualitative.png"))
     assert fig is not None and fig.shape[0] > 200 and fig.shape[1] > 600
+    # the per-scene rows average to the table
+    scenes = list(csv.DictReader((out / "eval_scenes.csv").open()))
+    for r in rows:
+        mine = [s for s in scenes if (s["run"], s["pp"], s["range_min_m"], s["range_max_m"])
+                == (r["run"], r["pp"], r["range_min_m"], r["range_max_m"])]
+        assert len(mine) == int(r["n_images"])
+        if mine:
+            assert sum(float(s["abs_rel"]) for s in mine) / len(mine) == pytest.approx(float(r["abs_rel"]), rel=1e-12)
+    # an earlier evaluation is replaced only on purpose, and the refusal touches nothing
+    before = (out / "eval.md").read_bytes()
+    capsys.readouterr()
+    again = ["eval", *map(str, runs), "--data", str(session), "--split", "test", "--out", str(out), "--figure-scenes", "0"]
+    assert main(again) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds an earlier evaluation" in err[0] and "--overwrite" in err[0]
+    assert (out / "eval.md").read_bytes() == before
+    assert main([*again, "--overwrite", "--no-progress"]) == 0
+    assert (out / "eval.md").read_bytes() != before  # no +pp rows now
 
 
 def test_eval_bad_input_is_one_line(tmp_path, capsys, layered):

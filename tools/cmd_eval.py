@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
 from mbrig.errors import UsageError
-from mbrig.tools.args import parse_size
+from mbrig.tools.args import add_progress, parse_size, progress_bar
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "parse_baselines", "pick_device"]
 
@@ -86,12 +87,24 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--median-scaling", action="store_true", help="scale each prediction by median(gt)/median(pred) (rows marked)")
     parser.add_argument("--out", default="eval", metavar="DIR", help="where eval.md, eval.csv, eval_scenes.csv and qualitative.png go (default ./eval)")
     parser.add_argument("--figure-scenes", type=int, default=2, metavar="N", help="scenes in the qualitative figure (0: none; default 2)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an earlier evaluation in --out")
+    add_progress(parser)
     add_model_options(parser)
 
 
-def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def _check_out(out: Path, overwrite: bool) -> None:
+    """Refuse an --out that holds an earlier evaluation unless --overwrite, before anything runs."""
+    from mbrig.train.eval_report import EVAL_FILES
 
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder; choose another --out")
+    found = [n for n in EVAL_FILES if (out / n).exists()]
+    if found and not overwrite:
+        raise UsageError(f"--out {out}: holds an earlier evaluation ({', '.join(found)}); choose another --out, or "
+                         "pass --overwrite to replace it")
+
+
+def run(args: argparse.Namespace) -> int:
     from mbrig.train.eval_report import evaluate_runs
     from mbrig.train.metrics import parse_ranges
 
@@ -100,11 +113,12 @@ def run(args: argparse.Namespace) -> int:
     ranges = parse_ranges(args.ranges) if args.ranges else None
     if args.figure_scenes < 0:
         raise UsageError("--figure-scenes must be >= 0")
+    _check_out(Path(args.out), args.overwrite)
     report = evaluate_runs(
         args.runs, args.data, args.out, split=args.split, split_file=args.split_file, ranges=ranges,
         pp=args.pp, median_scaling=args.median_scaling, figure_scenes=args.figure_scenes, size=size,
         device=pick_device(args.device), fx_px=args.focal_px, baselines_mm=baselines,
-        progress=lambda it: tqdm(it, desc="eval", unit="scene", leave=False), references=args.references,
+        progress=lambda it: progress_bar(args, it, desc="eval", unit="scene"), references=args.references,
     )
     res = report.result
     if report.split_file is not None:

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import SPLIT_FILE
 from mbrig.errors import MbrigError, UsageError
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.tools.depth_experiment import MODELS_ALL, ModelSpec, TrainBudget, TrainedRun
@@ -153,7 +154,7 @@ class _Demo:
         self.session = out / "session"
         self.runs_dir = out / "runs"
         self.eval_dir = out / "eval"
-        self.split_file = out / "split.json"
+        self.split_file = out / SPLIT_FILE
         self.board: Any = None
         self.rig_info: dict[str, Any] = {}
         self.trained: list[TrainedRun] = []

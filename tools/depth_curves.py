@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE
 from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
 
@@ -60,7 +61,7 @@ def run_epochs(run_dir: Path) -> tuple[int, int, int] | None:
     """(epochs of the config, step, total steps) of the run's last.pt, or None without one."""
     from mbrig.train.checkpoint import read_checkpoint
 
-    last = Path(run_dir) / "last.pt"
+    last = Path(run_dir) / LAST_FILE
     if not last.is_file():
         return None
     ckpt = read_checkpoint(last)
@@ -75,7 +76,7 @@ def extend_run(run_dir: Path, epochs: int) -> bool:
     from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
     from mbrig.train.train_config import TrainConfig
 
-    last = Path(run_dir) / "last.pt"
+    last = Path(run_dir) / LAST_FILE
     ckpt = read_checkpoint(last)
     cfg = TrainConfig.from_dict(ckpt["config"])
     old = cfg.optim.epochs
@@ -89,7 +90,7 @@ def extend_run(run_dir: Path, epochs: int) -> bool:
     payload = {k: v for k, v in ckpt.items() if k not in skip}
     payload["config"], payload["total_steps"] = new_cfg.to_dict(), per_epoch * int(epochs)
     save_checkpoint(last, payload)
-    atomic_write_json(Path(run_dir) / "train_config.json", new_cfg.to_dict())
+    atomic_write_json(Path(run_dir) / CONFIG_FILE, new_cfg.to_dict())
     log.info("%s: extended from %d to %d epochs (%d to %d steps)", run_dir, old, epochs, per_epoch * old,
              per_epoch * epochs)
     return True
@@ -103,7 +104,7 @@ def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
     from mbrig.train.metrics import METRIC_NAMES
     from mbrig.train.predict import load_model
 
-    model = load_model(Path(run_dir) / "last.pt", device=device)
+    model = load_model(Path(run_dir) / LAST_FILE, device=device)
     res = evaluate_models([model], scenes, ranges, figure_scenes=0)
     per_scene = [[r.scene, r.depth_range.label, *[float(r.metrics.get(k, math.nan)) for k in METRIC_NAMES], r.n_pixels]
                  for r in res.scene_rows]
@@ -113,7 +114,7 @@ def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
 def _images_seen(run_dir: Path) -> int:
     from mbrig.train.checkpoint import read_checkpoint
 
-    last = Path(run_dir) / "last.pt"
+    last = Path(run_dir) / LAST_FILE
     return int(read_checkpoint(last).get("images_seen", 0)) if last.is_file() else 0
 
 

@@ -63,7 +63,7 @@ fi
 if [ "$DRY" -eq 1 ] || ! PYTHONSAFEPATH=1 "$PY" -c "import mbrig.train.trainer" > /dev/null 2>&1; then
   t0=$(date +%s)
   mkdir -p "$SITE_DIR/src"
-  cp -r pyproject.toml README.md mbrig capture calibrate train tools sim "$SITE_DIR/src/"
+  cp -r pyproject.toml setup.py README.md mbrig capture calibrate train tools sim "$SITE_DIR/src/"
   "$PY" -m pip install -q --no-deps --no-build-isolation --no-index --target "$SITE_DIR/site" "$SITE_DIR/src" \
     > "$OUT/install.txt" 2>&1
   rc=$?

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mbrig.formats.run import LAST_FILE, MODEL_FILE
 from mbrig.fileio import atomic_write_bytes
 from mbrig.train.errors import CheckpointError
 
@@ -139,7 +140,7 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
     """A checkpoint file from a file or a RUN folder (model.pt, else last.pt)."""
     p = Path(path)
     if p.is_dir():
-        for name in ("model.pt", "last.pt"):
+        for name in (MODEL_FILE, LAST_FILE):
             if (p / name).is_file():
                 return p / name
         raise CheckpointError(f"{p}: no model.pt or last.pt in this run folder; train with `mbrig train --out {p}`")

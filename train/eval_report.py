@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
 from mbrig.fileio import atomic_write_text
 from mbrig.train.errors import DatasetError
@@ -23,12 +24,14 @@ from mbrig.train.metrics import DepthRange, ranges_for_preset
 from mbrig.train.predict import LoadedModel, load_model
 from mbrig.train.references import PriorReference, priors_from_scenes
 
-__all__ = ["EvalReport", "SCENES_CSV", "default_ranges", "evaluate_runs", "fit_references"]
+__all__ = ["EvalReport", "SCENES_CSV", "EVAL_FILES", "default_ranges", "evaluate_runs", "fit_references"]
 
 log = logging.getLogger(__name__)
 
 #: The per-scene rows beside eval.csv (:func:`mbrig.train.evaluate.format_scene_csv`).
 SCENES_CSV = "eval_scenes.csv"
+#: What :func:`evaluate_runs` writes into its folder.
+EVAL_FILES: tuple[str, ...] = ("eval.md", "eval.csv", SCENES_CSV, "qualitative.png")
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,7 @@ def default_ranges(sessions: Sequence[str | Path]) -> tuple[DepthRange, ...]:
 
 def _run_split_file(run: str | Path) -> Path | None:
     run = Path(run)
-    for cand in (run / "split.json", run.parent / "split.json"):
+    for cand in (run / SPLIT_FILE, run.parent / SPLIT_FILE):
         if cand.is_file():
             return cand
     return None
@@ -138,11 +141,11 @@ def evaluate_runs(
     out = Path(out_dir)
     notes = "".join(f"- {n}\n" for n in result.notes)
     split_note = f"split file {used}" if used is not None else ("all scenes" if split == "all" else "the run's seeded split")
-    md_path = atomic_write_text(out / "eval.md", f"# {title} ({split} split: {split_note}, {len(scenes)} scenes)\n\n"
+    md_path = atomic_write_text(out / EVAL_FILES[0], f"# {title} ({split} split: {split_note}, {len(scenes)} scenes)\n\n"
                                                  f"{table}\n{notes}")
-    csv_path = write_csv(result, out / "eval.csv")
+    csv_path = write_csv(result, out / EVAL_FILES[1])
     scenes_path = write_scene_csv(result, out / SCENES_CSV)
     fig = None
     if result.figure_samples:
-        fig = write_figure(result.figure_samples, [f"{m.label} ({m.description})" for m in models], out / "qualitative.png")
+        fig = write_figure(result.figure_samples, [f"{m.label} ({m.description})" for m in models], out / EVAL_FILES[3])
     return EvalReport(result, table, md_path, csv_path, fig, used, len(scenes), scenes_path)

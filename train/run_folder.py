@@ -17,18 +17,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE, MODEL_FILE, RUN_FILES, RUN_MARKS
 from mbrig.train.errors import CheckpointError, TrainError
 
 __all__ = ["RUN_FILES", "existing_run_files", "check_new_run", "remove_run_files", "check_last_is_the_runs"]
 
 log = logging.getLogger(__name__)
-
-#: What a run folder holds (the files and folders :func:`mbrig.train.trainer.train` writes there).
-RUN_FILES: tuple[str, ...] = ("last.pt", "model.pt", "summary.json", "log.csv", "val.csv", "split.json",
-                              "train_config.json", "samples", "tensorboard")
-#: Any of these marks a folder as holding a finished or started run.
-_RUN_MARKS: tuple[str, ...] = ("last.pt", "model.pt", "summary.json", "log.csv")
-
 
 def existing_run_files(out: str | Path) -> list[str]:
     """The names of :data:`RUN_FILES` present in ``out`` (empty when it holds no run)."""
@@ -38,10 +32,10 @@ def existing_run_files(out: str | Path) -> list[str]:
 
 def check_new_run(out: Path, overwrite: bool) -> None:
     """Refuse a run folder holding a finished or started run, unless ``overwrite``."""
-    marks = [n for n in _RUN_MARKS if (out / n).exists()]
+    marks = [n for n in RUN_MARKS if (out / n).exists()]
     if marks and not overwrite:
-        what = "a finished run" if "model.pt" in marks else "a started run"
-        resume = f"resume it with `mbrig train --resume {out}`, " if "last.pt" in marks else ""
+        what = "a finished run" if MODEL_FILE in marks else "a started run"
+        resume = f"resume it with `mbrig train --resume {out}`, " if LAST_FILE in marks else ""
         raise TrainError(f"{out} already holds {what} ({', '.join(marks)}); {resume}choose another --out, or pass "
                          "--overwrite to replace it")
 
@@ -62,7 +56,7 @@ def remove_run_files(out: Path, names: Sequence[str], overwrite: bool) -> None:
 def check_last_is_the_runs(run_dir: Path, config: Any) -> None:
     """Refuse a ``last.pt`` (its saved ``config``) whose model kind, pair or encoder differ from
     the run's ``train_config.json`` (another run's checkpoint copied in)."""
-    saved = run_dir / "train_config.json"
+    saved = run_dir / CONFIG_FILE
     if not saved.is_file():
         return
     try:
@@ -72,6 +66,6 @@ def check_last_is_the_runs(run_dir: Path, config: Any) -> None:
     ckpt_model = config.get("model", {}) if isinstance(config, dict) else {}
     for key in ("kind", "pair", "encoder"):
         if isinstance(run_model, dict) and key in run_model and run_model.get(key) != ckpt_model.get(key):
-            raise CheckpointError(f"{run_dir / 'last.pt'}: model.{key} {ckpt_model.get(key)!r} differs from the run's "
+            raise CheckpointError(f"{run_dir / LAST_FILE}: model.{key} {ckpt_model.get(key)!r} differs from the run's "
                                   f"{saved.name} ({run_model.get(key)!r}): it is another run's checkpoint; put that "
                                   "run's last.pt back, or start a new run with --out")

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from mbrig.formats.run import LOG_FILE, VAL_LOG_FILE
 from mbrig.fileio import append_line_fsync, atomic_write_image, atomic_write_text
 
 if TYPE_CHECKING:
@@ -156,9 +157,9 @@ class RunLogs:
         self.loss_keys: list[str] = list(keys)
         self.log_every = cfg.log_every_steps
         self.on = out is not None and is_main
-        self.csv = CsvLog(out / "log.csv", ["epoch", "step", "learning_rate", *self.loss_keys, "images_per_s",
+        self.csv = CsvLog(out / LOG_FILE, ["epoch", "step", "learning_rate", *self.loss_keys, "images_per_s",
                                             "data_share"]) if self.on else None
-        self.val = CsvLog(out / "val.csv", ["epoch", "step", "val_loss"]) if self.on else None
+        self.val = CsvLog(out / VAL_LOG_FILE, ["epoch", "step", "val_loss"]) if self.on else None
         self.tb = TensorBoardLog(out / "tensorboard") if self.on else None
         self.wait_s, self.busy_s, self.timed_images, self.steps = 0.0, 0.0, 0, 0
         self._reset_window()

@@ -20,6 +20,7 @@ from typing import Any
 
 import torch
 
+from mbrig.formats.run import LAST_FILE
 from mbrig.train.checkpoint import capture_rng_state, inference_state_dict, restore_rng_state, save_checkpoint
 from mbrig.train.distributed import DistInfo, broadcast_flag
 from mbrig.train.errors import CheckpointError, TrainingDiverged
@@ -142,7 +143,7 @@ def load_state(state: TrainState, ckpt: dict[str, Any]) -> TrainState:
     RNG states, counters; the losses are this call's, so they stay unset). Raises CheckpointError when its step count differs from the state's."""
     total = int(ckpt.get("total_steps", state.total_steps))
     if total != state.total_steps:
-        raise CheckpointError(f"{Path(ckpt.get('path', 'last.pt')).parent}: the number of steps per epoch changed "
+        raise CheckpointError(f"{Path(ckpt.get('path', LAST_FILE)).parent}: the number of steps per epoch changed "
                               "(different data?); cannot resume exactly")
     state.model.load_state_dict(ckpt["model"])
     state.optimizer.load_state_dict(ckpt["optimizer"])

@@ -41,6 +41,7 @@ from typing import Any
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE, LOG_FILE, MODEL_FILE, SPLIT_FILE, SUMMARY_FILE, VAL_LOG_FILE
 from mbrig.fileio import atomic_write_json, refuse_links_out, remove_stale_temps
 from mbrig.formats.session import SessionFolder
 from mbrig.train import data as D
@@ -200,7 +201,7 @@ def prepare_run(cfg: TrainConfig, data_dirs: Sequence[str | Path], info: DistInf
 
 
 def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], cfg: TrainConfig, info: DistInfo,
-               stop_requested: bool = False, checkpoint_path: Path | str = "last.pt") -> tuple[float, dict, bool, float]:
+               stop_requested: bool = False, checkpoint_path: Path | str = LAST_FILE) -> tuple[float, dict, bool, float]:
     """One optimiser step on ``batch`` (already on the device). Returns (loss averaged over the
     processes, the loss terms, whether any process asked to stop, the learning rate used); the
     counters of ``state`` are the caller's. Raises TrainingDiverged on a NaN/inf loss."""
@@ -244,7 +245,7 @@ def train_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: Trai
     (the run folder) last.pt is written every ``cfg.checkpoint_every_steps`` and on a stop."""
     logs = logs if logs is not None else RunLogs(None, cfg, info.is_main)
     stop = stop if stop is not None else [False]
-    last = (out or Path()) / "last.pt"
+    last = (out or Path()) / LAST_FILE
     run.sampler.set_epoch(state.epoch)
     run.train_ds.epoch = state.epoch
     loader = DataLoader(run.train_ds, batch_sampler=_batches(run.sampler, cfg.optim.batch_size, state.step_in_epoch),
@@ -294,7 +295,7 @@ def train_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: Trai
 
 def _checkpoint(out: Path | None, cfg: TrainConfig, state: TrainState, run: RunData, info: DistInfo) -> None:
     if out is not None:
-        save_state(out / "last.pt", cfg, state, run.rig_meta, run.data_meta, info)
+        save_state(out / LAST_FILE, cfg, state, run.rig_meta, run.data_meta, info)
 
 
 @torch.no_grad()
@@ -346,9 +347,9 @@ def _end_epoch(net: torch.nn.Module, state: TrainState, run: RunData, cfg: Train
 
 
 def _read_last(run_dir: Path) -> dict[str, Any]:
-    if not (run_dir / "last.pt").is_file():
+    if not (run_dir / LAST_FILE).is_file():
         raise CheckpointError(f"{run_dir}: no last.pt to resume from; start the run with `mbrig train --out {run_dir}`")
-    ckpt = read_checkpoint(run_dir / "last.pt")
+    ckpt = read_checkpoint(run_dir / LAST_FILE)
     check_last_is_the_runs(run_dir, ckpt["config"])
     return ckpt
 
@@ -395,10 +396,10 @@ def _launch(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, ckpt: 
     if ckpt is not None:
         if TrainConfig.from_dict(ckpt["config"]) != cfg:
             raise CheckpointError(f"{out}/last.pt was trained with another config; resume without changing settings")
-        split_file = out / "split.json"
+        split_file = out / SPLIT_FILE
         if not split_file.is_file():
             raise CheckpointError(f"{split_file}: missing; the run cannot resume with the same scenes")
-    elif (out / "last.pt").exists() and not overwrite:
+    elif (out / LAST_FILE).exists() and not overwrite:
         raise TrainError(f"{out} already holds a run (last.pt); resume it with --resume {out} or choose another --out")
     multiple = cfg.model.input_multiple
     if not ImageSize(cfg.data.height, cfg.data.width).divisible_by(multiple):
@@ -429,9 +430,9 @@ def _open_run(out: Path, cfg: TrainConfig, run: RunData, info: DistInfo, ckpt: d
         out.mkdir(parents=True, exist_ok=True)
         remove_stale_temps(out, "run")  # e.g. a .last.pt.mbrig-*.tmp a kill left, as large as last.pt
         if ckpt is None:
-            remove_run_files(out, existing_run_files(out) if overwrite else ["log.csv", "val.csv"], overwrite)
-            D.write_split(out / "split.json", run.split, run.data_meta["sessions"])
-            atomic_write_json(out / "train_config.json", cfg.to_dict())
+            remove_run_files(out, existing_run_files(out) if overwrite else [LOG_FILE, VAL_LOG_FILE], overwrite)
+            D.write_split(out / SPLIT_FILE, run.split, run.data_meta["sessions"])
+            atomic_write_json(out / CONFIG_FILE, cfg.to_dict())
     barrier(info)
 
 
@@ -450,7 +451,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
     if ckpt is not None:
         load_state(state, ckpt)
         if info.is_main:
-            for name in ("log.csv", "val.csv"):
+            for name in (LOG_FILE, VAL_LOG_FILE):
                 truncate_csv_after_step(out / name, state.step)
         log.info("resuming %s at epoch %d, step %d of %d", out, state.epoch + 1, state.step, run.total_steps)
     net: torch.nn.Module = state.model
@@ -475,13 +476,13 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
 
     model_path = None
     if status == "finished" and info.is_main:
-        model_path = out / "model.pt"
+        model_path = out / MODEL_FILE
         save_checkpoint(model_path, checkpoint_payload(cfg, state, run.rig_meta, run.data_meta, kind="model"))
     images_per_s, data_share = logs.rates()
     summary = RunSummary(out, status, state.epoch, state.step, run.total_steps, state.images_seen, state.last_loss,
-                         state.val_loss, out / "last.pt", model_path, time.perf_counter() - t_start, images_per_s,
+                         state.val_loss, out / LAST_FILE, model_path, time.perf_counter() - t_start, images_per_s,
                          data_share, run.rig_meta)
     if info.is_main:
-        atomic_write_json(out / "summary.json", summary.to_dict())
+        atomic_write_json(out / SUMMARY_FILE, summary.to_dict())
     barrier(info)
     return summary

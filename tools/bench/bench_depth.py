@@ -44,6 +44,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import SPLIT_FILE
 from mbrig.sim.stats import summary_line, virtual_set_stats
 from mbrig.tools.bench.depth_jobs import Job, default_parallel, finished_run, job_list, load_curves, run_jobs
 from mbrig.tools.bench.depth_plan import (
@@ -55,7 +56,7 @@ from mbrig.tools.bench.depth_plan import (
     resume_plan,
     settings_plan,
 )
-from mbrig.tools.bench.depth_report import evaluate_seeds, report
+from mbrig.tools.bench.depth_report import SCORE_ONLY_NOTE, evaluate_seeds, report
 from mbrig.tools.cmd_eval import pick_device
 from mbrig.tools.depth_curves import write_curves
 from mbrig.tools.depth_experiment import SUPERVISED, write_three_way_split
@@ -131,18 +132,25 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="continue the benchmark in OUT (interrupted, or finished with --epochs N for more); "
                              "its settings are the saved ones")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the runs and tables of an earlier benchmark in --out (its rendered data is reused)")
     parser.add_argument("--score-only", action="store_true",
                         help="with --resume: train nothing; score the training seeds whose runs have all finished "
                              "(the others are listed) and write the tables and the verdict")
 
 
-def _prepare(out: Path) -> None:
-    """Clear an earlier benchmark's runs and table (the rendered data is kept and reused)."""
+def _prepare(out: Path, overwrite: bool) -> None:
+    """Clear an earlier benchmark's runs and table when ``overwrite`` (the rendered data is kept and
+    reused); without it a folder holding them is refused, before anything is removed."""
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / MARKER).is_file():
         raise UsageError(f"--out {out}: the folder is not empty and was not written by `mbrig bench depth`; choose another --out")
-    for sub in ("runs", "eval"):
+    held = [sub for sub in ("runs", "eval") if (out / sub).is_dir()]
+    if held and not overwrite:
+        raise UsageError(f"--out {out}: holds a benchmark ({', '.join(f'{h}/' for h in held)}); continue it with "
+                         f"--resume {out}, choose another --out, or pass --overwrite to replace its runs and tables")
+    for sub in held:
         if (out / sub).is_dir():
             shutil.rmtree(out / sub)
     out.mkdir(parents=True, exist_ok=True)
@@ -159,7 +167,7 @@ def _data(plan: Plan, progress: bool) -> tuple[Path, tuple[Path, Path], float]:
     write_virtual_set(data, plan.scenes, preset=plan.preset, size=(b.width, b.height), seed=b.seed,
                       positions_mm=PRESET_POSITIONS_MM[plan.preset], progress=progress, workers=None)
     ids = RectifiedSet(data).scene_names(digits_only=True)[:plan.scenes]
-    split = plan.out / "split.json"
+    split = plan.out / SPLIT_FILE
     train, val, test = write_three_way_split(split, ids, plan.val, plan.test)
     train_split = atomic_write_json(plan.out / "train_split.json", {"train": train, "val": [], "test": test})
     seconds = time.perf_counter() - t0
@@ -211,7 +219,7 @@ def _finished(plan: Plan) -> tuple[Plan, list[Any], dict[str, Any], list[str]]:
     cut = dataclasses.replace(plan, train_seeds=seeds, models=models)
     jobs = job_list(cut.models, seeds)
     left = [j.name for j in job_list(plan.models, plan.train_seeds) if j not in jobs]
-    notes = [f"scored the finished seeds {','.join(map(str, seeds))} only; not finished: {', '.join(left)}"] if left else []
+    notes = [f"{SCORE_ONLY_NOTE} {','.join(map(str, seeds))}" + (f" only; not finished: {', '.join(left)}" if left else "")]
     for n in notes:
         print(f"  {n}")
     runs = [finished_run(plan.out, j) for j in jobs]
@@ -223,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--score-only scores the finished runs of a benchmark: give --resume OUT")
     plan = resume_plan(args) if args.resume else settings_plan(args)
     if not plan.resumed:
-        _prepare(plan.out)
+        _prepare(plan.out, args.overwrite)
     elif not (plan.out / MARKER).is_file():
         raise UsageError(f"--resume {plan.out}: not a benchmark folder")
     out, budget, progress = plan.out, plan.budget, not args.no_progress

@@ -30,6 +30,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from mbrig.formats.run import RunFolder
 from mbrig.tools.depth_curves import EXTENSION_NOTE, extend_run, load_points, run_epochs, train_with_curve
 from mbrig.tools.depth_experiment import SUPERVISED, ModelSpec, TrainBudget, TrainedRun, _train_config
 
@@ -198,12 +199,9 @@ def load_curves(out: Path, jobs: Sequence[Job]) -> dict[str, list[dict[str, Any]
 
 def finished_run(out: Path, job: Job) -> TrainedRun | None:
     """The job's run as its summary.json records it when it finished (model.pt written), else None."""
-    folder = job_dir(out, job)
-    try:
-        data = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    run = RunFolder(job_dir(out, job))
+    if not run.finished():
         return None
-    if data.get("status") != "finished" or not (folder / "model.pt").is_file():
-        return None
-    return TrainedRun(job.spec, folder, "finished", int(data.get("steps", 0)), int(data.get("images_seen", 0)),
+    data = run.summary()
+    return TrainedRun(job.spec, run.path, "finished", int(data.get("steps", 0)), int(data.get("images_seen", 0)),
                       float(data.get("seconds", 0.0)), float(data.get("images_per_s", 0.0)), data.get("last_loss"))

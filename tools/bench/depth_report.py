@@ -21,7 +21,10 @@ from mbrig.train.predict import load_model
 from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_json, atomic_write_text
 
-__all__ = ["evaluate_seeds", "report", "range_value"]
+__all__ = ["evaluate_seeds", "report", "range_value", "SCORE_ONLY_NOTE"]
+
+#: how the note of a ``--score-only`` call begins
+SCORE_ONLY_NOTE = "scored the finished seeds"
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +107,11 @@ def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: t
     print(outcome.table_md)
     for n in outcome.notes + notes:
         print(f"- {n}")
-    print(f"timing: render {t_render:.0f} s, training and learning curves {t_train:.0f} s "
-          f"({', '.join(f'{r.spec.title} {r.seconds:.0f} s' for r in runs)}), evaluation {t_eval:.0f} s")
+    if any(n.startswith(SCORE_ONLY_NOTE) for n in notes):  # nothing trained: the runs' times are their own
+        print(f"timing: render {t_render:.0f} s, evaluation {t_eval:.0f} s (--score-only: no training in this call)")
+    else:
+        print(f"timing: render {t_render:.0f} s, training and learning curves {t_train:.0f} s "
+              f"({', '.join(f'{r.spec.title} {r.seconds:.0f} s' for r in runs)}), evaluation {t_eval:.0f} s")
     for path in outcome.files.values():
         print(f"wrote {path}")
     cmp = full_range_comparison(outcome.result)

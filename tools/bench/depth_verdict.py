@@ -25,6 +25,7 @@ their baseline, are not meant to need).
 from __future__ import annotations
 
 import csv
+import gzip
 import logging
 import math
 from collections.abc import Iterable, Sequence
@@ -104,10 +105,12 @@ class SceneTable:
 
 
 def read_scene_rows(path: str | Path) -> list[dict[str, str]]:
-    """The rows of a per-scene CSV (``OUT/eval/scenes.csv``); a missing or foreign file is a UsageError."""
+    """The rows of a per-scene CSV (``OUT/eval/scenes.csv``, or a gzipped copy ``.csv.gz``); a missing
+    or foreign file is a UsageError."""
     path = Path(path)
     try:
-        with path.open(newline="", encoding="utf-8") as fh:
+        opener = gzip.open if path.suffix == ".gz" else open  # the copies kept in docs/bench are gzipped
+        with opener(path, "rt", newline="", encoding="utf-8") as fh:
             rows = list(csv.DictReader(fh))
     except OSError as exc:
         raise UsageError(f"{path}: cannot read the per-scene results ({exc.strerror}); run `mbrig bench depth` "
