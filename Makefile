@@ -22,11 +22,12 @@ DEMO_ARGS ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.mbrig-installed
 
-.PHONY: demo test install clean help
+.PHONY: demo test test-fast install clean help
 
 help:
 	@echo "make demo   - the main job on the virtual rig (creates $(VENV), installs)"
 	@echo "make test   - the whole test suite (creates $(VENV), installs)"
+	@echo "make test-fast - the tests not marked slow: the inner loop (about a minute)"
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +44,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n $(PYTEST_JOBS) --dist loadfile $(PYTEST_ARGS)
+
+# the inner loop: every test not marked slow (training, the demo, the GPU check's dry run, ...)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n $(PYTEST_JOBS) --dist loadfile -m "not slow" $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

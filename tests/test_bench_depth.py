@@ -19,6 +19,9 @@ from mbrig.tools.depth_experiment import full_range_comparison, write_split_file
 from mbrig.train.evaluate import EvalResult, EvalRow
 from mbrig.train.metrics import PRESET_RANGES
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 
 def _result(values: dict[str, tuple[float, float, float]], pp_offset: float = 0.0) -> EvalResult:
     """A table with abs_rel per model description for the three small-objects ranges."""
@@ -172,7 +175,7 @@ JOBS = ("s0/multi", "s0/single_small", "s0/single_wide", "s1/multi", "s1/single_
         "s0/supervised")
 
 
-@pytest.mark.slow
+
 @pytest.mark.timeout(900)
 def test_tiny_bench_trains_every_seed_with_one_budget_and_ends_with_the_verdict(tiny_bench):
     out, rc, text = tiny_bench
@@ -357,6 +360,9 @@ def test_score_only_scores_the_finished_seeds_and_names_the_rest(tiny_bench, cap
     last = text.strip().splitlines()[-1]
     assert last.startswith("SUMMARY depth:") and "1 seed(s) x 2 test scenes" in last
     assert not (out / "runs" / "s1" / "single_wide" / "last.pt").stat().st_size == 0  # nothing retrained or removed
+    saved = json.loads((out / "bench_depth.json").read_text())
+    assert saved["train_seeds"] == [0, 1] and saved["scored_seeds"] == [0]  # the settings stay the whole plan's
+    assert [m["kind"] for m in saved["models"]][-1] == "supervised"
     assert main(["bench", "depth", "--score-only", "--tiny", "--out", str(out)]) == 2
     assert "give --resume OUT" in capsys.readouterr().err
 

@@ -12,6 +12,9 @@ from mbrig.tools.bench.bench_infer import count_gflop, register
 from mbrig.tools.bench.infer_split import ACTIVATION, HEADS, MOVES, group_of, split_forward
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import re
 
+import pytest
+
 from mbrig.tools.cli import main
+
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
 
 
 def test_bench_train_fast_recipe_prints_split_and_speed_up(capsys):

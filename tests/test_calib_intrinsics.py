@@ -15,6 +15,9 @@ from mbrig.calibrate.quality import assess, corner_coverage, cross_validate, int
 from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, render_board
 from mbrig.fileio import atomic_write_image
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 BOARD = BoardSpec()
 CAM = TrueCamera.default((640, 480))
 

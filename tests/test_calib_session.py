@@ -16,6 +16,9 @@ from mbrig.formats.rigfile import load_rig, read_opencv_yaml, save_rig
 from mbrig.calibrate.board_views import TrueCamera, write_synthetic_session
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 BOARD = BoardSpec()
 CAM = TrueCamera.default((640, 480))
 AXIS = np.array([0.9990, 0.012, 0.043]) / np.linalg.norm([0.9990, 0.012, 0.043])

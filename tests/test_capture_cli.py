@@ -19,6 +19,9 @@ from mbrig.formats.session import SessionFolder
 from mbrig.fileio import sha256_file
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 SIM = ["--rig", "sim", "--time-scale", "20", "--width", "320", "--height", "240", "--settle-ms", "20", "--clean"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 

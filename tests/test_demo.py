@@ -18,6 +18,9 @@ import pytest
 
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def quick_demo(tmp_path_factory):

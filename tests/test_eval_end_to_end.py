@@ -23,6 +23,9 @@ from mbrig.train.predict import LoadedModel
 from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 H, W = 128, 256  # resnet18 input (sides divisible by 32)

@@ -22,6 +22,9 @@ from mbrig.train.fast_inference import (
 )
 from mbrig.train.models import build_model
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(2)
 
 

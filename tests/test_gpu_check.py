@@ -14,6 +14,9 @@ from pathlib import Path
 import pytest
 import torch
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "gpu_check.sh"
 
 

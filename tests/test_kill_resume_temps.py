@@ -22,6 +22,9 @@ from mbrig.formats.rigfile import Rig, save_rig
 from mbrig.formats.session import SessionFolder
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 SIM = ["--rig", "sim", "--width", "160", "--height", "120", "--time-scale", "100", "--positions", "0,2,10"]

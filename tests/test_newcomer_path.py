@@ -18,6 +18,9 @@ from mbrig.train import data as D
 
 from test_bad_input_sweep import TRAIN, make_run, make_session
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 SIM = ["--rig", "sim", "--time-scale", "100", "--settle-ms", "5"]
 
 

@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"mbrig": "mbrig", "calibrate": "mbrig.calibrate", "capture": "mbrig.capture", "sim": "mbrig.sim",
            "train": "mbrig.train", "tools": "mbrig.tools"}
@@ -27,7 +30,7 @@ def _tree_modules() -> set[str]:
     return mods
 
 
-@pytest.mark.slow
+
 @pytest.mark.timeout(300)
 def test_a_built_wheel_holds_and_imports_every_module_of_the_tree(tmp_path):
     src = tmp_path / "src"  # a copy, so that the build leaves nothing in the repository

@@ -19,6 +19,9 @@ from mbrig.train.models import build_model, count_parameters
 from mbrig.train.predict import load_model
 from mbrig.train.train_config import DataConfig, TrainConfig
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 H, W = 128, 256

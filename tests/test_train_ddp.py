@@ -19,6 +19,9 @@ from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import TrainConfig
 from mbrig.train.trainer import train
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 

@@ -14,6 +14,9 @@ from mbrig.train.models import build_model
 from mbrig.train.recipe import Recipe
 from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(2)
 RTOL = 1e-4
 

@@ -28,6 +28,9 @@ from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig, lr_factor
 from mbrig.train.trainer import resume, train
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 # A tiny multi model: ResNet-18 encoder (sides divisible by 32), 64x128, batch 1, 4 steps/epoch.

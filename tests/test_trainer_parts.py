@@ -21,6 +21,9 @@ from mbrig.train.trainer import (RunLogs, checkpoint_payload, load_state, new_st
 from mbrig.train.distributed import DistInfo
 from mbrig.train.virtual_sets import write_layered_set
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 INFO = DistInfo(0, 1, 0, torch.device("cpu"))
 

@@ -16,6 +16,9 @@ import pytest
 from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 from mbrig.tools.cli import main
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 MBRIG = [sys.executable, "-m", "mbrig"]
 
 

@@ -29,6 +29,9 @@ from mbrig.capture.stage import Stage, TruePositionSource
 from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 from mbrig.capture.zaber_link import ZaberLink
 
+#: several seconds or more in all: left out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 TS = 20.0  # simulated motion runs 20x faster than real time
 RT = 2.0  # reply timeout where a test does not time replies out (2 shared cores can be slow)
 USTEP = A_LSQ600D.microstep_mm

@@ -250,6 +250,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"  references: {', '.join(p.method for p in priors)} fitted on the {n_train} training depth maps "
           f"(best constant {priors[1].constant:.4g} m)")
     t1 = time.perf_counter()
+    saved = plan
     if args.score_only:
         plan, runs, curves, notes = _finished(plan)
     else:
@@ -265,6 +266,6 @@ def run(args: argparse.Namespace) -> int:
     outcome.files["scenes.csv"] = scene_csv
     outcome.files.update(write_curves(out / "eval", curves, outcome.result, title=title, notes=notes))
     t_eval = time.perf_counter() - t2
-    return report(plan, outcome, runs, notes, (t_render, t_train, t_eval))
+    return report(plan, outcome, runs, notes, (t_render, t_train, t_eval), saved=saved)
 
 

@@ -100,8 +100,10 @@ def _jobs_of(plan: Plan) -> list[Any]:
     return job_list(plan.models, plan.train_seeds)
 
 
-def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: tuple[float, float, float]) -> int:
-    """Print and write the table, the notes, the timing and the SUMMARY line; 0, or 1 without a comparison."""
+def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: tuple[float, float, float],
+           saved: Plan | None = None) -> int:
+    """Print and write the table, the notes, the timing and the SUMMARY line; 0, or 1 without a comparison.
+    ``saved``: the plan whose settings OUT/bench_depth.json keeps (``--score-only`` scores a cut of it)."""
     t_render, t_train, t_eval = times
     print("")
     print(outcome.table_md)
@@ -121,10 +123,11 @@ def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: t
         print(line)
     prior_text, pc = _prior_text(outcome.result)
     n_train = plan.scenes - plan.test - plan.val
-    summary = {**plan.settings(), "images_per_model": [r.images_seen for r in runs],
+    settings = (saved or plan).settings()
+    summary = {**settings, "scored_seeds": list(plan.train_seeds), "images_per_model": [r.images_seen for r in runs],
                "seconds": {"render": t_render, "train": t_train, "eval": t_eval}, "comparison": cmp,
                "comparison_pp": cmp_pp, "prior_comparison": pc, "near_far": extra, "notes": notes,
-               "status": "done", "settings": plan.settings()}
+               "status": "done", "settings": settings}
     atomic_write_json(plan.out / MARKER, summary)
     md = (f"# bench depth: {plan.preset}, budget {plan.name}\n\nCommand: `{command_line(plan)}`\n\n"
           f"{n_train} train / {plan.val} validation / {plan.test} test scenes; {plan.budget.describe(n_train)}; models: {models_text(plan)}.\n\n"
