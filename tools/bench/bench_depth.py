@@ -171,7 +171,9 @@ def _data(plan: Plan, progress: bool) -> tuple[Path, tuple[Path, Path], float]:
     train, val, test = write_three_way_split(split, ids, plan.val, plan.test)
     train_split = atomic_write_json(plan.out / "train_split.json", {"train": train, "val": [], "test": test})
     seconds = time.perf_counter() - t0
-    print(f"  rendered / reused {len(ids)} scenes in {seconds:.1f} s: {data}")
+    print(f"  rendered / reused {len(ids)} scenes in {seconds:.1f} s: {data}; they are the preset's scenes "
+          f"{b.seed}-{b.seed + plan.scenes - 1} (scene i of --seed N is scene N+i: a set of another --seed overlaps "
+          f"this one unless the seeds differ by at least {plan.scenes})")
     stats = virtual_set_stats(data, [int(i) for i in train])
     print(f"  training scenes: {summary_line(stats)}, nearest {stats.depth_min_m:.3f} m (mbrig sim stats)")
     print(f"  split by scene: {len(train)} train ({train[0]}-{train[-1]}), {len(val)} validation"
