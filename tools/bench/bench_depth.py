@@ -1,20 +1,21 @@
-"""``mbrig bench depth``: the paper's experiment on the virtual rig.
+"""``mbrig bench depth``: the paper's experiment on the virtual rig, with a verdict over seeds.
 
-Renders a virtual-rig set (``small-objects``: stage positions 0, 2, 10 mm; ``street``: 0, 100,
-540 mm, the paper's 10 cm / 54 cm), rectified by construction with exact depth, splits it by
-scene into train and test, trains the multi-baseline model and the single-baseline models
-single(small) and single(wide) with the same budget (same encoder, size, batch, epochs and scenes,
-so the same images seen), evaluates them per depth range with and without +pp (the paper's Table
-I) and draws the qualitative figure. The single models are the baseline measured in the same
-process.
+Renders a virtual-rig set (``small-objects`` and ``cluttered``: stage positions 0, 2, 10 mm;
+``street``: 0, 100, 540 mm, the paper's 10 cm / 54 cm), rectified by construction with exact depth,
+splits it by scene into train, validation and test, trains the multi-baseline model and the
+single-baseline models single(small) and single(wide) with the same budget (same encoder, size,
+batch, epochs and scenes, so the same images seen) once per training seed (``--train-seeds``),
+scores every run once on the test split per depth range with and without +pp (the paper's Table
+I), and gives the verdict: each of the paper's comparisons as a ratio with a 95 % paired bootstrap
+interval over seeds x test scenes, and one word per goal (:mod:`mbrig.tools.bench.depth_verdict`).
 
-Budgets: ``cpu`` (about 1.5 h on 2 idle AVX-512 cores, 3 h on Zen 3 AVX2 ones, from the times measured per
-model in docs/bench/depth-small-objects-cpu-10k.md):
-1040 scenes (1000 train, 40 test) at 128x256, ResNet-18 encoder, batch 4, 10 epochs = 10000
-images per model. ``gpu``: the paper's settings, VGG encoder at 256x512, batch 8, Adam 1e-4 with the
-step schedule, colour augmentation, on 2000 scenes (1800 train, 200 test) for 30 epochs = 54000
-images per model (the paper: 70 epochs of 5800 scenes). ``--tiny`` is a smoke test of a few
-minutes; ``--scenes``, ``--epochs``, ``--size``, ``--encoder``, ``--batch`` override any budget.
+Budgets: ``cpu``: 1300 scenes (1000 train, 100 validation, 200 test) at 128x256, ResNet-18 encoder,
+batch 4, 10 epochs = 10000 images per model and seed (about 75 min per seed for the three models
+with two 1-thread workers on 2 AVX-512 cores). ``gpu``: the paper's settings, VGG encoder at 256x512,
+batch 8, Adam 1e-4 with the step schedule, colour augmentation, on 2100 scenes (1800 train, 100
+validation, 200 test) for 30 epochs = 54000 images per model (the paper: 70 epochs of 5800 scenes).
+``--tiny`` is a smoke test; ``--scenes``, ``--val-scenes``, ``--test-scenes``, ``--epochs``,
+``--size``, ``--encoder``, ``--batch`` override any budget.
 
 References in the table, scored by the same code on the same test scenes: ``prior (per-pixel
 median)`` and ``prior (best constant)``, fitted on the training split's depth maps and never
@@ -22,11 +23,11 @@ looking at the test image (:mod:`mbrig.train.references`), and ``supervised (ora
 network trained with the same budget on the ground-truth disparity (:mod:`mbrig.train.supervised`;
 ``--no-supervised`` leaves it out), which bounds what the budget allows.
 
-Learning curves: every model is trained in segments and scored on the test split at fixed points
-of images seen (:mod:`mbrig.tools.depth_curves`); OUT/eval/learning_curves.png, .csv, .json.
-``--resume OUT`` continues an interrupted benchmark, and with ``--epochs N`` extends a finished
-one to N epochs without retraining from zero: the step schedule keeps the total of the budget each
-run started with, so the added steps run at its final rate (the output says so).
+Learning curves: every model is trained in segments and scored on the validation split at fixed
+points of images seen (:mod:`mbrig.tools.depth_curves`); OUT/eval/learning_curves.png, .csv, .json,
+with per-scene rows. ``--resume OUT`` continues an interrupted benchmark, adds seeds
+(``--train-seeds``), or with ``--epochs N`` extends a finished one (the added steps run at the
+schedule's final rate; the output says so); ``--score-only`` scores the finished seeds.
 
 Targets (goals, never asserted): multi's abs_rel over the full range >= 24 % lower than the best
 single model's; its near-range abs_rel within 5 % of single(small)'s and its far-range abs_rel
@@ -76,8 +77,9 @@ HELP = "the paper's comparison on the virtual rig: multi vs single(small) and si
 DESCRIPTION = __doc__
 EPILOG = """\
 examples:
-  mbrig bench depth --tiny                                # smoke test, a few minutes
-  mbrig bench depth --preset small-objects --budget cpu   # 1.5 h on 2 AVX-512 cores, about 3 h on 2 Zen 3 ones
+  mbrig bench depth --tiny --train-seeds 0,1              # smoke test: per-seed rows, intervals, words
+  mbrig bench depth --preset small-objects --budget cpu --train-seeds 0,1,2
+  mbrig bench depth --resume out/bench-depth --score-only # score the seeds finished so far
   mbrig bench depth --preset street --budget gpu --out bench-street
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
 """
@@ -87,10 +89,9 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=tuple(PRESET_POSITIONS_MM), default=None,
                         help="virtual-rig scenes (default small-objects)")
     parser.add_argument("--budget", choices=("cpu", "gpu"), default=None,
-                        help="cpu: 10000 images per model, 1.5 h on 2 AVX-512 cores (about 3 h on 2 Zen 3 AVX2 "
-                             "cores, 6-7 h on 2 AVX2 cores at 2 GHz); gpu: the paper's settings "
-                             "(default: gpu with CUDA, else cpu)")
-    parser.add_argument("--tiny", action="store_true", help="smoke test: 8 scenes, 64x128, 1 epoch")
+                        help="cpu: 10000 images per model and seed, about 75 min per seed on 2 AVX-512 cores; "
+                             "gpu: the paper's settings (default: gpu with CUDA, else cpu)")
+    parser.add_argument("--tiny", action="store_true", help="smoke test: 10 scenes (6 train, 2 validation, 2 test), 64x128, 1 epoch")
     parser.add_argument("--scenes", type=int, help="scenes to render (train + test)")
     parser.add_argument("--val-scenes", type=int, help="of those, the validation set (learning curves, tuning)")
     parser.add_argument("--test-scenes", type=int, help="of those, the test set (scored once, at the end)")
