@@ -19,6 +19,7 @@ records its own (train_config.json) and a run repeats bit for bit only with the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -33,6 +34,8 @@ from typing import Any
 from mbrig.formats.run import RunFolder
 from mbrig.tools.depth_curves import EXTENSION_NOTE, extend_run, load_points, run_epochs, train_with_curve
 from mbrig.tools.depth_experiment import SUPERVISED, ModelSpec, TrainBudget, TrainedRun, _train_config
+from mbrig.train.evaluate import select_scenes
+from mbrig.train.metrics import parse_ranges
 
 from mbrig.fileio import atomic_write_json
 
@@ -107,8 +110,6 @@ def _run_job(inputs: _JobInputs) -> dict[str, Any]:
     """Train one job to its budget (or on from its checkpoint), scoring it on the validation split
     at the curve points; returns the TrainedRun's fields and the notes (worker process entry)."""
     import torch
-    from mbrig.train.evaluate import select_scenes
-    from mbrig.train.metrics import parse_ranges
 
     job, budget = inputs.job, inputs.budget
     if budget.threads:
@@ -142,8 +143,6 @@ def _run_job(inputs: _JobInputs) -> dict[str, Any]:
 
 
 def _seeded(budget: TrainBudget, seed: int) -> TrainBudget:
-    import dataclasses
-
     return dataclasses.replace(budget, seed=int(seed))
 
 

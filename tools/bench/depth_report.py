@@ -118,7 +118,8 @@ def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: t
         print(f"wrote {path}")
     cmp = full_range_comparison(outcome.result)
     cmp_pp = full_range_comparison(outcome.result, pp=True)
-    extra = _near_far(outcome.result)
+    # the first seed's table alone (the verdict below is over every seed)
+    extra = [f"training seed {plan.train_seeds[0]}: {line}" for line in _near_far(outcome.result)]
     for line in extra:
         print(line)
     prior_text, pc = _prior_text(outcome.result)
