@@ -13,10 +13,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.detect import Detection
+from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
+from mbrig.formats.board import BoardSpec
+from mbrig.formats.session import SessionFolder
 
 __all__ = ["write_synthetic_session", "noise_texture", "render_texture", "TrueCamera", "random_board_poses", "project_board", "render_board", "stage_pose"]
 
@@ -39,8 +42,6 @@ class TrueCamera:
 
 
 def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
-    import cv2
-
     return cv2.Rodrigues(np.array([rx, ry, rz], dtype=np.float64))[0]
 
 
@@ -52,7 +53,6 @@ def random_board_poses(
     The board's centre is placed on a random pixel ray at a distance where it covers about
     ``fill`` of the image width.
     """
-    import cv2
 
     w, h = camera.size
     bw, bh = board.size_m
@@ -84,7 +84,6 @@ def project_board(
 
     Corners behind the camera or outside the image (less ``margin_px``) are left out.
     """
-    import cv2
 
     obj = board.chessboard_corners_m()
     ids = np.arange(len(obj), dtype=np.int32)
@@ -105,7 +104,6 @@ _RAY_CACHE: dict[bytes, np.ndarray] = {}
 
 def _camera_rays(camera: TrueCamera, s: int) -> np.ndarray:
     """Normalised rays (x, y, 1) of each supersampled pixel, (h*s*w*s, 3); cached per camera."""
-    import cv2
 
     key = camera.K.tobytes() + camera.dist.tobytes() + repr((camera.size, s)).encode()
     if key not in _RAY_CACHE:
@@ -137,7 +135,6 @@ def render_texture(
 
     The plane is z = 0 of its frame; texture pixel (u, v) = (x * px_per_m + origin_px[0], ...).
     """
-    import cv2
 
     w, h = camera.size
     s = supersample
@@ -199,7 +196,6 @@ def stage_pose(
     The camera centre moves by ``scale * position_mm`` mm along the axis (expressed in the
     camera frame at position 0); ``rot_dev`` (rotation vector, rad) is an extra camera rotation.
     """
-    import cv2
 
     R = cv2.Rodrigues(np.asarray(rvec, np.float64))[0]
     t = np.asarray(tvec, np.float64).reshape(3) - scale * position_mm * 1e-3 * np.asarray(axis_cam, np.float64)
@@ -212,7 +208,6 @@ def stage_pose(
 
 def noise_texture(rng: np.random.Generator, size: tuple[int, int] = (1024, 768)) -> np.ndarray:
     """A BGR uint8 multi-scale noise texture (good for feature matching)."""
-    import cv2
 
     w, h = size
     acc = np.zeros((h, w, 3), np.float32)
@@ -243,10 +238,6 @@ def write_synthetic_session(
     ``calib/intrinsics/NNNN.png``, ``calib/stage/NNNN/pos{k}.png`` + ``meta.json`` and
     ``scenes/NNNN/pos{k}.png`` + ``depth{k}.npy`` (a tilted textured plane).
     """
-    import cv2
-
-    from mbrig.formats.session import SessionFolder
-    from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
 
     sf = SessionFolder(folder)
     sf.write_session_info({**sf.positions_entry(plan_mm), "rig": "synthetic (mbrig.calibrate.board_views)"})

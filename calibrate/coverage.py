@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 
+import cv2
 import numpy as np
 
 __all__ = [
@@ -79,7 +80,6 @@ def board_rectangle(corners_px: np.ndarray, object_m: np.ndarray) -> np.ndarray 
 
 def _rectangle_from_homography(corners_px: np.ndarray, object_m: np.ndarray) -> np.ndarray | None:
     """The detected corners' bounding rectangle (board frame) mapped into the image."""
-    import cv2
 
     obj = np.asarray(object_m, np.float64)[:, :2]
     if len(obj) < 4:

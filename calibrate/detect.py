@@ -19,10 +19,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from mbrig.formats.board import BoardSpec
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.board import BoardSpec
 
 __all__ = [
     "split_results",
@@ -134,7 +136,6 @@ def board_size_hint(board: BoardSpec, image_size: tuple[int, int], max_fraction:
 
 def read_gray(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an image as 8-bit grey; a missing or corrupt file raises :class:`ImageReadError`."""
-    import cv2
 
     path = Path(path)
     try:
@@ -160,14 +161,10 @@ def is_non_collinear(object_m: np.ndarray, min_spread_m: float = 1e-9) -> bool:
 
 
 def _sharpness(gray: np.ndarray) -> float:
-    import cv2
-
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
 
 def _make_detector(board: BoardSpec):
-    import cv2
-
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE  # ChArUco corners are refined on the chessboard
     charuco_params = cv2.aruco.CharucoParameters()
@@ -187,7 +184,6 @@ def detect_board(
     Returns a :class:`Detection` with at least ``min_corners`` non-collinear corners, else a
     :class:`DetectionFailure` that says why.
     """
-    import cv2
 
     if gray.ndim == 3:
         gray = cv2.cvtColor(gray, cv2.COLOR_BGR2GRAY)
@@ -275,7 +271,6 @@ def detect_images(
     workers = max(1, min(workers or (os.cpu_count() or 1), len(paths) or 1))
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(paths), desc=desc, unit="img", leave=False)
     results: list[Detection | DetectionFailure] = []

@@ -13,11 +13,19 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
-from mbrig.formats.board import BoardSpec
-from mbrig.calibrate.detect import MIN_CORNERS, Detection, DetectionFailure, detect_images, split_results
+from mbrig.calibrate.detect import (
+    MIN_CORNERS,
+    Detection,
+    DetectionFailure,
+    board_size_hint,
+    detect_images,
+    split_results,
+)
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.board import BoardSpec
 
 __all__ = [
     "estimated_dist_mask",
@@ -40,7 +48,6 @@ MODELS = ("standard", "rational", "simple")
 
 def model_flags(model: str) -> int:
     """OpenCV calibration flags of a distortion model name."""
-    import cv2
 
     flags = {"standard": 0, "rational": cv2.CALIB_RATIONAL_MODEL, "simple": cv2.CALIB_FIX_K3}
     if model not in flags:
@@ -108,7 +115,6 @@ def reprojection_residuals(
     detections: Sequence[Detection], K: np.ndarray, dist: np.ndarray, rvecs: np.ndarray, tvecs: np.ndarray
 ) -> list[np.ndarray]:
     """Observed minus projected corners for each view, (N_i, 2) px each."""
-    import cv2
 
     out = []
     for d, r, t in zip(detections, rvecs, tvecs):
@@ -125,8 +131,6 @@ def robust_sigma(residuals: np.ndarray) -> float:
 
 
 def _run_opencv(detections: Sequence[Detection], size: tuple[int, int], flags: int):
-    import cv2
-
     obj = [d.object_m.astype(np.float32).reshape(-1, 1, 3) for d in detections]
     img = [d.corners_px.astype(np.float32).reshape(-1, 1, 2) for d in detections]
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
@@ -311,7 +315,6 @@ def calibrate_intrinsics(
 
 def _size_hint(board: BoardSpec, bad: Sequence[DetectionFailure]) -> str | None:
     """What works, when the failed images are too small for the board (see ``board_size_hint``)."""
-    from mbrig.calibrate.detect import board_size_hint
 
     sizes = [f.image_size for f in bad if f.image_size is not None]
     if not sizes:

@@ -16,18 +16,26 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from mbrig.formats.board import BoardSpec, load_board_spec
-from mbrig.formats.errors import BoardSpecError
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from mbrig.calibrate.rectify import compute_rectification, rectification_from_rig
+from mbrig.calibrate.rectify_session import (
+    check_scene_features,
+    check_stage_captures,
+    epipolar_picture,
+    rectify_session,
+)
+from mbrig.calibrate.report import write_report
+from mbrig.calibrate.stage_axis import StageResult, calibrate_stage
+from mbrig.fileio import atomic_write_image, atomic_write_json, refuse_links_out
+from mbrig.formats.board import BoardSpec, load_board_spec
+from mbrig.formats.errors import BoardSpecError
 from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet
 from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig, save_rig, write_opencv_yaml, write_ros_camera_info
-from mbrig.calibrate.stage_axis import StageResult, calibrate_stage
 from mbrig.formats.session import POSITIONS_KEY, SessionFolder
-from mbrig.fileio import atomic_write_image, atomic_write_json, refuse_links_out
 
 __all__ = ["find_board", "session_board", "session_folder", "session_is_virtual", "rig_from_intrinsics", "rig_with_stage", "run_intrinsics", "run_stage", "run_rectify", "run_check", "plan_positions"]
 
@@ -112,7 +120,6 @@ def run_intrinsics(
     ``virtual``: the views come from the virtual rig, so the advice names what its user can
     change (the count of views, the seed) instead of where to hold the board.
     """
-    from mbrig.calibrate.report import write_report
 
     out_dir = Path(out_dir)
     refuse_links_out(out_dir, [out_dir / n for n in (RIG_FILE, "camera.yaml", "camera_info.yaml", "report.json",
@@ -205,7 +212,6 @@ def run_stage(
 
 def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str] | None = None, workers: int | None = None, progress: bool = False, force: bool = False) -> dict:
     """Rectify every completed scene of SESSION with the rig (default SESSION/rig.json)."""
-    from mbrig.calibrate.rectify_session import rectify_session
 
     folder = session_folder(session)
     folder.require_ok("rectify it")  # a journal that `session check` calls NOT OK is not used
@@ -232,9 +238,6 @@ def run_check(
     max_scenes: int = 5,
 ) -> dict:
     """dy after rectification; writes the report to SESSION/rectified/check.json and a picture."""
-    import cv2
-
-    from mbrig.calibrate.rectify_session import check_scene_features, check_stage_captures, epipolar_picture
 
     session = Path(session)
     rig_path = Path(rig_path) if rig_path else session_folder(session).rig_path

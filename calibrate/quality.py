@@ -19,6 +19,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from mbrig.calibrate.coverage import coverage_progress, view_coverage
@@ -79,7 +80,6 @@ def intrinsics_covariance(result: IntrinsicsResult) -> tuple[np.ndarray, list[st
     Built from the Jacobian of all corner projections over intrinsics and every view's pose;
     the poses are marginalised per view (Schur complement); scaled by the residual variance.
     """
-    import cv2
 
     n_dist = len(result.dist)
     mask = estimated_dist_mask(result.model, n_dist)
@@ -105,8 +105,6 @@ def intrinsics_covariance(result: IntrinsicsResult) -> tuple[np.ndarray, list[st
 
 
 def _unproject(result_K: np.ndarray, dist: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    import cv2
-
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-9)
     n = cv2.undistortPoints(pts.reshape(-1, 1, 2).astype(np.float64), result_K, dist, None, None, None, crit).reshape(-1, 2)
     return np.concatenate([n, np.ones((len(n), 1))], axis=1)
@@ -117,7 +115,6 @@ def projection_uncertainty(result: IntrinsicsResult, cov: np.ndarray | None = No
 
     Returns (xs, ys, sigma_px), each (ny, nx).
     """
-    import cv2
 
     if cov is None:
         cov, _ = intrinsics_covariance(result)
@@ -132,7 +129,6 @@ def projection_uncertainty(result: IntrinsicsResult, cov: np.ndarray | None = No
 
 def projection_difference(a: IntrinsicsResult, b: IntrinsicsResult, nx: int = 32, ny: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """|q_b - q_a| in px on a grid: pixels unprojected with ``a`` and projected with ``b``."""
-    import cv2
 
     xs, ys = _grid(a.image_size, nx, ny)
     pts = np.stack([xs.ravel(), ys.ravel()], axis=1)

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
@@ -69,7 +70,6 @@ def compute_rectification(
     rect_size: tuple[int, int] | None = None,
 ) -> Rectification:
     """The common rectification of views whose centres (camera frame of L, mm) are collinear."""
-    import cv2
 
     C = np.asarray(camera_centres_mm, dtype=np.float64).reshape(-1, 3)
     if len(C) < 2:
@@ -144,7 +144,6 @@ def view_maps(rect: Rectification, i: int, fixed_point: bool = True) -> tuple[np
 
     ``fixed_point`` gives CV_16SC2 tables (faster remap, 1/32 px interpolation steps).
     """
-    import cv2
 
     m1, m2 = cv2.initUndistortRectifyMap(rect.K, rect.dist, rect.view_rotation_rect(i), rect.K_rect_unmirrored, rect.rect_size, cv2.CV_32FC1)
     if rect.mirrored:
@@ -178,7 +177,6 @@ def depth_factor_map(rect: Rectification, i: int = 0) -> np.ndarray:
 
 def rectify_points(rect: Rectification, i: int, pts_px: np.ndarray) -> np.ndarray:
     """Pixel points of original view i to rectified (written-image) pixels, (N, 2)."""
-    import cv2
 
     pts = np.asarray(pts_px, np.float64).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)

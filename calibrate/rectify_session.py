@@ -20,19 +20,22 @@ import os
 import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from mbrig.calibrate.detect import Detection, detect_images
+from mbrig.calibrate.errors import CalibrationError
+from mbrig.calibrate.rectify import Rectification, depth_factor_map, float_maps, rectify_points, view_maps
+from mbrig.calibrate.stage_axis import read_stage_captures, rotations_at
+from mbrig.fileio import refuse_links_out, remove_stale_temps, sha256_file
 from mbrig.formats.board import BoardSpec
 from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm, png_decodes, png_problem
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session import SessionFolder
-from mbrig.calibrate.detect import Detection, detect_images
-from mbrig.calibrate.errors import CalibrationError
-from mbrig.calibrate.rectify import Rectification, depth_factor_map, float_maps, rectify_points, view_maps
-from mbrig.fileio import refuse_links_out, remove_stale_temps, sha256_file
 
 __all__ = ["SceneJob", "scene_jobs", "check_inputs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
 
@@ -93,14 +96,11 @@ class Rectifier:
             return self._depth
 
     def remap(self, i: int, image: np.ndarray) -> np.ndarray:
-        import cv2
-
         m1, m2 = self.maps[i]
         return cv2.remap(image, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
 
     def remap_depth_mm(self, depth_m: np.ndarray) -> np.ndarray:
         """Ground-truth z-depth of L (m, float) to rectified uint16 mm (0 = invalid)."""
-        import cv2
 
         (m1, m2), factor = self.depth_tables()
         d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0).astype(np.float32)
@@ -109,7 +109,6 @@ class Rectifier:
 
     def run_scene(self, job: SceneJob, out: RectifiedSet, check_size: bool = True) -> None:
         """Rectify one scene into ``out`` (its views, and depth.png where there is ground truth)."""
-        import cv2
 
         w, h = self.rect.size
         images = []
@@ -230,7 +229,6 @@ def rectify_session(
     workers = max(1, min(workers, len(todo) or 1))
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="rectify", unit="scene", leave=False)
     try:
@@ -299,9 +297,6 @@ def _board_dys(rect: Rectification, views: Sequence[tuple[int, Detection]], ref:
 
 def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, rig, board: BoardSpec, workers: int | None = None) -> dict:
     """dy over the session's stage captures: each view rectified as a view at its stage position."""
-    from dataclasses import replace
-
-    from mbrig.calibrate.stage_axis import read_stage_captures, rotations_at
 
     views = read_stage_captures(session)
     results = detect_images([v.path for v in views], board, workers=workers)
@@ -330,7 +325,6 @@ def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, r
 
 def check_scene_features(images: Sequence[np.ndarray], max_dy_px: float = 4.0) -> dict:
     """dy of SIFT features matched from rectified L (images[0]) to each other view (ratio test 0.75)."""
-    import cv2
 
     gray = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im for im in images]
     sift = cv2.SIFT_create(nfeatures=2000)
@@ -360,7 +354,6 @@ def check_scene_features(images: Sequence[np.ndarray], max_dy_px: float = 4.0) -
 
 def epipolar_picture(images: Sequence[np.ndarray], step_px: int = 32) -> np.ndarray:
     """The rectified views side by side with horizontal lines every ``step_px`` rows (BGR)."""
-    import cv2
 
     ims = [cv2.cvtColor(im, cv2.COLOR_GRAY2BGR) if im.ndim == 2 else im.copy() for im in images]
     pic = np.hstack(ims)

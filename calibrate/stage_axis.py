@@ -20,15 +20,17 @@ import json
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
+from mbrig.calibrate.detect import Detection, DetectionFailure, board_size_hint, detect_images
+from mbrig.calibrate.errors import CalibrationError
 from mbrig.formats.board import BoardSpec
 from mbrig.formats.session import SessionFolder
-from mbrig.calibrate.detect import Detection, DetectionFailure, detect_images
-from mbrig.calibrate.errors import CalibrationError
 
 __all__ = ["rotations_at", "StageView", "StageResult", "read_stage_captures", "calibrate_stage", "calibrate_stage_views", "pose_from_detection"]
 
@@ -101,7 +103,6 @@ def rotations_at(
     ``dev_urad``/``sigma_urad`` (n, 3) are the measured rotations at ``positions_mm``; they are
     interpolated linearly; a component below ``min_sigmas`` of its sigma counts as zero.
     """
-    import cv2
 
     pos = np.asarray(positions_mm, np.float64)
     dev = np.asarray(dev_urad, np.float64).reshape(-1, 3) * 1e-6
@@ -165,7 +166,6 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
 
 def pose_from_detection(det: Detection, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Board-to-camera pose (rvec, tvec) by IPPE, refined by Levenberg-Marquardt."""
-    import cv2
 
     obj = det.object_m.astype(np.float64)
     img = det.corners_px.astype(np.float64)
@@ -179,8 +179,6 @@ def pose_from_detection(det: Detection, K: np.ndarray, dist: np.ndarray) -> tupl
 
 
 def _project(obj: np.ndarray, R: np.ndarray, t: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    import cv2
-
     rvec = cv2.Rodrigues(R)[0]
     q, _ = cv2.projectPoints(obj, rvec, t, K, dist)
     return q.reshape(-1, 2)
@@ -230,7 +228,6 @@ def _initial_values(views: Sequence[StageView], detections: Sequence[Detection],
                     captures: list[int], ref_key: float) -> tuple[np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]]]:
     """Initial values: per view PnP; per capture a line fit of camera centres (board frame).
     Returns the stage vector (camera frame, m per mm) and each capture's board pose at ``ref_key``."""
-    import cv2
 
     v_inits, board_init = [], {}
     for c in captures:
@@ -264,8 +261,6 @@ class _StageModel:
         self.rot_index = {p: j for j, p in enumerate(rot_keys)}
 
     def residuals(self, v: np.ndarray, boards: np.ndarray, rots: np.ndarray | None) -> np.ndarray:
-        import cv2
-
         out = []
         for view, det in zip(self.views, self.detections):
             b = boards[self.cap_index[view.capture]]
@@ -299,8 +294,6 @@ def _covariance(sol) -> np.ndarray:
 
 
 def _least_squares(fun, x0: np.ndarray):
-    from scipy.optimize import least_squares
-
     return least_squares(fun, x0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, max_nfev=100 * len(x0))
 
 
@@ -403,13 +396,11 @@ def calibrate_stage(
         keep_v.append(v)
         keep_d.append(r)
     if len(keep_v) < 2:
-        from mbrig.calibrate.detect import board_size_hint
 
         why = f" (e.g. {dropped[0][0]}: {dropped[0][1]})" if dropped else ""
         hint = board_size_hint(board, small_frame) if small_frame is not None else None
         raise CalibrationError(f"{session}: the board was found in {len(keep_v)} stage view(s){why}; need >= 2 positions"
                                + (f"; {hint}" if hint else ""))
     result = calibrate_stage_views(keep_v, keep_d, K, dist, rotations=rotations)
-    from dataclasses import replace
 
     return replace(result, dropped=tuple(dropped))

@@ -25,15 +25,22 @@ from typing import Any
 
 import numpy as np
 
-from mbrig.formats.board import BoardSpec
-from mbrig.calibrate.coverage import COVERAGE_DEFINITION, COVERAGE_RANGES, coverage_progress, sample_distance, view_coverage
+from mbrig.calibrate.coverage import (
+    COVERAGE_DEFINITION,
+    COVERAGE_RANGES,
+    coverage_progress,
+    sample_distance,
+    view_coverage,
+)
+from mbrig.calibrate.detect import Detection, board_size_hint, detect_board, min_marker_px, read_gray
 from mbrig.capture.camera import Camera, grab_average
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
-from mbrig.capture.session_run import check_same_camera, software_versions
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan, ViewEvent
-from mbrig.formats.session import SessionFolder, utc_now
+from mbrig.capture.session_run import check_same_camera, software_versions
 from mbrig.fileio import atomic_write_image, atomic_write_json, sha256_file
+from mbrig.formats.board import BoardSpec
+from mbrig.formats.session import SessionFolder, utc_now
 
 __all__ = [
     "Coverage",
@@ -121,7 +128,6 @@ class IntrinsicsCapture:
 
     def give_up_message(self) -> str:
         """Why no more frames were kept, and what to do (one line)."""
-        from mbrig.calibrate.detect import board_size_hint
 
         head = f"looked at {self.tried} frames and kept {len(self.kept)} of {self.count}"
         hint = board_size_hint(self.board, self.frame_size) if self.frame_size is not None else None
@@ -134,7 +140,6 @@ class IntrinsicsCapture:
 
     def run(self) -> list[int]:
         """Capture until ``count`` frames are kept; returns their ids."""
-        from mbrig.calibrate.detect import Detection, board_size_hint, detect_board, min_marker_px
 
         for i in self.folder.completed("intrinsics"):  # resume: what was kept counts
             sample = self._kept_sample(i, detect_board)
@@ -181,7 +186,6 @@ class IntrinsicsCapture:
     def _kept_sample(self, i: int, detect_board: Callable[..., Any]) -> dict[str, float] | None:
         """The coverage sample of kept frame ``i``: from its NNNN.json, or recomputed from its
         image when the json was written with another coverage definition (an older mbrig)."""
-        from mbrig.calibrate.detect import Detection, read_gray
 
         png = self.folder.intrinsics_image(i)
         try:

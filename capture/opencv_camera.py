@@ -32,12 +32,21 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from mbrig.capture import camera_backends as cb
 from mbrig.capture.camera import CameraSettings
-from mbrig.capture.camera_backends import (LIFECAM_EXPOSURES, V4L2_AUTO_EXPOSURE_AUTO, V4L2_AUTO_EXPOSURE_MANUAL,
-                                           fourcc_code, default_fourcc, fourcc_to_str, parse_source, snap_exposure)
+from mbrig.capture.camera_backends import (
+    LIFECAM_EXPOSURES,
+    V4L2_AUTO_EXPOSURE_AUTO,
+    V4L2_AUTO_EXPOSURE_MANUAL,
+    default_fourcc,
+    fourcc_code,
+    fourcc_to_str,
+    parse_source,
+    snap_exposure,
+)
 from mbrig.capture.errors import CameraError
 
 __all__ = [
@@ -175,7 +184,6 @@ class OpenCVCamera:
         property is not supported (DirectShow 1, Media Foundation 3: camera_backends)."""
         if self._cap is None or self.kind != "device":
             return 0
-        import cv2
 
         facts = cb.facts_for(cb.backend_kind(self._backend_name()))
         if facts.buffer_frames is not None:
@@ -197,8 +205,6 @@ class OpenCVCamera:
             self._next_frame(decode=False)
 
     def _flush_for_frame_periods(self, n: int) -> None:
-        import cv2
-
         fps = self._get(cv2.CAP_PROP_FPS)
         period = 1.0 / fps if fps > 0 else 1.0 / 30
         deadline = time.monotonic() + n * period
@@ -228,8 +234,6 @@ class OpenCVCamera:
 
     # -- private: I/O ----------------------------------------------------------------------
     def _api(self) -> int:
-        import cv2
-
         name = self.backend
         if name == "auto":
             if self.kind == "device" and sys.platform.startswith("linux"):
@@ -244,8 +248,6 @@ class OpenCVCamera:
         return int(api)
 
     def _open_capture(self, api: int) -> Any:
-        import cv2
-
         factory = self._factory or cv2.VideoCapture
         return factory(self.source, api)
 
@@ -256,8 +258,6 @@ class OpenCVCamera:
             return "?"
 
     def _next_frame(self, decode: bool) -> np.ndarray | None:
-        import cv2
-
         for attempt in range(self.read_retries + (1 if self.loop else 0)):
             if decode:
                 ok, frame = self._cap.read()
@@ -294,7 +294,6 @@ class OpenCVCamera:
 
     def _apply(self, s: CameraSettings) -> dict[str, Any]:
         """Set the controls in the order UVC drivers need and read each back."""
-        import cv2
 
         warnings: list[str] = []
         requested: dict[str, Any] = {}
@@ -350,7 +349,6 @@ class OpenCVCamera:
                       warnings: list[str], notes: list[str]) -> None:
         """FOURCC and size where this backend honours them (see BackendFacts.fourcc); width and
         height are both set before either is read back (V4L2 applies a size only then)."""
-        import cv2
 
         asks_fourcc = bool(s.fourcc) and facts.fourcc != "never"
         if s.fourcc and not asks_fourcc:
@@ -379,7 +377,6 @@ class OpenCVCamera:
                              warnings: list[str]) -> None:
         """Auto white balance off and the temperature fixed with this backend's own controls, or
         one warning that it cannot be locked."""
-        import cv2
 
         if s.white_balance_k is None:
             return
@@ -398,7 +395,6 @@ class OpenCVCamera:
     def _apply_exposure(self, s: CameraSettings, take: Callable[..., None], notes: list[str]) -> None:
         """Auto exposure and exposure in the values this backend takes (see camera_backends);
         the LifeCam ladder only where the exposure control reports the LifeCam's range."""
-        import cv2
 
         kind = cb.backend_kind(self._backend_name())
         auto = cb.auto_exposure_value(kind, s.auto_exposure)
@@ -440,8 +436,6 @@ class OpenCVCamera:
         return {}
 
     def _read_back(self) -> dict[str, Any]:
-        import cv2
-
         out: dict[str, Any] = {
             "width": int(self._get(cv2.CAP_PROP_FRAME_WIDTH)),
             "height": int(self._get(cv2.CAP_PROP_FRAME_HEIGHT)),

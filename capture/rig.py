@@ -20,7 +20,9 @@ import numpy as np
 
 from mbrig.capture.camera import Camera, CameraSettings
 from mbrig.capture.errors import StageNotHomed
+from mbrig.capture.opencv_camera import LIFECAM_EXPOSURES, OpenCVCamera
 from mbrig.capture.stage import Stage
+from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 from mbrig.capture.zaber_profile import StageProfile
 
 __all__ = ["OpenedRig", "closing_camera", "open_real_rig", "stage_record"]
@@ -95,8 +97,6 @@ def open_real_rig(port: str | None, camera_source: int | str, settings: CameraSe
     ``microstep_mm``: overrides the profile's (default A-LSQ600D) microstep size (check it against
     your unit); ``approach_mm``: the one-sided approach's overshoot (None: the profile's; 0:
     straight to each target), recorded in each capture's meta.json."""
-    from mbrig.capture.opencv_camera import LIFECAM_EXPOSURES, OpenCVCamera
-    from mbrig.capture.zaber import A_LSQ600D, ZaberStage
 
     # neither --profile nor --microstep-mm: the profile comes from the device ID (an unknown device is refused)
     if microstep_mm is not None:

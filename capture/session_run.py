@@ -4,11 +4,14 @@ fixed number of scenes through a :class:`~mbrig.capture.engine.CaptureEngine`.""
 from __future__ import annotations
 
 import logging
+import platform
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import cv2
 import numpy as np
 
+from mbrig import __version__
 from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan, format_positions
@@ -22,11 +25,6 @@ log = logging.getLogger(__name__)
 
 def software_versions() -> dict[str, str]:
     """Versions recorded in session.json."""
-    import platform
-
-    import cv2
-
-    from mbrig import __version__
 
     return {"mbrig": __version__, "python": platform.python_version(), "opencv": cv2.__version__, "numpy": np.__version__}
 

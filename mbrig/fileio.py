@@ -12,6 +12,7 @@ Every temporary file mbrig writes has a recognisable name, ``.NAME.mbrig-XXXXXXX
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import logging
 import os
@@ -21,9 +22,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from mbrig.errors import UsageError
+
+try:
+    import tomllib  # type: ignore[import-not-found]
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
 
 # mkstemp creates files 0600; finished files get the ordinary 0666 & ~umask instead (read once
 # here, since reading the umask means setting it).
@@ -118,7 +125,6 @@ def atomic_write_image(path: str | os.PathLike[str], image: np.ndarray, params: 
 
     Returns the SHA-256 hex digest of the bytes written, so callers can record it.
     """
-    import cv2
 
     path = Path(path)
     try:
@@ -134,7 +140,6 @@ def atomic_write_image(path: str | os.PathLike[str], image: np.ndarray, params: 
 
 def atomic_write_npy(path: str | os.PathLike[str], array: np.ndarray) -> Path:
     """Write a .npy file atomically."""
-    import io
 
     bio = io.BytesIO()
     np.save(bio, np.ascontiguousarray(array), allow_pickle=False)
@@ -232,10 +237,6 @@ def parse_toml_or_json(text: str, path: str | os.PathLike[str]) -> Any:
     """
     if Path(path).suffix.lower() == ".json":
         return json.loads(text)
-    try:
-        import tomllib  # type: ignore[import-not-found]
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
     return tomllib.loads(text)
 
 

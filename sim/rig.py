@@ -16,6 +16,12 @@ import numpy as np
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CameraError, CaptureError
 from mbrig.capture.rig import OpenedRig, closing_camera
+from mbrig.capture.zaber import ZaberStage
+from mbrig.sim.scene.model import CameraModel
+from mbrig.sim.scene.presets import make_scene
+from mbrig.sim.scene.scene_json import scene_from_dict, scene_to_dict
+from mbrig.sim.virtual_camera import VirtualCamera
+from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 
 __all__ = ["SimRigConfig", "open_sim_rig", "rebuild_sim_scene", "scene_seed"]
 
@@ -51,11 +57,6 @@ def open_sim_rig(cfg: SimRigConfig, settings: CameraSettings | None = None, *, h
     """Start the simulator on a pty, open it with the real driver, home it, and put the
     virtual camera on it (``strict``: a setting it does not take is an error). Everything is
     closed on exit."""
-    from mbrig.sim.scene.presets import make_scene
-    from mbrig.sim.scene.model import scene_to_dict
-    from mbrig.sim.virtual_camera import VirtualCamera
-    from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
-    from mbrig.capture.zaber import ZaberStage
 
     try:
         faults = FaultConfig.parse(cfg.faults)
@@ -162,8 +163,6 @@ def _sim_camera_meta(camera: Any) -> dict[str, Any]:
 def rebuild_sim_scene(session_info: dict[str, Any], scene_meta: dict[str, Any]) -> Any:
     """The exact scene a virtual-rig capture saw, from session.json and the capture's meta.json
     (render it at a view's ``readback_mm`` to get what a perfect loop would have grabbed)."""
-    from mbrig.sim.scene.presets import make_scene
-    from mbrig.sim.scene.model import CameraModel, scene_from_dict
 
     rig = session_info.get("rig", {})
     if rig.get("kind") != "sim" or "scene0" not in rig:

@@ -28,9 +28,10 @@ import numpy as np
 
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CameraError
-from mbrig.sim.scene.render import RenderResult, render
-from mbrig.sim.scene.model import CameraModel, Scene
 from mbrig.capture.stage import TruePositionSource
+from mbrig.errors import MbrigError
+from mbrig.sim.scene.model import CameraModel, Scene
+from mbrig.sim.scene.render import RenderResult, render
 
 __all__ = ["VirtualCamera", "SUPPORTED_MODES", "EXPOSURE_REFERENCE"]
 
@@ -234,7 +235,6 @@ class VirtualCamera:
                 jpeg_quality=exp.jpeg_quality,
             )
         except Exception as exc:
-            from mbrig.errors import MbrigError
 
             if isinstance(exc, MbrigError):
                 raise CameraError(f"virtual camera: cannot render the scene: {exc}") from exc

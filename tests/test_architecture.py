@@ -3,7 +3,9 @@
 * the layers import one way only (function-local imports included):
   ``mbrig`` base (errors, fileio, imagesize, formats) < calibrate < capture < sim < train < tools;
 * each on-disk name is a string constant of exactly one product module (its format's owner);
-* no product file over 500 lines, no function over 80 lines.
+* no product file over 500 lines, no function over 80 lines;
+* imports at the top: a function-local import only for what may load lazily (matplotlib, the
+  optional extras, torch's heavy subsystems) or to break a load-time cycle, under 40 in all.
 """
 
 from __future__ import annotations
@@ -128,3 +130,44 @@ def test_files_and_functions_are_short():
                 if n > 80:
                     long_functions.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines")
     assert not long_files and not long_functions, "\n".join(long_files + long_functions)
+
+
+#: what a function may import lazily: matplotlib (figures only), the optional extras (onnx,
+#: onnxruntime, tensorboard), torch's compiler, and a same-folder helper of docs/bench/experiments
+LAZY_OK = ("matplotlib", "onnx", "onnxruntime", "torch._inductor", "torch.utils.tensorboard", "tools_eval")
+#: (file, module): a load-time cycle broken on purpose (formats/session.py imports session_check)
+CYCLE_BREAKS = {("mbrig/formats/session_check.py", "mbrig.formats.session")}
+MAX_LOCAL_IMPORTS = 40
+
+
+def _local_imports(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of each import statement inside a function of ``path``."""
+    found = []
+    for fn in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import):
+                    found.extend((node.lineno, a.name) for a in node.names)
+                elif isinstance(node, ast.ImportFrom):
+                    found.append((node.lineno, "." * node.level + (node.module or "")))
+    return found
+
+
+def test_imports_are_at_the_top():
+    files = _product_files() + sorted((ROOT / "docs" / "bench" / "experiments").glob("*.py"))
+    local, wrong = 0, []
+    for path in files:
+        rel = str(path.relative_to(ROOT))
+        for lineno, name in _local_imports(path):
+            local += 1
+            lazy = any(name == ok or name.startswith(ok + ".") for ok in LAZY_OK)
+            if not lazy and (rel, name) not in CYCLE_BREAKS:
+                wrong.append(f"{rel}:{lineno} imports {name} inside a function")
+    assert not wrong, "move these imports to the top of their module:\n" + "\n".join(wrong)
+    assert local < MAX_LOCAL_IMPORTS, f"{local} function-local imports (at most {MAX_LOCAL_IMPORTS - 1})"
+
+
+def test_the_import_check_sees_a_nested_import(tmp_path):
+    bad = tmp_path / "m.py"
+    bad.write_text("def f(x):\n    if x:\n        from mbrig.errors import UsageError\n    return x\n")
+    assert _local_imports(bad) == [(3, "mbrig.errors")]

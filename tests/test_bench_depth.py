@@ -310,7 +310,7 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
     for run, model, pair in (("multi", "multi", None), ("single_wide", "single", "wide"),
                              ("supervised", "supervised", None)):
         flags, total = mod.train_flags(out, model, pair)
-        args = build_parser().parse_args(["train", *flags, "--out", str(out / "unused")])
+        args = build_parser("train").parse_args(["train", *flags, "--out", str(out / "unused")])
         cfg = _build_config(args, _read_rig(args.data))
         saved = json.loads((out / "runs" / "s0" / run / "train_config.json").read_text())
         assert cfg.to_dict() == saved, run

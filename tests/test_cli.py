@@ -36,6 +36,21 @@ def test_console_script_runs():
     assert out.stdout.startswith("mbrig ")
 
 
+def test_a_command_loads_only_its_own_module():
+    """`mbrig stage ...` imports the stage command's module only (no torch, no training code);
+    build_parser("all") registers every command's arguments."""
+    code = ("import sys; from mbrig.tools.cli import build_parser; build_parser('stage'); "
+            "print(sorted(m for m in sys.modules if m.startswith('mbrig.tools.cmd_')), 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['mbrig.tools.cmd_stage'] False"
+    from mbrig.tools.cli import build_parser, command_of
+
+    assert command_of(["--debug", "-v", "train", "--data", "x"]) == "train" and command_of(["--help"]) is None
+    args = build_parser("all").parse_args(["stage", "move", "10", "--port", "socket://127.0.0.1:1"])
+    assert args.command == "stage" and callable(args._run)
+
+
 def test_help_does_not_import_torch():
     """`mbrig --help` stays fast: no subcommand imports torch just to build its parser."""
     code = "import sys; from mbrig.tools.cli import build_parser; build_parser(); print('torch' in sys.modules)"

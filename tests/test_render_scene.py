@@ -9,19 +9,10 @@ import numpy as np
 import pytest
 
 from mbrig.formats.board import BoardSpec, save_board_spec
+from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError, SceneObject, TextureSpec
 from mbrig.sim.scene.presets import RIG_CAMERA, RIG_MOUNT, board_pose_in_camera, make_scene
 from mbrig.sim.scene.render import project_points, render
-from mbrig.sim.scene.model import (
-    CameraModel,
-    Realism,
-    Scene,
-    SceneError,
-    SceneObject,
-    TextureSpec,
-    load_scene,
-    save_scene,
-    scene_from_dict,
-)
+from mbrig.sim.scene.scene_json import load_scene, save_scene, scene_from_dict
 from mbrig.sim.scene.textures import SKIMAGE_TEXTURES, get_texture
 from mbrig.tools.cli import main
 

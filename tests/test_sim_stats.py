@@ -10,10 +10,19 @@ import math
 import numpy as np
 import pytest
 
-from mbrig.sim.scene.model import CameraModel, Mount, Realism, Scene, SceneObject, TextureSpec, scene_to_dict
+from mbrig.sim.scene.model import CameraModel, Mount, Realism, Scene, SceneObject, TextureSpec
 from mbrig.sim.scene.presets import CLUTTERED_NEAREST_M, make_scene
 from mbrig.sim.scene.render import render, render_depth
-from mbrig.sim.stats import bench_scene, collect, pair_visibility, preset_stats, scene_stats, summary_line, virtual_set_stats
+from mbrig.sim.scene.scene_json import scene_to_dict
+from mbrig.sim.stats import (
+    bench_scene,
+    collect,
+    pair_visibility,
+    preset_stats,
+    scene_stats,
+    summary_line,
+    virtual_set_stats,
+)
 from mbrig.tools.cli import main
 from mbrig.train.metrics import PRESET_RANGES
 from mbrig.train.virtual_sets import _virtual_scene, write_virtual_set

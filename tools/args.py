@@ -16,8 +16,13 @@ import logging
 import sys
 from typing import TYPE_CHECKING, Any
 
-from mbrig.errors import UsageError
+from tqdm import tqdm
 
+from mbrig.capture.camera import CameraSettings
+from mbrig.capture.opencv_camera import default_fourcc
+from mbrig.capture.rig_config import RigConfig, load_rig_config, parse_soft_limits
+from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
+from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
 
 if TYPE_CHECKING:
@@ -125,7 +130,6 @@ def add_workers(p: Any, help: str = "threads (default: all cores)") -> None:
 
 def rig_config(args: argparse.Namespace) -> "RigConfig":
     """The ``--rig-config`` file's settings (empty without the flag)."""
-    from mbrig.capture.rig_config import RigConfig, load_rig_config
 
     path = getattr(args, "rig_config", None)
     return load_rig_config(path) if path else RigConfig()
@@ -133,7 +137,6 @@ def rig_config(args: argparse.Namespace) -> "RigConfig":
 
 def soft_limits(args: argparse.Namespace, cfg: "RigConfig") -> tuple[float, float] | None:
     """``--soft-limits``, else the rig config's, else none."""
-    from mbrig.capture.rig_config import parse_soft_limits
 
     return parse_soft_limits(getattr(args, "soft_limits", None)) or cfg.soft_limits_mm
 
@@ -149,7 +152,6 @@ def microstep_mm(args: argparse.Namespace, cfg: "RigConfig") -> float | None:
 def stage_profile(args: argparse.Namespace, cfg: "RigConfig") -> "StageProfile | None":
     """The profile named by ``--profile`` and/or ``--microstep-mm`` (or the rig config's microstep);
     None: the driver picks it from the device ID (and refuses an unknown one)."""
-    from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
 
     ustep = microstep_mm(args, cfg)
     name = getattr(args, "profile", None)
@@ -173,8 +175,6 @@ def approach_mm(args: argparse.Namespace) -> float | None:
 def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
     """The options of :func:`add_camera_options` as settings; the default size is 640x480 on
     the virtual rig (``sim``) and 1280x720 on the real one."""
-    from mbrig.capture.camera import CameraSettings
-    from mbrig.capture.opencv_camera import default_fourcc
 
     for flag, value in (("--width", args.width), ("--height", args.height)):
         if value is not None and not 0 < value <= MAX_FRAME_PX:
@@ -208,7 +208,6 @@ def show_progress(args: argparse.Namespace | None = None) -> bool:
 
 def progress_bar(args: argparse.Namespace | None, iterable: Any = None, **kw: Any) -> Any:
     """A tqdm bar on stderr that shows only where :func:`show_progress` says (else a silent one)."""
-    from tqdm import tqdm
 
     kw.setdefault("leave", False)
     kw.setdefault("file", sys.stderr)

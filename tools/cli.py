@@ -24,27 +24,28 @@ from collections.abc import Sequence
 
 from mbrig import __version__
 from mbrig.errors import MbrigError
+from mbrig.interrupt import install_quiet_interrupts
 
-__all__ = ["main", "build_parser", "COMMANDS", "OneLineParser", "FIELD_FLAGS", "flag_for", "error_message"]
+__all__ = ["main", "build_parser", "command_of", "COMMANDS", "OneLineParser", "FIELD_FLAGS", "flag_for", "error_message"]
 
 log = logging.getLogger(__name__)
 
-# The order in which `mbrig --help` lists them (the lab workflow's order).
-COMMANDS: tuple[str, ...] = (
-    "stage",
-    "sim",
-    "capture",
-    "session",
-    "board",
-    "calibrate",
-    "rectify",
-    "train",
-    "eval",
-    "predict",
-    "export",
-    "bench",
-    "demo",
-)
+#: Each command and its line in `mbrig --help`, in the lab workflow's order.
+COMMANDS: dict[str, str] = {
+    "stage": "drive the Zaber stage (info, home, move, pos, stop) or run a simulated one",
+    "sim": "virtual rig: write a scene (preset + seed), render one with exact depth, or a preset's occlusion statistics",
+    "capture": "capture scenes (0, 2, 10 mm views) and calibration views into a session folder",
+    "session": "verify or summarise a capture session folder (check, info)",
+    "board": "ChArUco board: write a spec, render a printable board (PDF/PNG), test detection",
+    "calibrate": "calibrate the camera (intrinsics + quality report) and the stage axis / true baselines",
+    "rectify": "rectify a session's scenes into rectified/NNNN/{L,R1,R2}.png (or --check the rectification)",
+    "train": "train the multi-baseline depth network (or a single-baseline baseline) on rectified sessions",
+    "eval": "evaluate trained runs per depth range (the paper's Table I) and draw the qualitative figure",
+    "predict": "predict disparity and metric depth of single images (a file, a folder or a camera)",
+    "export": "export the inference graph (encoder + decoder 3) to ONNX or TorchScript",
+    "bench": "run a benchmark (each prints its figures and one SUMMARY line)",
+    "demo": "run the whole lab workflow on the virtual rig (capture, calibrate, rectify, train, evaluate) with a report",
+}
 
 EXAMPLES = """\
 examples:
@@ -99,7 +100,16 @@ def _load(name: str):
     return importlib.import_module(f"mbrig.tools.cmd_{name}")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def command_of(argv: Sequence[str]) -> str | None:
+    """The command that ``argv`` runs: its first word that is not an option (the top-level options
+    take no value), or None."""
+    return next((word for word in argv if not word.startswith("-")), None)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``mbrig`` parser. Every command is listed with its help line; only ``command``'s module
+    is imported and adds its arguments (``"all"``: every command's), so `mbrig --help` imports no
+    command and a command loads only what it uses."""
     parser = OneLineParser(
         prog="mbrig",
         description=(
@@ -115,12 +125,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
     parser.add_argument("-v", "--verbose", action="store_true", help="info logging")
     sub = parser.add_subparsers(dest="command", metavar="CMD")
-    for name in COMMANDS:
+    for name, help_line in COMMANDS.items():
+        if command not in (name, "all"):
+            sub.add_parser(name, help=help_line)
+            continue
         mod = _load(name)
         p = sub.add_parser(
             name,
-            help=mod.HELP,
-            description=getattr(mod, "DESCRIPTION", mod.HELP),
+            help=help_line,
+            description=getattr(mod, "DESCRIPTION", help_line),
             epilog=getattr(mod, "EPILOG", None),
             formatter_class=argparse.RawDescriptionHelpFormatter,
         )
@@ -134,12 +147,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     if as_program and not debug:
-        from mbrig.interrupt import install_quiet_interrupts
 
         install_quiet_interrupts()
     if not debug:  # OpenCV's own [ WARN ] lines (e.g. a camera that does not open) would hide mbrig's one line
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    parser = build_parser()
+    parser = build_parser(command_of(argv))
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.debug else (logging.INFO if args.verbose else logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")

@@ -6,8 +6,8 @@ import argparse
 
 from mbrig.errors import UsageError
 from mbrig.tools import bench
+from mbrig.tools.cli import OneLineParser
 
-HELP = "run a benchmark (each prints its figures and one SUMMARY line)"
 DESCRIPTION = (
     "Benchmarks measure a ratio against a baseline run in the same process and print what "
     "they measured; targets are goals, never assertions. `mbrig bench NAME --help` shows a "
@@ -34,7 +34,6 @@ def bench_parser(name: str) -> argparse.ArgumentParser:
     """The parser of benchmark ``name`` (imports its module)."""
     if name not in bench.available():
         raise UsageError(f"no benchmark {name!r}; choose one of {', '.join(bench.available())}")
-    from mbrig.tools.cli import OneLineParser
 
     mod = bench.load(name)
     p = OneLineParser(

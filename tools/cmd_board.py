@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import io
 import logging
 from pathlib import Path
 
-from mbrig.errors import UsageError
+import numpy as np
 
-HELP = "ChArUco board: write a spec, render a printable board (PDF/PNG), test detection"
+from mbrig.calibrate.detect import Detection, detect_images, expand_images
+from mbrig.errors import UsageError
+from mbrig.fileio import atomic_write_bytes
+from mbrig.formats.board import BoardSpec, load_board_spec, save_board_spec
+from mbrig.tools.args import show_progress
+
 DESCRIPTION = (
     "A board spec (TOML or JSON) says what was printed: squares x and y, square and marker "
     "length in mm, the ArUco dictionary and the legacy-pattern flag. `board make` renders it at "
@@ -49,10 +55,6 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-
-    from mbrig.formats.board import load_board_spec
-    from mbrig.fileio import atomic_write_bytes
 
     spec = load_board_spec(spec_path)
     out_path = Path(out)
@@ -84,7 +86,6 @@ def _make(spec_path: str, out: str, dpi: int) -> Path:
     )
     fig.text(margin_mm / page_w_mm, 24.0 / page_h_mm, text, fontsize=7)
     fig.text(margin_mm / page_w_mm, 3.0 / page_h_mm, "Print at 100 % (no fit-to-page). Measure a square and put the measured size into the spec (square_mm).", fontsize=6)
-    import io
 
     buf = io.BytesIO()
     fig.savefig(buf, format=fmt, dpi=dpi)
@@ -114,7 +115,6 @@ def _check_page(spec_path: str, page_w_mm: float, page_h_mm: float, dpi: int) ->
 def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "board_cmd", None)
     if cmd == "spec":
-        from mbrig.formats.board import BoardSpec, save_board_spec
 
         spec = BoardSpec(args.squares_x, args.squares_y, args.square_mm, args.marker_mm, args.dictionary, args.legacy)
         print(f"wrote {save_board_spec(spec, args.out)}")
@@ -124,14 +124,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {path}: print at 100 %, measure a square, put the measured size into {args.spec}")
         return 0
     if cmd == "detect":
-        from mbrig.formats.board import load_board_spec
-        from mbrig.calibrate.detect import Detection, detect_images, expand_images
 
         spec = load_board_spec(args.spec)
         images = []  # a folder (or a session folder) stands for its images
         for name in args.images:
             images.extend(expand_images(name) if Path(name).is_dir() else [name])
-        from mbrig.tools.args import show_progress
 
         results = detect_images(images, spec, progress=show_progress())
         n_ok = 0

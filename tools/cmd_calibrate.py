@@ -7,10 +7,13 @@ import logging
 import sys
 from pathlib import Path
 
+from mbrig.calibrate.detect import expand_images
+from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage, session_is_virtual
 from mbrig.errors import UsageError
+from mbrig.formats.rigfile import RIG_FILE
+from mbrig.formats.session import SessionFolder
 from mbrig.tools import args as args_mod
 
-HELP = "calibrate the camera (intrinsics + quality report) and the stage axis / true baselines"
 DESCRIPTION = (
     "`calibrate intrinsics` detects the ChArUco board in SESSION/calib/intrinsics (or the images a "
     "glob names), calibrates with cv2.calibrateCameraExtended, drops outlier corners (> 4 sigma) and "
@@ -60,13 +63,8 @@ def _span(lo: float, hi: float, plan: list[float]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.pipeline import find_board, run_intrinsics, run_stage, session_is_virtual
-    from mbrig.formats.rigfile import RIG_FILE
-    from mbrig.formats.session import SessionFolder
-
     cmd = getattr(args, "calib_cmd", None)
     if cmd == "intrinsics":
-        from mbrig.calibrate.detect import expand_images
 
         src = Path(args.source)
         session = src if src.is_dir() else None

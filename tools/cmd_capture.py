@@ -13,21 +13,32 @@ import time
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any
 
+from mbrig.calibrate.pipeline import session_board
+from mbrig.capture.engine import CaptureInterrupted
+from mbrig.capture.errors import CameraError
+from mbrig.capture.pipeline import capture_intrinsics, capture_scenes, capture_stage
+from mbrig.capture.plan import CapturePlan, parse_positions
+from mbrig.capture.rig import open_real_rig
+from mbrig.capture.rig_config import RigConfig
 from mbrig.errors import MbrigError, UsageError
+from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
+from mbrig.formats.session import SessionFolder
+from mbrig.interrupt import note_interrupt
+from mbrig.sim.rig import SimRigConfig, open_sim_rig
+from mbrig.sim.scene.model import Realism
 from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
-    from mbrig.formats.board import BoardSpec
     from mbrig.capture.engine import CaptureEngine, SceneResult
     from mbrig.capture.plan import CapturePlan
     from mbrig.capture.rig import OpenedRig
+    from mbrig.formats.board import BoardSpec
     from mbrig.formats.session import SessionFolder
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
 log = logging.getLogger(__name__)
 
-HELP = "capture scenes (0, 2, 10 mm views) and calibration views into a session folder"
 DESCRIPTION = (
     "For each scene the stage moves to every position of the plan, waits until IDLE, settles, "
     "flushes the camera's stale frames and grabs (averaging N frames). Each image is written to a "
@@ -191,8 +202,6 @@ def _rig_defaults(args: argparse.Namespace, folder: "SessionFolder") -> None:
 def _sigterm_as_interrupt() -> Iterator[None]:
     """SIGTERM (kill) ends a capture like Ctrl-C: stage stopped, unfinished scene discarded."""
     def handler(signum: int, frame: Any) -> None:
-        from mbrig.interrupt import note_interrupt
-
         note_interrupt()
         raise KeyboardInterrupt
 
@@ -210,8 +219,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 def _board(args: argparse.Namespace) -> "BoardSpec":
     """``--board``, else the board the session's earlier captures recorded (session.json), else on
     the virtual rig its own board (the real rig's intrinsics need the printed board's spec)."""
-    from mbrig.calibrate.pipeline import session_board
-    from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
 
     if getattr(args, "board", None):
         return load_board_spec(args.board)
@@ -225,10 +232,6 @@ def _board(args: argparse.Namespace) -> "BoardSpec":
 
 @contextlib.contextmanager
 def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRig"]:
-    from mbrig.capture.rig import open_real_rig
-    from mbrig.capture.rig_config import RigConfig
-    from mbrig.sim.rig import SimRigConfig, open_sim_rig
-
     settings = args_mod.camera_settings(args, sim=args.rig == "sim")
     rig_cfg = args_mod.rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
     approach_mm = args_mod.approach_mm(args)  # the same one-sided approach on both rigs
@@ -243,7 +246,6 @@ def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRi
         # a rig config's microstep describes the real stage: the virtual one keeps the exact profile
         realism = None
         if args.clean:
-            from mbrig.sim.scene.model import Realism
 
             realism = Realism.clean(supersampling=1)
         cfg = SimRigConfig(preset=args.preset, seed=args.seed, width=settings.width, height=settings.height,
@@ -276,7 +278,6 @@ def run(args: argparse.Namespace) -> int:
     mode = getattr(args, "capture_mode", None)
     if mode is None:
         raise UsageError("name a mode: mbrig capture scenes | intrinsics | stage (see mbrig capture --help)")
-    from mbrig.formats.session import SessionFolder
 
     folder = SessionFolder(args.out)
     folder.writes_inside()  # before the first byte: no symbolic link out of the session
@@ -295,7 +296,6 @@ def run(args: argparse.Namespace) -> int:
 def _real_message(exc: MbrigError) -> MbrigError:
     """A camera that does not open on the real rig: say that ``--rig sim`` is the virtual rig (a
     simulated stage from `mbrig stage simulate` has no camera riding it)."""
-    from mbrig.capture.errors import CameraError
 
     if isinstance(exc, CameraError) and "cannot be opened" in str(exc):
         exc.args = (f"{exc}; no webcam here? `--rig sim` runs the capture on the virtual rig (its own simulated "
@@ -304,8 +304,6 @@ def _real_message(exc: MbrigError) -> MbrigError:
 
 
 def _plan(args: argparse.Namespace, positions: str, count: int | None) -> "CapturePlan":
-    from mbrig.capture.plan import CapturePlan, parse_positions
-
     return CapturePlan(positions_mm=parse_positions(positions), serpentine=getattr(args, "serpentine", False),
                        settle_s=args.settle_ms / 1000.0, flush_frames=args.flush, average_frames=args.average,
                        count=count, pause_s=getattr(args, "pause", 0.0))
@@ -325,8 +323,6 @@ def _scene_progress(args: argparse.Namespace, bars: list[Any]) -> Callable[["Sce
 
 
 def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
-    from mbrig.capture.pipeline import capture_scenes
-
     plan = _plan(args, args.positions, args.count)
     bars: list[Any] = []
 
@@ -358,7 +354,6 @@ def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
 
 def _lab_mode(engine: "CaptureEngine", first: int, rig: "OpenedRig") -> "list[SceneResult]":
     """Enter captures the next scene, r redoes the last one, q (or end of input) quits."""
-    from mbrig.capture.engine import CaptureInterrupted
 
     results: list[SceneResult] = []
     try:
@@ -412,8 +407,6 @@ def _run_calib(args: argparse.Namespace, folder: "SessionFolder", mode: str) -> 
 
 def _run_intrinsics(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
                     plan: "CapturePlan") -> int:
-    from mbrig.capture.pipeline import capture_intrinsics
-
     out = capture_intrinsics(rig, folder, board, plan, total=args.count, min_corners=args.min_corners,
                              resume=args.resume, command=_command_text(), resume_hint=_resume_hint(args),
                              on_frame=lambda text, c: print(text, file=sys.stderr))
@@ -427,8 +420,6 @@ def _run_intrinsics(args: argparse.Namespace, folder: "SessionFolder", rig: "Ope
 
 def _run_stage(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
                plan: "CapturePlan") -> int:
-    from mbrig.capture.pipeline import capture_stage
-
     def between(i: int) -> None:
         if rig.before_calib is None:
             print(f"pose {i:04d}: move the board to a new pose, then Enter", end="", file=sys.stderr, flush=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -10,12 +11,14 @@ from pathlib import Path
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
 from mbrig.tools.args import parse_size
+from mbrig.tools.demo_pipeline import DemoConfig, run_demo
+from mbrig.tools.depth_experiment import replace_budget
+from mbrig.train.config import input_multiple
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
 log = logging.getLogger(__name__)
 
-HELP = "run the whole lab workflow on the virtual rig (capture, calibrate, rectify, train, evaluate) with a report"
 DESCRIPTION = """\
 Runs the lab workflow on the virtual rig with the same code a lab uses: starts the simulated
 Zaber stage on a pseudo-terminal (driven by mbrig's real driver over pyserial), writes a ChArUco
@@ -55,10 +58,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.tools.demo_pipeline import DemoConfig, run_demo
-    from mbrig.tools.depth_experiment import replace_budget
-    from mbrig.train.config import input_multiple
-
     for name in ("scenes", "epochs", "threads"):
         v = getattr(args, name)
         if v is not None and v < (0 if name == "threads" else 1):
@@ -79,7 +78,6 @@ def run(args: argparse.Namespace) -> int:
     if not ImageSize(budget.height, budget.width).divisible_by(multiple):
         raise UsageError(f"--size {budget.height}x{budget.width}: the {budget.encoder} encoder needs both sides divisible "
                          f"by {multiple}")
-    import dataclasses
 
     cfg = dataclasses.replace(cfg, budget=budget)
     out = Path(args.out)

@@ -8,12 +8,14 @@ from pathlib import Path
 
 from mbrig.errors import UsageError
 from mbrig.tools.args import add_progress, parse_size, progress_bar
+from mbrig.train.distributed import pick_device as _pick
+from mbrig.train.eval_report import EVAL_FILES, evaluate_runs
+from mbrig.train.metrics import parse_ranges
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "parse_baselines", "pick_device"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run", "parse_baselines", "pick_device"]
 
 log = logging.getLogger(__name__)
 
-HELP = "evaluate trained runs per depth range (the paper's Table I) and draw the qualitative figure"
 DESCRIPTION = (
     "Evaluates each RUN (a folder from `mbrig train --out RUN`, or a checkpoint file) on the test\n"
     "scenes of rectified sessions with ground-truth depth (rectified/NNNN/depth.png): disparity of\n"
@@ -60,7 +62,6 @@ def parse_baselines(text: str | None) -> tuple[float, float] | None:
 def pick_device(name: str) -> str:
     """``auto`` -> cuda when present, else cpu; an unknown name or CUDA where there is none is an
     error (:func:`mbrig.train.distributed.pick_device`, the trainer's rule)."""
-    from mbrig.train.distributed import pick_device as _pick
 
     return str(_pick(name))
 
@@ -94,7 +95,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _check_out(out: Path, overwrite: bool) -> None:
     """Refuse an --out that holds an earlier evaluation unless --overwrite, before anything runs."""
-    from mbrig.train.eval_report import EVAL_FILES
 
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder; choose another --out")
@@ -105,9 +105,6 @@ def _check_out(out: Path, overwrite: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.eval_report import evaluate_runs
-    from mbrig.train.metrics import parse_ranges
-
     size = parse_size(args.size)
     baselines = parse_baselines(args.baselines_mm)
     ranges = parse_ranges(args.ranges) if args.ranges else None

@@ -8,12 +8,13 @@ from pathlib import Path
 
 from mbrig.errors import UsageError
 from mbrig.tools.args import parse_size
+from mbrig.train.export import export_onnx, export_torchscript
+from mbrig.train.predict import load_model
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
 log = logging.getLogger(__name__)
 
-HELP = "export the inference graph (encoder + decoder 3) to ONNX or TorchScript"
 DESCRIPTION = (
     "Writes the inference-only graph of a checkpoint: input 'image' (B,3,H,W) float32 RGB in [0,1],\n"
     "output 'disp' (B,1,H,W) disparity as a fraction of width. Each export is reloaded and compared\n"
@@ -41,9 +42,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.export import export_onnx, export_torchscript
-    from mbrig.train.predict import load_model
-
     if not args.onnx and not args.torchscript:
         raise UsageError("say what to write: --onnx FILE and/or --torchscript FILE")
     for flag, target in (("--torchscript", args.torchscript), ("--onnx", args.onnx)):

@@ -11,12 +11,12 @@ from mbrig.errors import UsageError
 from mbrig.tools import args as args_mod
 from mbrig.tools.args import parse_size
 from mbrig.tools.cmd_eval import add_model_options, parse_baselines, pick_device
+from mbrig.train.predict import RawImageRectifier, list_images, load_model, predict_camera, predict_images
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
 log = logging.getLogger(__name__)
 
-HELP = "predict disparity and metric depth of single images (a file, a folder or a camera)"
 DESCRIPTION = (
     "Runs only the inference graph of a checkpoint (encoder + decoder 3 of the multi model, or\n"
     "the single model's decoder) on each image and writes, per image STEM, into --out:\n"
@@ -59,8 +59,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.predict import RawImageRectifier, list_images, load_model, predict_camera, predict_images
-
     if (args.input is None) == (args.camera is None):
         raise UsageError("give an IMAGE or FOLDER, or --camera N (one of them)")
     if args.frames < 1:

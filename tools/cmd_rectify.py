@@ -6,9 +6,11 @@ import argparse
 import json
 import logging
 
+from mbrig.calibrate.errors import CalibrationError
+from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
+from mbrig.formats.errors import BoardSpecError
 from mbrig.tools import args as args_mod
 
-HELP = "rectify a session's scenes into rectified/NNNN/{L,R1,R2}.png (or --check the rectification)"
 DESCRIPTION = (
     "Remaps every completed scene with the rig's common rectification (x-axis along the stage "
     "axis, one K_rect, per-view rotation compensation, mirrored when the stage moves the camera "
@@ -41,10 +43,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.errors import CalibrationError
-    from mbrig.formats.errors import BoardSpecError
-    from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
-
     args_mod.check_workers(args)
     if args.check:
         try:

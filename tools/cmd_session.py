@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from mbrig.errors import UsageError
 from mbrig.formats.session import SessionFolder
 from mbrig.tools import args as args_mod
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
-HELP = "verify or summarise a capture session folder (check, info)"
 DESCRIPTION = (
     "A session folder holds session.json, journal.jsonl (the only record of what is complete), "
     "scenes/NNNN/pos{k}.png with meta.json, and the calibration captures under calib/. "
@@ -48,8 +48,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.errors import UsageError
-
     action = getattr(args, "session_cmd", None)
     if action is None:
         raise UsageError("name an action: mbrig session check SESSION | mbrig session info SESSION")

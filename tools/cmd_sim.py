@@ -8,18 +8,25 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import numpy as np
 
 from mbrig.errors import UsageError
+from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy
+from mbrig.formats.board import load_board_spec
+from mbrig.sim.scene.model import Realism
+from mbrig.sim.scene.presets import PRESETS, make_scene
+from mbrig.sim.scene.render import render
+from mbrig.sim.scene.scene_json import load_scene, save_scene
+from mbrig.sim.stats import PAIRS, preset_stats, virtual_set_stats
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
 if TYPE_CHECKING:
     from mbrig.sim.stats import SetStats
 
 log = logging.getLogger(__name__)
 
-HELP = "virtual rig: write a scene (preset + seed), render one with exact depth, or a preset's occlusion statistics"
 DESCRIPTION = (
     "The virtual rig renders 3D scenes with exact ground-truth depth from wherever the simulated "
     "stage put the camera. `sim scene` writes a scene JSON from a preset (small-objects, cluttered, "
@@ -40,8 +47,6 @@ examples:
 
 
 def _add_scene(sub: argparse._SubParsersAction) -> None:
-    from mbrig.sim.scene.presets import PRESETS
-
     p = sub.add_parser(
         "scene",
         help="write a scene JSON from a preset and a seed",
@@ -128,9 +133,6 @@ def _check_size(args: argparse.Namespace) -> tuple[int, int] | None:
 
 
 def _run_scene(args: argparse.Namespace) -> int:
-    from mbrig.sim.scene.presets import make_scene
-    from mbrig.sim.scene.model import Realism, save_scene
-
     overrides: dict[str, object] = {}
     size = _check_size(args)
     if size:
@@ -142,7 +144,6 @@ def _run_scene(args: argparse.Namespace) -> int:
     if args.board:
         if args.preset != "charuco":
             raise UsageError("--board applies to --preset charuco only")
-        from mbrig.formats.board import load_board_spec
 
         overrides["board"] = load_board_spec(args.board)
     scene = make_scene(args.preset, seed=args.seed, **overrides)
@@ -154,7 +155,6 @@ def _run_scene(args: argparse.Namespace) -> int:
 
 def _depth_picture(depth: np.ndarray) -> np.ndarray:
     """A BGR picture of a depth map (inverse depth, turbo colours)."""
-    import cv2
 
     inv = 1.0 / np.maximum(depth, 1e-6)
     lo, hi = np.percentile(inv, 1), np.percentile(inv, 99.5)
@@ -163,10 +163,6 @@ def _depth_picture(depth: np.ndarray) -> np.ndarray:
 
 
 def _run_render(args: argparse.Namespace) -> int:
-    from mbrig.sim.scene.render import render
-    from mbrig.sim.scene.model import load_scene
-    from mbrig.fileio import atomic_write_image, atomic_write_npy
-
     scene = load_scene(args.scene)
     size = _check_size(args)
     if size:
@@ -195,7 +191,6 @@ def _run_render(args: argparse.Namespace) -> int:
 
 def _stats_request(args: argparse.Namespace) -> tuple[str, int, tuple[int, int]]:
     """The preset, scene count and size asked for, checked: one line for each mistake."""
-    from mbrig.sim.scene.presets import PRESETS
 
     preset = args.preset or "small-objects"
     if preset not in PRESETS:
@@ -211,7 +206,6 @@ def _stats_request(args: argparse.Namespace) -> tuple[str, int, tuple[int, int]]
 
 def _print_stats(stats: "SetStats") -> None:
     """The table: per pair occlusion and disparity, then the depth histogram."""
-    from mbrig.sim.stats import PAIRS
 
     w, h = stats.size
     seeds = f"seeds {stats.seeds[0]}-{stats.seeds[-1]}" if len(stats.seeds) > 1 else f"seed {stats.seeds[0]}"
@@ -234,9 +228,6 @@ def _print_stats(stats: "SetStats") -> None:
 
 
 def _run_stats(args: argparse.Namespace) -> int:
-    from mbrig.fileio import atomic_write_json
-    from mbrig.sim.stats import PAIRS, preset_stats, virtual_set_stats
-
     if args.set:
         if args.preset or args.scenes is not None or args.width is not None or args.height is not None or args.positions_mm:
             raise UsageError("--set takes its preset, scenes, size and positions from the folder: leave out "

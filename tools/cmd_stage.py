@@ -9,7 +9,12 @@ import sys
 import threading
 from typing import TYPE_CHECKING
 
+from mbrig.capture import zaber_flags as zf
+from mbrig.capture.zaber import ZaberStage, fmt_mm
+from mbrig.capture.zaber_nvstate import restore_on_port
+from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
 from mbrig.errors import UsageError
+from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
 from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
@@ -17,9 +22,8 @@ if TYPE_CHECKING:
     from mbrig.capture.zaber_profile import StageProfile
     from mbrig.sim.zaber.simulator import ZaberSimulator
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
-HELP = "drive the Zaber stage (info, home, move, pos, stop) or run a simulated one"
 DESCRIPTION = (
     "Drive one axis of a Zaber ASCII stage over a serial port, a pty or socket://HOST:PORT, or run "
     "a simulated Zaber stage that speaks the same protocol. Moves are checked against the device "
@@ -127,8 +131,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _drive(args: argparse.Namespace) -> int:
-    from mbrig.capture.zaber import ZaberStage
-
     if args.stage_action == "restore-settings":
         return _restore_settings(args)
     stage = ZaberStage(args.port, profile=_profile(args), soft_limits_mm=args_mod.soft_limits(args, args_mod.rig_config(args)),
@@ -142,7 +144,6 @@ def _drive(args: argparse.Namespace) -> int:
 
 def _restore_settings(args: argparse.Namespace) -> int:
     """Put back the knob and checksum settings that mbrig's records say an mbrig changed."""
-    from mbrig.capture.zaber_nvstate import restore_on_port
 
     args_mod.require_positive("--reply-timeout", args.reply_timeout)
     serial, done = restore_on_port(args.port, device=args.device, reply_timeout_s=args.reply_timeout)
@@ -153,7 +154,6 @@ def _restore_settings(args: argparse.Namespace) -> int:
 
 def _profile(args: argparse.Namespace) -> "StageProfile | None":
     """The profile named by --profile and/or --microstep-mm (None: from the device ID)."""
-    from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
 
     for flag, value in (("--reply-timeout", args.reply_timeout), ("--time-scale", args.time_scale)):
         args_mod.require_positive(flag, value)
@@ -172,9 +172,6 @@ def _profile(args: argparse.Namespace) -> "StageProfile | None":
 
 
 def _act(stage: "ZaberStage", args: argparse.Namespace) -> None:
-    from mbrig.capture import zaber_flags as zf
-    from mbrig.capture.zaber import fmt_mm
-
     action = args.stage_action
     if action == "info":
         _info(stage, args)
@@ -207,8 +204,6 @@ def _act(stage: "ZaberStage", args: argparse.Namespace) -> None:
 
 
 def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
-    from mbrig.capture import zaber_flags as zf
-
     ident, lim = stage.identity, stage.limits
     print(f"port        {args.port}")
     print(f"device      {ident.name}: device id {ident.device_id} (`{ident.extra.get('id_setting', '?')}`)   "
@@ -236,9 +231,6 @@ def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from mbrig.capture.zaber_profile import A_LSQ600D
-    from mbrig.sim.zaber.simulator import FaultConfig, ZaberSimulator
-
     try:
         faults = FaultConfig.parse(args.faults, persistent=args.persistent, delay_s=args.delay_s)
         profile = A_LSQ600D if args.lead_mm is None else A_LSQ600D.with_lead(args.lead_mm)

@@ -16,8 +16,12 @@ from mbrig.errors import UsageError
 from mbrig.tools import args as args_mod
 from mbrig.tools.args import image_size_arg
 from mbrig.tools.recipe_flags import add_switches
+from mbrig.train import data as D
+from mbrig.train.config import ENCODERS, MODEL_KINDS, PAIRS
+from mbrig.train.recipe import recipe_by_name
+from mbrig.train.train_config import TrainConfig
+from mbrig.train.trainer import config_for_data, existing_run_files, resume, train
 
-HELP = "train the multi-baseline depth network (or a single-baseline baseline) on rectified sessions"
 DESCRIPTION = """\
 Trains on one or more rectified SESSION folders (SESSION/rectified/NNNN/{L,R1,R2}.png, written by
 `mbrig rectify`). The network sees only L; --model multi is the paper's three-decoder network
@@ -48,7 +52,7 @@ examples:
   torchrun --nproc-per-node 4 --no-python mbrig train --data lab/session1 --amp --out runs/multi4
 """
 
-__all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run", "default_workers"]
+__all__ = ["DESCRIPTION", "EPILOG", "register", "run", "default_workers"]
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +72,6 @@ def default_workers() -> int:
 def _field_default(path: str) -> Any:
     """The default of the TrainConfig field at ``path`` ("optim.batch_size"): the dataclasses hold
     the only defaults."""
-    from mbrig.train.train_config import TrainConfig
 
     value: Any = TrainConfig()
     for part in path.split("."):
@@ -96,8 +99,6 @@ def _pair_fields(first: str, second: str) -> Callable[[Any], dict[str, Any]]:
 
 
 def _recipe_field(name: str) -> dict[str, Any]:
-    from mbrig.train.recipe import recipe_by_name
-
     return {"recipe": recipe_by_name(name)}
 
 
@@ -121,8 +122,6 @@ def _config_flag(parser: argparse.ArgumentParser, flag: str, fields: str | Calla
 
 
 def register(parser: argparse.ArgumentParser) -> None:
-    from mbrig.train.config import ENCODERS, MODEL_KINDS, PAIRS
-
     parser.set_defaults(_config_fields={})
     flag = functools.partial(_config_flag, parser)
     parser.add_argument("--data", nargs="+", metavar="SESSION", help="rectified session folder(s)")
@@ -225,8 +224,6 @@ def _replace_fields(config: Any, values: dict[str, Any]) -> Any:
 def _build_config(args: argparse.Namespace, rig: Any = None):
     """The TrainConfig of the flags given (the dataclasses' defaults elsewhere; workers default to
     :func:`default_workers`) and the sessions' rig (``rig``: read once by the caller)."""
-    from mbrig.train.train_config import TrainConfig
-    from mbrig.train.trainer import config_for_data
 
     values = _given_fields(args)
     values.setdefault("data.workers", default_workers())
@@ -246,7 +243,6 @@ def _build_config(args: argparse.Namespace, rig: Any = None):
 def _read_rig(data_dirs: Sequence[str]) -> Any:
     """The sessions' combined rig, read once for the config and the trainer (None: a session
     folder is missing; :func:`config_for_data` then says which)."""
-    from mbrig.train import data as D
 
     if not all(Path(d).is_dir() for d in data_dirs):
         return None
@@ -254,8 +250,6 @@ def _read_rig(data_dirs: Sequence[str]) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.trainer import existing_run_files, resume, train
-
     progress = args_mod.show_progress(args)
     if args.resume:
         extra = [f"--{n.replace('_', '-')}" for n in (*args._config_fields, *_RUN_ARGS)

@@ -29,10 +29,32 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mbrig.formats.run import SPLIT_FILE
+import numpy as np
+
+from mbrig.calibrate.pipeline import run_check, run_intrinsics, run_rectify, run_stage
+from mbrig.capture.camera import CameraSettings
+from mbrig.capture.pipeline import INTRINSICS_POSITIONS_MM, capture_intrinsics, capture_scenes, capture_stage
+from mbrig.capture.plan import CapturePlan, parse_positions
 from mbrig.errors import MbrigError, UsageError
+from mbrig.fileio import atomic_write_image, atomic_write_json
+from mbrig.formats.board import DEFAULT_BOARD, save_board_spec
 from mbrig.formats.rigfile import RIG_FILE
-from mbrig.tools.depth_experiment import MODELS_ALL, ModelSpec, TrainBudget, TrainedRun
+from mbrig.formats.run import SPLIT_FILE
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.rig import SimRigConfig, open_sim_rig
+from mbrig.tools.demo_report import write_report
+from mbrig.tools.depth_experiment import (
+    MODELS_ALL,
+    ModelSpec,
+    TrainBudget,
+    TrainedRun,
+    evaluate_test_split,
+    full_range_comparison,
+    prior_comparison,
+    train_models,
+    write_split_file,
+)
+from mbrig.train.data import discover_scenes
 
 __all__ = ["DemoConfig", "StepRecord", "DemoResult", "run_demo", "prepare_out", "eval_line", "STEPS", "MARKER"]
 
@@ -161,9 +183,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 1. board
     def step_board(self, rec: StepRecord) -> None:
-        from mbrig.formats.board import DEFAULT_BOARD, save_board_spec
-        from mbrig.fileio import atomic_write_image
-
         self.board = DEFAULT_BOARD
         self.session.mkdir(parents=True, exist_ok=True)
         spec = save_board_spec(self.board, self.session / "board.toml")
@@ -179,12 +198,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 2. capture
     def step_capture(self, rec: StepRecord) -> None:
-        from mbrig.capture.camera import CameraSettings
-        from mbrig.capture.pipeline import INTRINSICS_POSITIONS_MM, capture_intrinsics, capture_scenes, capture_stage
-        from mbrig.capture.plan import CapturePlan, parse_positions
-        from mbrig.formats.session import SessionFolder
-        from mbrig.sim.rig import SimRigConfig, open_sim_rig
-
         cfg, say = self.cfg, self.say
         folder = SessionFolder(self.session)
         settings = CameraSettings(width=cfg.width, height=cfg.height, fourcc="MJPG", fps=30.0, auto_exposure=False,
@@ -241,9 +254,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 3. intrinsics
     def step_intrinsics(self, rec: StepRecord) -> None:
-        from mbrig.calibrate.pipeline import run_intrinsics
-        from mbrig.formats.session import SessionFolder
-
         images = SessionFolder(self.session).intrinsics_images()
         result, rig, verdicts = run_intrinsics(images, self.board, self.session, progress=False, virtual=True)
         K = result.K
@@ -266,10 +276,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 4. stage
     def step_stage(self, rec: StepRecord) -> None:
-        import numpy as np
-
-        from mbrig.calibrate.pipeline import run_stage
-
         stage, rig = run_stage(self.session, self.board, plan_mm=self.cfg.positions_mm, progress=False)
         axis = np.asarray(stage.axis_cam, dtype=float)
         rec.lines.append(f"stage axis in the camera frame {', '.join(f'{a:+.5f}' for a in axis)}; scale "
@@ -295,8 +301,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 5. rectify
     def step_rectify(self, rec: StepRecord) -> None:
-        from mbrig.calibrate.pipeline import run_rectify
-
         summary = run_rectify(self.session, progress=False)
         rec.lines.append(f"rectified {summary['done']} scene(s) into {summary['out']} (L, R1, R2 and depth.png in mm)")
         self.say("  " + rec.lines[-1])
@@ -304,8 +308,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 6. check
     def step_check(self, rec: StepRecord) -> None:
-        from mbrig.calibrate.pipeline import run_check
-
         report = run_check(self.session, board=self.board, max_scenes=3)
         cv = report.get("calibration_views")
         if cv:
@@ -321,9 +323,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 7. train
     def step_train(self, rec: StepRecord) -> None:
-        from mbrig.tools.depth_experiment import train_models, write_split_file
-        from mbrig.train.data import discover_scenes
-
         ids = [s.scene_id for s in discover_scenes(self.session)]
         train_ids, test_ids = write_split_file(self.split_file, ids, self.cfg.test_scenes)
         budget = self.cfg.budget
@@ -344,8 +343,6 @@ class _Demo:
 
     # ------------------------------------------------------------------ 8. eval
     def step_eval(self, rec: StepRecord) -> None:
-        from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison, prior_comparison
-
         outcome = evaluate_test_split(self.trained, [self.session], self.split_file, self.eval_dir, ranges="small-objects",
                                 pp=self.cfg.pp, figure_scenes=self.cfg.figure_scenes, device=self.cfg.budget.device,
                                 title="Demo evaluation", references=True)
@@ -414,11 +411,9 @@ def _run_step(demo: _Demo, rec: StepRecord, records: dict[str, StepRecord]) -> N
 
 def run_demo(cfg: DemoConfig, out: str | Path, say: Say = print) -> DemoResult:
     """Run every step into ``out`` and write ``out/report.md``; returns what each step did."""
-    from mbrig.tools.demo_report import write_report
 
     out = Path(out)
     prepare_out(out)
-    from mbrig.fileio import atomic_write_json
 
     atomic_write_json(out / MARKER, {"status": "running", "quick": cfg.quick})
     demo = _Demo(cfg, out, say)

@@ -27,9 +27,16 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from mbrig.formats.run import CONFIG_FILE, LAST_FILE
 from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_bytes, atomic_write_json, atomic_write_text
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE
+from mbrig.tools.depth_experiment import TrainedRun
+from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
+from mbrig.train.evaluate import evaluate_models
+from mbrig.train.metrics import METRIC_NAMES
+from mbrig.train.predict import load_model
+from mbrig.train.train_config import TrainConfig
+from mbrig.train.trainer import prepare_run, resume, train
 
 __all__ = ["CURVES_JSON", "curve_steps", "extend_run", "run_epochs", "train_with_curve", "load_points",
            "write_curves", "EXTENSION_NOTE"]
@@ -59,7 +66,6 @@ def curve_steps(total_steps: int, n: int = 7) -> list[int]:
 
 def run_epochs(run_dir: Path) -> tuple[int, int, int] | None:
     """(epochs of the config, step, total steps) of the run's last.pt, or None without one."""
-    from mbrig.train.checkpoint import read_checkpoint
 
     last = Path(run_dir) / LAST_FILE
     if not last.is_file():
@@ -73,8 +79,6 @@ def extend_run(run_dir: Path, epochs: int) -> bool:
 
     The scheduler's state is left as it is: its step schedule keeps the total steps the run
     started with (see the module doc). Fewer epochs than the run's is a UsageError."""
-    from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
-    from mbrig.train.train_config import TrainConfig
 
     last = Path(run_dir) / LAST_FILE
     ckpt = read_checkpoint(last)
@@ -100,9 +104,6 @@ def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
                  device: str) -> tuple[dict[str, dict[str, float]], list[list[Any]]]:
     """({range label: metrics}, per-scene rows) of the model in ``run_dir/last.pt`` on ``scenes``
     (plain rows); a per-scene row is ``[scene, range label, *METRIC_NAMES, n_pixels]``."""
-    from mbrig.train.evaluate import evaluate_models
-    from mbrig.train.metrics import METRIC_NAMES
-    from mbrig.train.predict import load_model
 
     model = load_model(Path(run_dir) / LAST_FILE, device=device)
     res = evaluate_models([model], scenes, ranges, figure_scenes=0)
@@ -112,8 +113,6 @@ def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
 
 
 def _images_seen(run_dir: Path) -> int:
-    from mbrig.train.checkpoint import read_checkpoint
-
     last = Path(run_dir) / LAST_FILE
     return int(read_checkpoint(last).get("images_seen", 0)) if last.is_file() else 0
 
@@ -136,14 +135,11 @@ def train_with_curve(spec: Any, cfg: Any, sessions: Sequence[Path], split_file: 
     ``scenes`` (the validation split; ``split_name`` says which in the output); ``points`` (this model's curve) grows in place and ``save()`` is called after
     each point. Returns the :class:`~mbrig.tools.depth_experiment.TrainedRun`; raises
     KeyboardInterrupt after saving when the training was interrupted."""
-    from mbrig.tools.depth_experiment import TrainedRun
-    from mbrig.train.trainer import resume, train
 
     have = run_epochs(run_dir)
     step = have[1] if have else 0
     total = have[2] if have else None
     if total is None:
-        from mbrig.train.trainer import prepare_run
 
         total = prepare_run(cfg, [str(s) for s in sessions], split_file=split_file).total_steps
     done = {int(p["step"]) for p in points}
@@ -181,8 +177,6 @@ def train_with_curve(spec: Any, cfg: Any, sessions: Sequence[Path], split_file: 
 
 
 def _csv(curves: dict[str, list[dict[str, Any]]], refs: dict[str, dict[str, dict[str, float]]]) -> str:
-    from mbrig.train.metrics import METRIC_NAMES
-
     head = ["method", "kind", "step", "images_seen", "range", *METRIC_NAMES, "n_images"]
     lines = [",".join(head)]
     for name, pts in curves.items():
@@ -199,7 +193,6 @@ def _csv(curves: dict[str, list[dict[str, Any]]], refs: dict[str, dict[str, dict
 
 def _scenes_csv(curves: dict[str, list[dict[str, Any]]]) -> str:
     """The curve points' per-scene rows: method, step, images_seen, scene, range, metrics, n_pixels."""
-    from mbrig.train.metrics import METRIC_NAMES
 
     lines = [",".join(["method", "step", "images_seen", "scene", "range", *METRIC_NAMES, "n_pixels"])]
     for name, pts in curves.items():

@@ -13,6 +13,7 @@ same number of images seen; the summary records what each one actually saw.
 from __future__ import annotations
 
 import dataclasses
+import io
 import logging
 import math
 import time
@@ -21,7 +22,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from tqdm import tqdm
+
+from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_bytes, atomic_write_json
+from mbrig.tools.cmd_eval import pick_device
+from mbrig.tools.recipe_flags import recipe_with_switches, switches_text
+from mbrig.train import eval_report
+from mbrig.train.config import ModelConfig
+from mbrig.train.evaluate import METRIC_HEADERS
+from mbrig.train.metrics import parse_ranges
+from mbrig.train.predict import load_model
+from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
+from mbrig.train.trainer import config_for_data, train
 
 __all__ = [
     "ModelSpec",
@@ -68,8 +81,6 @@ SUPERVISED = ModelSpec("supervised")
 
 
 def _recipe_text(name: str, switches: Sequence[tuple[str, Any]]) -> str:
-    from mbrig.tools.recipe_flags import switches_text
-
     return " ".join(filter(None, (name, switches_text(switches))))
 
 
@@ -191,7 +202,6 @@ def write_three_way_split(path: str | Path, scene_ids: Sequence[str], n_val: int
     (train, val, test); train and test keep at least one scene each, val may be empty."""
     ids = sorted(scene_ids)
     if len(ids) < 2:
-        from mbrig.errors import UsageError
 
         raise UsageError(f"{len(ids)} scene(s): the comparison needs at least 2 (train and test)")
     n_test = min(max(1, int(n_test)), len(ids) - 1)
@@ -203,11 +213,6 @@ def write_three_way_split(path: str | Path, scene_ids: Sequence[str], n_val: int
 
 
 def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]):
-    from mbrig.train.config import ModelConfig
-    from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-    from mbrig.tools.recipe_flags import recipe_with_switches
-    from mbrig.train.trainer import config_for_data
-
     cfg = TrainConfig(
         model=ModelConfig(kind=spec.kind, pair=spec.pair, encoder=budget.encoder),
         data=DataConfig(height=budget.height, width=budget.width, workers=budget.workers, val_fraction=0.0,
@@ -222,7 +227,6 @@ def _train_config(spec: ModelSpec, budget: TrainBudget, sessions: Sequence[Path]
 def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequence[str | Path], split_file: Path,
                  runs_dir: Path, *, say: Say = print, progress: bool = False) -> list[TrainedRun]:
     """Train each model in turn with the same budget; returns what each run did."""
-    from mbrig.train.trainer import train
 
     sessions = [Path(s) for s in sessions]
     out: list[TrainedRun] = []
@@ -247,10 +251,6 @@ def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Pat
     """Evaluate the runs on the test scenes of ``split_file`` (:func:`mbrig.train.eval_report.evaluate_runs`:
     eval.md, eval.csv, qualitative.png), plus metrics_table.png, in ``out_dir``; ``progress``: a bar over
     the scenes; ``references``: True or the fitted priors (:mod:`mbrig.train.references`) add their rows."""
-    from mbrig.tools.cmd_eval import pick_device
-    from mbrig.train import eval_report
-    from mbrig.train.metrics import parse_ranges
-    from mbrig.train.predict import load_model
 
     device = pick_device(device)
     out_dir = Path(out_dir)
@@ -267,8 +267,6 @@ def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Pat
 
 
 def _scene_bar(it):
-    from tqdm import tqdm
-
     return tqdm(it, desc="eval", unit="scene", leave=False)
 
 
@@ -320,14 +318,11 @@ def prior_comparison(result: Any) -> dict[str, Any] | None:
 
 def metrics_table_png(result: Any, path: str | Path, title: str = "Evaluation") -> Path:
     """The table as a picture (one block per range), written atomically."""
-    import io
 
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
-
-    from mbrig.train.evaluate import METRIC_HEADERS
 
     names = list(METRIC_HEADERS)
     cells = []

@@ -12,6 +12,9 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from mbrig.train.config import ConfigError
+from mbrig.train.recipe import LR_DECAYS, recipe_by_name
+
 __all__ = ["RecipeSwitch", "SWITCHES", "on_off", "lr_decay", "add_switches", "given_switches", "recipe_with_switches",
            "switches_text"]
 
@@ -25,7 +28,6 @@ def on_off(text: str) -> bool:
 
 def lr_decay(text: str) -> str:
     """``step`` / ``cosine`` (an argparse type)."""
-    from mbrig.train.recipe import LR_DECAYS
 
     if text not in LR_DECAYS:
         raise argparse.ArgumentTypeError(f"{text!r}: give {' or '.join(LR_DECAYS)}")
@@ -93,12 +95,10 @@ def given_switches(args: argparse.Namespace) -> dict[str, Any]:
 def recipe_with_switches(name: str, switches: Mapping[str, Any] | Iterable[tuple[str, Any]] = ()) -> Any:
     """The recipe ``name`` (paper / fast) with ``switches`` set on it; raises ConfigError for a field
     that is not a switch or a value the Recipe refuses."""
-    from mbrig.train.recipe import recipe_by_name
 
     values = dict(switches)
     unknown = sorted(set(values) - set(_BY_FIELD))
     if unknown:
-        from mbrig.train.config import ConfigError
 
         raise ConfigError(f"recipe switch(es) {', '.join(unknown)} unknown; use {', '.join(_BY_FIELD)}")
     return dataclasses.replace(recipe_by_name(name), **values) if values else recipe_by_name(name)

@@ -42,9 +42,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from mbrig.formats.run import LAST_FILE, MODEL_FILE
+from mbrig import __version__
 from mbrig.fileio import atomic_write_bytes
+from mbrig.formats.run import LAST_FILE, MODEL_FILE
 from mbrig.train.errors import CheckpointError
+from mbrig.train.models import build_model
+from mbrig.train.train_config import TrainConfig
 
 __all__ = [
     "FORMAT",
@@ -117,8 +120,6 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> Pa
 
 
 def _mbrig_version() -> str:
-    from mbrig import __version__
-
     return str(__version__)
 
 
@@ -196,8 +197,6 @@ def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.devi
     "weights": "full", or "inference" for a model.pt without the training-only decoders (then
     ``model.infer`` works and ``model(L)``, which needs decoders 1 and 2, raises CheckpointError).
     """
-    from mbrig.train.models import build_model
-    from mbrig.train.train_config import TrainConfig
 
     ckpt = read_checkpoint(path, map_location)
     cfg = TrainConfig.from_dict(ckpt["config"])

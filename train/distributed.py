@@ -9,6 +9,7 @@ and nothing is initialised. Rank 0 ("main") logs and writes checkpoints.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import logging
 import os
 from collections.abc import Iterator
@@ -89,7 +90,6 @@ def distributed_context(device_preference: str = "auto", timeout_s: float = 600.
     if device.type == "cuda":
         torch.cuda.set_device(device)
     backend = "nccl" if device.type == "cuda" else "gloo"
-    import datetime
 
     started_here = not dist.is_initialized()
     if started_here:

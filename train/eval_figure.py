@@ -9,6 +9,7 @@ bright) taken from the ground truth, so models compare at a glance.
 
 from __future__ import annotations
 
+import io
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,7 +88,6 @@ def _inv(depth: np.ndarray) -> np.ndarray:
 def write_figure(samples: Sequence[FigureSample], model_labels: Sequence[str], path: str | Path,
                  dpi: int = 100) -> Path:
     """Render the figure to ``path`` (PNG or PDF by extension), atomically."""
-    import io
 
     import matplotlib
 

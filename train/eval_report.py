@@ -15,10 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mbrig.fileio import atomic_write_text
 from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
-from mbrig.fileio import atomic_write_text
 from mbrig.train.errors import DatasetError
+from mbrig.train.eval_figure import write_figure
 from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv, write_scene_csv
 from mbrig.train.metrics import DepthRange, ranges_for_preset
 from mbrig.train.predict import LoadedModel, load_model
@@ -109,7 +110,6 @@ def evaluate_runs(
     ``title`` heads eval.md. ``references``: True adds the prior rows (:mod:`mbrig.train.references`)
     fitted on the TRAINING split of the same split (:func:`fit_references`); or the fitted priors.
     """
-    from mbrig.train.eval_figure import write_figure
 
     if not runs:
         raise DatasetError("no run to evaluate")

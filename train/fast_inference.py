@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from mbrig.train.errors import TrainError
+from mbrig.train.models import InferenceNet
 from mbrig.train.networks import DISP_LEVELS, DisparityDecoder, ResNet18Encoder, VGGEncoder, check_image_input
 
 __all__ = [
@@ -439,7 +440,6 @@ def fast_inference_net(net: nn.Module) -> FastInferenceNet:
 
     The result is in eval mode (BatchNorm folded with the running statistics) and channels-last.
     """
-    from mbrig.train.models import InferenceNet
 
     if not isinstance(net, InferenceNet):
         raise TypeError(f"fast_inference_net needs an InferenceNet, got {type(net).__name__}")

@@ -46,6 +46,7 @@ from torch import Tensor, nn
 
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_inference import interleave_phases, subpixel_upconv_weight
+from mbrig.train.losses import coarse_pyramid, compute_loss, mean_of_losses
 from mbrig.train.networks import DisparityDecoder
 from mbrig.train.recipe import Recipe, upsample_disp
 from mbrig.train.ssim import ssim_dissimilarity_fused
@@ -204,7 +205,6 @@ def _coarse(pyramids: Sequence[list[Tensor]], disps: Sequence[list[Tensor]], n: 
     """The recipe's ``coarse_scales``: the views' and the disparities' coarsest level (``n - 1``),
     area-resized together (views in one call, disparities in another) to the ``count`` levels
     below it: per level, (views, disparities). Raises ValueError when a level is under 2 px."""
-    from mbrig.train.losses import coarse_pyramid
 
     views = coarse_pyramid(torch.cat([p[n - 1] for p in pyramids]), n - 1, count)
     ds = coarse_pyramid(torch.cat([d[n - 1] for d in disps]), n - 1, count)
@@ -274,7 +274,6 @@ def fast_compute_loss(model_cfg: ModelConfig, loss_cfg: LossConfig, out: Mapping
     if not supports(loss_cfg, rec):
         raise ValueError("the fast loss does not compute this loss config or recipe; use compute_loss")
     if rec.mix_per_scale:
-        from mbrig.train.losses import mean_of_losses
 
         return mean_of_losses([fast_compute_loss(model_cfg, loss_cfg, out, batch, r) for r in rec.without_mix()])
     fn = _multi if model_cfg.kind == "multi" else _single
@@ -297,7 +296,6 @@ def training_loss(graph: str, net: nn.Module, model_cfg: ModelConfig, loss_cfg: 
     with torch.autocast(left.device.type, enabled=amp):
         outputs = net(left) if graph == "plain" else model_forward(net, left)
     if graph == "plain" or not supports(loss_cfg, recipe) or model_cfg.kind == "supervised":
-        from mbrig.train.losses import compute_loss  # the supervised oracle's loss: train/supervised.py
 
         return compute_loss(model_cfg, loss_cfg, outputs, batch, recipe=recipe)
     return fast_compute_loss(model_cfg, loss_cfg, outputs, batch, recipe)

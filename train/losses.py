@@ -36,6 +36,7 @@ from torch import Tensor
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.recipe import Recipe, presmooth, upsample_disp
 from mbrig.train.ssim import ssim_dissimilarity
+from mbrig.train.supervised import supervised_loss
 from mbrig.train.warp import occlusion_mask, reconstruct_left, reconstruct_right
 
 __all__ = [
@@ -193,7 +194,6 @@ def compute_loss(
     SUPERVISED_LOG_KEYS.
     """
     if model_cfg.kind == "supervised":  # the oracle reference: ground-truth disparity, no photometric term
-        from mbrig.train.supervised import supervised_loss
 
         return supervised_loss(model_cfg, loss_cfg, out, batch)
     rec = recipe if recipe is not None else Recipe()

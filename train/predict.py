@@ -28,14 +28,19 @@ import numpy as np
 import torch
 from torch import nn
 
-from mbrig.fileio import atomic_write_image, atomic_write_npy
-from mbrig.imagesize import ImageSize
+from mbrig.fileio import atomic_write_image, atomic_write_npy, refuse_links_out
 from mbrig.formats.rectified import encode_depth_mm
+from mbrig.imagesize import ImageSize
+from mbrig.train.checkpoint import load_checkpoint, read_checkpoint, resolve_checkpoint
 from mbrig.train.data import read_rgb
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError
+from mbrig.train.fast_inference import fast_inference_net
 from mbrig.train.geometry import RigGeometry, baseline_mm_for_model, geometry_from_rig_dict, pair_for_model
+from mbrig.train.models import InferenceNet
+from mbrig.train.networks import DisparityDecoder, build_encoder
 from mbrig.train.postprocess import infer_with_pp
 from mbrig.train.raw_rectify import RawImageRectifier
+from mbrig.train.train_config import TrainConfig
 
 __all__ = [
     "LoadedModel",
@@ -121,8 +126,6 @@ def build_inference_net(model_cfg: Any, state_dict: Mapping[str, torch.Tensor]) 
     Returns the ``InferenceNet``: (B,3,H,W) -> (B,1,H,W) disp_frac. Raises KeyError/RuntimeError
     when the weights do not fit.
     """
-    from mbrig.train.models import InferenceNet
-    from mbrig.train.networks import DisparityDecoder, build_encoder
 
     encoder = build_encoder(model_cfg.encoder)
     if model_cfg.kind == "multi":
@@ -150,7 +153,6 @@ def as_graph(loaded: LoadedModel, graph: str) -> LoadedModel:
         return loaded
     if graph == "plain":
         raise TrainError("a fast graph cannot be turned back into the plain one; load the model again with graph='plain'")
-    from mbrig.train.fast_inference import fast_inference_net
 
     return replace(loaded, module=fast_inference_net(loaded.module.eval()), graph="fast")
 
@@ -165,8 +167,6 @@ def load_model(path: str | Path, device: str | torch.device = "cpu", label: str 
     ``"plain"``, see :func:`as_graph`.
     """
     _check_graph(graph)  # before reading the checkpoint
-    from mbrig.train.checkpoint import load_checkpoint, read_checkpoint, resolve_checkpoint
-    from mbrig.train.train_config import TrainConfig
 
     path = Path(path)
     if not path.exists():
@@ -318,7 +318,6 @@ def output_stems(images: Sequence[str | Path]) -> list[str]:
 def check_outputs(out_dir: str | Path, stems: Sequence[str], depth: bool, overwrite: bool = False) -> None:
     """Before anything is written: refuse an ``out_dir`` that is a file, a symbolic link leading
     out of it, and (unless ``overwrite``) an earlier prediction's file that would be replaced."""
-    from mbrig.fileio import refuse_links_out
 
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():

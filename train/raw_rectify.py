@@ -16,6 +16,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mbrig.calibrate.errors import CalibrationError
+from mbrig.calibrate.rectify import rectification_from_rig, view_maps
 from mbrig.formats.errors import RigFileError
 from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig, rig_from_dict
 from mbrig.formats.session import SessionFolder
@@ -62,8 +64,6 @@ class RawImageRectifier:
 
     def _calibrate_maps(self, rig: Rig) -> tuple[np.ndarray, np.ndarray, bool]:
         """The calibration package's own maps of view 0 (mirroring included)."""
-        from mbrig.calibrate.errors import CalibrationError
-        from mbrig.calibrate.rectify import rectification_from_rig, view_maps
 
         if rig.K is None or rig.size is None or rig.dist is None:
             raise DatasetError(f"{self.source}: needs K, dist and size to rectify the input; re-run `mbrig calibrate`")

@@ -48,12 +48,11 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:  # torch is imported where it is used: the config (and `mbrig --help`) does not need it
-    from torch import Tensor, nn
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
 
 from mbrig.train.config import ConfigError, DictConfig
 
@@ -151,7 +150,6 @@ def init_heads(model: nn.Module, recipe: Recipe, focal_frac: float | None, basel
                     ("multi", model.decoder_multi, wide)]
     else:
         decoders = [(cfg.pair, model.decoder, small if cfg.pair == "small" else wide)]
-    import torch
 
     capped: dict[tuple[float, float], list[str]] = {}
     with torch.no_grad():
@@ -211,8 +209,6 @@ class RecipeSchedule:
 
 def presmooth(img: Tensor, sigma_px: float) -> Tensor:
     """Separable Gaussian blur (sigma in px, radius 2 sigma, replicate padding) of (B,C,H,W)."""
-    import torch
-    import torch.nn.functional as F
 
     if sigma_px <= 0:
         return img
@@ -229,7 +225,6 @@ def presmooth(img: Tensor, sigma_px: float) -> Tensor:
 
 def upsample_disp(disp: Tensor, size: tuple[int, int]) -> Tensor:
     """A scale's disparity (a fraction of the width, so unchanged in value) at full resolution."""
-    import torch.nn.functional as F
 
     if tuple(disp.shape[-2:]) == tuple(size):
         return disp

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mbrig.train.data import read_depth_m
+
 __all__ = ["PRIOR_LABEL", "GT_SATURATED_M", "valid_depth", "weighted_median", "best_constant_depth", "per_pixel_median",
            "PriorReference", "fit_priors", "priors_from_scenes"]
 
@@ -148,7 +150,6 @@ def fit_priors(depths: Sequence[np.ndarray], source: str = "training split") -> 
 def priors_from_scenes(scenes: Sequence[object], source: str = "training split") -> list[PriorReference]:
     """:func:`fit_priors` on the ``depth.png`` of ``scenes`` (:class:`mbrig.train.data.SceneRef`;
     scenes without ground truth are skipped). Raises ValueError when none has any."""
-    from mbrig.train.data import read_depth_m
 
     depths = [read_depth_m(s.depth) for s in scenes if getattr(s, "depth", None) is not None]
     if not depths:

@@ -24,8 +24,10 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from mbrig.formats.run import LOG_FILE, VAL_LOG_FILE
 from mbrig.fileio import append_line_fsync, atomic_write_image, atomic_write_text
+from mbrig.formats.run import LOG_FILE, VAL_LOG_FILE
+from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS
+from mbrig.train.supervised import SUPERVISED_LOG_KEYS
 
 if TYPE_CHECKING:
     from mbrig.train.train_config import TrainConfig
@@ -150,9 +152,6 @@ class RunLogs:
     for data and the step time over its steps after the first (warm-up: workers, allocator)."""
 
     def __init__(self, out: Path | None, cfg: TrainConfig, is_main: bool = True) -> None:
-        from mbrig.train.losses import MULTI_LOG_KEYS, SINGLE_LOG_KEYS
-        from mbrig.train.supervised import SUPERVISED_LOG_KEYS
-
         keys = {"multi": MULTI_LOG_KEYS, "supervised": SUPERVISED_LOG_KEYS}.get(cfg.model.kind, SINGLE_LOG_KEYS)
         self.loss_keys: list[str] = list(keys)
         self.log_every = cfg.log_every_steps

@@ -24,6 +24,8 @@ from mbrig.formats.run import LAST_FILE
 from mbrig.train.checkpoint import capture_rng_state, inference_state_dict, restore_rng_state, save_checkpoint
 from mbrig.train.distributed import DistInfo, broadcast_flag
 from mbrig.train.errors import CheckpointError, TrainingDiverged
+from mbrig.train.models import build_model
+from mbrig.train.recipe import RecipeSchedule, init_heads
 from mbrig.train.train_config import TrainConfig, step_lr_factor
 
 __all__ = ["StepSchedule", "TrainState", "new_state", "checkpoint_payload", "save_state", "load_state"]
@@ -72,8 +74,6 @@ def new_state(cfg: TrainConfig, total_steps: int, device: torch.device, rig: Any
     when asked; its heads started where ``cfg.recipe`` says, from ``rig``'s focal length and
     baselines, a :class:`~mbrig.train.geometry.RigInfo`), Adam and the step schedule over
     ``total_steps`` (with the recipe's warm-up, rate multiplier and decay); AMP only on CUDA."""
-    from mbrig.train.models import build_model
-    from mbrig.train.recipe import RecipeSchedule, init_heads
 
     amp = cfg.amp and device.type == "cuda"
     torch.manual_seed(cfg.seed)

@@ -39,23 +39,31 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
 
-from mbrig.formats.run import CONFIG_FILE, LAST_FILE, LOG_FILE, MODEL_FILE, SPLIT_FILE, SUMMARY_FILE, VAL_LOG_FILE
 from mbrig.fileio import atomic_write_json, refuse_links_out, remove_stale_temps
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE, LOG_FILE, MODEL_FILE, SPLIT_FILE, SUMMARY_FILE, VAL_LOG_FILE
 from mbrig.formats.session import SessionFolder
+from mbrig.imagesize import ImageSize
 from mbrig.train import data as D
 from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
-from mbrig.imagesize import ImageSize
+from mbrig.train.fast_train import training_loss
+from mbrig.train.losses import compute_loss
 from mbrig.train.rig_heads import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
-from mbrig.train.run_folder import (RUN_FILES, check_last_is_the_runs, check_new_run, existing_run_files,
-                                    remove_run_files)
+from mbrig.train.run_folder import (
+    RUN_FILES,
+    check_last_is_the_runs,
+    check_new_run,
+    existing_run_files,
+    remove_run_files,
+)
 from mbrig.train.runlog import RunLogs, disparity_picture, truncate_csv_after_step
 from mbrig.train.train_config import TrainConfig
-from mbrig.train.train_state import (StepSchedule, TrainState, checkpoint_payload, load_state, new_state,
-                                     save_state)
+from mbrig.train.train_state import StepSchedule, TrainState, checkpoint_payload, load_state, new_state, save_state
 
 __all__ = ["RunSummary", "RunData", "RunLogs", "TrainState", "train", "resume", "prepare_run", "train_epoch",
            "train_step", "validate", "save_state", "load_state", "new_state", "checkpoint_payload",
@@ -205,7 +213,6 @@ def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], c
     """One optimiser step on ``batch`` (already on the device). Returns (loss averaged over the
     processes, the loss terms, whether any process asked to stop, the learning rate used); the
     counters of ``state`` are the caller's. Raises TrainingDiverged on a NaN/inf loss."""
-    from mbrig.train.fast_train import training_loss
 
     device = info.device
     # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
@@ -230,8 +237,6 @@ def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], c
 
 
 def _progress_bar(cfg: TrainConfig, state: TrainState, steps_per_epoch: int) -> Any:
-    from tqdm import tqdm
-
     return tqdm(total=steps_per_epoch, initial=state.step_in_epoch, unit="step",
                 desc=f"epoch {state.epoch + 1}/{cfg.optim.epochs}", dynamic_ncols=True)
 
@@ -302,7 +307,6 @@ def _checkpoint(out: Path | None, cfg: TrainConfig, state: TrainState, run: RunD
 def validate(net: torch.nn.Module, val_ds: D.TripletDataset, cfg: TrainConfig, info: DistInfo = _SINGLE) -> float:
     """Mean loss over the val split (sharded over processes, no augmentation); the model is left
     in training mode."""
-    from mbrig.train.losses import compute_loss
 
     model = _unwrap(net)
     model.eval()
@@ -317,7 +321,6 @@ def validate(net: torch.nn.Module, val_ds: D.TripletDataset, cfg: TrainConfig, i
         total += torch.stack([loss.detach().float() * len(batch["L"]), torch.tensor(float(len(batch["L"])), device=info.device)])
     model.train()
     if info.distributed:
-        import torch.distributed as dist
 
         dist.all_reduce(total)
     return float(total[0] / total[1]) if total[1] > 0 else float("nan")

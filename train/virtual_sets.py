@@ -23,17 +23,24 @@ import importlib
 import itertools
 import logging
 import math
+import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+import skimage.data
+from tqdm import tqdm
 
-from mbrig.formats.rigfile import Rig, save_rig
 from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm
+from mbrig.formats.rigfile import Rig, save_rig
 from mbrig.formats.session import SessionFolder
+from mbrig.sim.scene.presets import make_scene
+from mbrig.sim.scene.render import render
 from mbrig.train.errors import TrainError
 
 if TYPE_CHECKING:  # the virtual rig is optional at run time
@@ -78,7 +85,6 @@ def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], _Tr
     workers = render_workers(len(todo)) if workers is None else workers
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc=f"writing {out.name}", unit="scene")
     made = _made_in_workers(make, todo, workers) if workers > 1 and len(todo) > 1 else ((i, make(i)) for i in todo)
@@ -95,7 +101,6 @@ def _make_scenes(out: Path, n_scenes: int, start: int, make: Callable[[int], _Tr
 
 def _quiet_worker() -> None:
     """A render worker: Ctrl-C is for the parent (which stops the pool); one thread each."""
-    import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)
@@ -109,8 +114,6 @@ def _made_in_workers(make: Callable[[int], _Triplet], todo: Sequence[int], worke
     The processes are spawned, not forked: a child forked after OpenCV has run its thread pool
     hangs in its first OpenCV call. So, as with any spawned process, a script that calls this
     must guard its top-level code with ``if __name__ == "__main__":``."""
-    import multiprocessing
-    from concurrent.futures import Future, ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_quiet_worker)
     try:
@@ -142,7 +145,6 @@ def _virtual_triplet(preset: str, seed: int, size: tuple[int, int], positions_mm
     """Scene ``seed + i`` of ``preset`` with an ideal mount at ``size`` (width, height), rendered
     at ``positions_mm``: the three views (RGB) and the depth of the first (module level, so that
     a worker process can be handed it)."""
-    from mbrig.sim.scene.render import render
 
     scene = _virtual_scene(preset, seed + i, size)
     results = [render(scene, float(p)) for p in positions_mm]
@@ -151,7 +153,6 @@ def _virtual_triplet(preset: str, seed: int, size: tuple[int, int], positions_mm
 
 def _virtual_scene(preset: str, seed: int, size: tuple[int, int]) -> Scene:
     """Scene ``seed`` of ``preset`` with an ideal mount at ``size`` (width, height)."""
-    from mbrig.sim.scene.presets import make_scene
 
     width, height = size
     scene = make_scene(preset, seed=seed).with_ideal_mount()
@@ -203,7 +204,6 @@ _texture_cache: dict[str, np.ndarray] = {}
 
 def _source_texture(name: str) -> np.ndarray:
     if name not in _texture_cache:
-        import skimage.data
 
         img = np.asarray(getattr(skimage.data, name)())
         if img.ndim == 2:

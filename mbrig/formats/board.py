@@ -26,10 +26,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from mbrig.fileio import atomic_write_json, atomic_write_text, parse_toml_or_json
 from mbrig.formats.errors import BoardSpecError
-from mbrig.fileio import parse_toml_or_json
 
 __all__ = ["BoardSpec", "load_board_spec", "save_board_spec", "DEFAULT_BOARD", "MIN_SQUARES", "SQUARE_MM_RANGE", "MIN_MARKER_MM",
            "check_board_fields", "predefined_dictionaries"]
@@ -70,13 +71,10 @@ class BoardSpec:
         return self.squares_x * self.square_m, self.squares_y * self.square_m
 
     def cv_dictionary(self):
-        import cv2
-
         return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
 
     def cv_board(self):
         """The OpenCV ``CharucoBoard`` (lengths in metres)."""
-        import cv2
 
         board = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_m, self.marker_m, self.cv_dictionary())
         board.setLegacyPattern(self.legacy)
@@ -98,7 +96,6 @@ class BoardSpec:
 
 def predefined_dictionaries() -> dict[str, int]:
     """The predefined ArUco dictionaries of this OpenCV: name -> number of markers."""
-    import cv2
 
     out: dict[str, int] = {}
     for name in dir(cv2.aruco):
@@ -179,7 +176,6 @@ def load_board_spec(path: str | os.PathLike[str]) -> BoardSpec:
 
 def save_board_spec(spec: BoardSpec, path: str | os.PathLike[str]) -> Path:
     """Write a spec as TOML (or JSON by extension), atomically."""
-    from mbrig.fileio import atomic_write_json, atomic_write_text
 
     path = Path(path)
     if path.suffix.lower() == ".json":

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from mbrig.fileio import atomic_write_image, atomic_write_json, fsync_dir
@@ -120,7 +121,6 @@ def png_problem(path: str | os.PathLike[str], size: tuple[int, int] | None = Non
 
 def png_decodes(path: str | os.PathLike[str], size: tuple[int, int] | None = None) -> bool:
     """Whether a PNG file decodes whole (every chunk's CRC checked) to ``size`` (w, h) when given."""
-    import cv2
 
     if png_problem(path, size) is not None:
         return False

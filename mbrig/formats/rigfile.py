@@ -32,12 +32,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from mbrig.fileio import atomic_write_json, atomic_write_text
 from mbrig.formats.errors import RigFileError
 from mbrig.formats.rectified import RECTIFIED_DIR
 from mbrig.formats.rigcheck import check_rig_fields
-from mbrig.fileio import atomic_write_json, atomic_write_text
 
 __all__ = ["RIG_FILE", "RIG_FORMAT", "RIG_VERSION", "Rig", "load_rig", "rig_from_dict", "migrate_rig_dict", "save_rig", "write_opencv_yaml", "write_ros_camera_info", "read_opencv_yaml"]
 
@@ -352,7 +353,6 @@ def write_opencv_yaml(rig: Rig, path: str | os.PathLike[str]) -> Path:
 
 def read_opencv_yaml(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """(K, dist, (w, h)) from an OpenCV FileStorage YAML."""
-    import cv2
 
     fs = cv2.FileStorage(os.fspath(path), cv2.FILE_STORAGE_READ)
     try:

@@ -35,12 +35,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, refuse_links_out, remove_stale_temps
 from mbrig.formats.errors import SessionFormatError
 from mbrig.formats.rectified import RECTIFIED_DIR, RectifiedSet
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.session_check import CheckReport, Problem, aside_name, check_session
 from mbrig.formats.session_rules import check_journal_entry, check_meta, check_session_info
-from mbrig.fileio import append_line_fsync, atomic_write_json, fsync_dir, refuse_links_out, remove_stale_temps
 
 __all__ = [
     "SESSION_FILE",

@@ -30,6 +30,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import cv2
+import numpy as np
+
 from mbrig.fileio import find_stale_temps, sha256_bytes, sha256_file
 
 if TYPE_CHECKING:
@@ -224,7 +227,7 @@ _HOMES: dict[str, tuple[str, bool]] = {"scene": ("scenes", True), "stage": ("cal
 
 
 def _journal_name() -> str:
-    from mbrig.formats.session import JOURNAL_FILE
+    from mbrig.formats.session import JOURNAL_FILE  # session.py imports this module: no import cycle at load
 
     return JOURNAL_FILE
 
@@ -268,10 +271,8 @@ def check_session(folder: "SessionFolder", decode: bool = True,
     """Verify ``folder`` against its journal; see the module docstring.
 
     ``progress(checked, total)`` is called after each journaled file is checked (a progress bar)."""
-    import cv2
-    import numpy as np
 
-    from mbrig.formats.session import JOURNAL_FILE, KINDS
+    from mbrig.formats.session import JOURNAL_FILE, KINDS  # (as in _journal_name)
 
     info = folder.session_info  # raises a clear error for a non-session folder
     report = CheckReport(session=folder.path)

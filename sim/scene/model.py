@@ -30,15 +30,13 @@ A hand-written scene (every field but ``objects`` has a default)::
 from __future__ import annotations
 
 import math
-import os
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
-from mbrig.formats.board import BoardSpec
 from mbrig.errors import UsageError
+from mbrig.formats.board import BoardSpec
 
 __all__ = [
     "SceneError",
@@ -52,10 +50,6 @@ __all__ = [
     "Scene",
     "OBJECT_KINDS",
     "TEXTURE_KINDS",
-    "load_scene",
-    "save_scene",
-    "scene_from_dict",
-    "scene_to_dict",
     "rodrigues",
 ]
 
@@ -246,6 +240,17 @@ class TextureSpec:
     board: BoardSpec | None = None
     margin_squares: float = 0.5
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TextureSpec:
+        """The texture of plain data (as in a scene's JSON); unknown fields are an error."""
+        if not isinstance(d, dict):
+            raise SceneError(f"texture must be an object, got {d!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise SceneError(f"texture: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return cls(**d)  # a board given as a dict becomes a BoardSpec in __post_init__
+
     def __post_init__(self) -> None:
         if self.kind not in TEXTURE_KINDS:
             raise SceneError(f"texture.kind {self.kind!r} unknown; one of {', '.join(TEXTURE_KINDS)}")
@@ -306,9 +311,7 @@ class SceneObject:
         if self.kind == "cylinder" and not self.height_m > 0:
             raise SceneError(f"{label}: height_m must be positive, got {self.height_m}")
         if isinstance(self.texture, dict):
-            from mbrig.sim.scene.scene_json import texture_from_dict
-
-            object.__setattr__(self, "texture", texture_from_dict(self.texture))
+            object.__setattr__(self, "texture", TextureSpec.from_dict(self.texture))
 
     @property
     def R(self) -> np.ndarray:
@@ -428,34 +431,3 @@ class Scene:
     def stage_axis_in_camera(self) -> np.ndarray:
         """Unit stage axis in the camera frame (what calibration should find)."""
         return self.mount.R_wc.T @ self.mount.axis_unit
-
-
-# --- JSON (in mbrig.sim.scene.scene_json; the names live here too) ----------------------------
-
-
-def scene_from_dict(d: dict[str, Any]) -> Scene:
-    """Build a scene from plain data (as in a hand-written JSON file)."""
-    from mbrig.sim.scene import scene_json
-
-    return scene_json.scene_from_dict(d)
-
-
-def scene_to_dict(scene: Scene) -> dict[str, Any]:
-    """Plain data for JSON (tuples become lists)."""
-    from mbrig.sim.scene import scene_json
-
-    return scene_json.scene_to_dict(scene)
-
-
-def save_scene(scene: Scene, path: str | os.PathLike[str]) -> Path:
-    """Write a scene as JSON, atomically."""
-    from mbrig.sim.scene import scene_json
-
-    return scene_json.save_scene(scene, path)
-
-
-def load_scene(path: str | os.PathLike[str]) -> Scene:
-    """Read a scene JSON file; errors name the file and the field."""
-    from mbrig.sim.scene import scene_json
-
-    return scene_json.load_scene(path)

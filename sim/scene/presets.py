@@ -33,6 +33,7 @@ import logging
 import math
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 
 from mbrig.formats.board import DEFAULT_BOARD, BoardSpec
@@ -292,7 +293,6 @@ def charuco_board_object(board: BoardSpec, R_wb: np.ndarray, t_wb: np.ndarray, m
     h = (board.squares_y * ppsq + 2 * margin_px) / px_per_m
     m = margin_px / px_per_m
     center = np.asarray(t_wb, np.float64) + np.asarray(R_wb) @ np.array([w / 2 - m, h / 2 - m, 0.0])
-    import cv2
 
     rvec, _ = cv2.Rodrigues(np.asarray(R_wb, np.float64))
     return SceneObject(
@@ -346,8 +346,6 @@ def _charuco(rng: np.random.Generator, cam: CameraModel, board: BoardSpec) -> tu
 
 
 def _rvec(R: np.ndarray) -> list[float]:
-    import cv2
-
     r, _ = cv2.Rodrigues(np.asarray(R, np.float64))
     return [float(v) for v in r.ravel()]
 
@@ -371,7 +369,6 @@ def board_pose_in_world(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 def board_pose_in_camera(scene: Scene, position_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """``(rvec, tvec)`` (float64, OpenCV convention: X_cam = R X_board + t) of the board seen
     from stage position ``position_mm``: what ``solvePnP`` should recover."""
-    import cv2
 
     R_wb, t_wb = board_pose_in_world(scene)
     R_cw, t_cw = scene.world_to_camera(position_mm)

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
+import json
 import logging
 import math
 import os
@@ -30,9 +32,10 @@ from typing import Any, Callable, Sequence
 import cv2
 import numpy as np
 
+from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError, TextureSpec
 from mbrig.sim.scene.primitives import PRIMITIVES, Primitive, make_primitive
 from mbrig.sim.scene.rays import camera_rays, subsample_rays
-from mbrig.sim.scene.model import CameraModel, Realism, Scene, SceneError, TextureSpec
+from mbrig.sim.scene.scene_json import scene_to_dict
 from mbrig.sim.scene.textures import TEXTURE_GAMMA
 
 __all__ = ["RenderResult", "render", "render_linear", "render_depth", "cast_depth", "finish_image", "camera_rays", "subsample_rays",
@@ -365,10 +368,6 @@ def finish_image(
 @functools.lru_cache(maxsize=64)
 def _scene_digest(scene: Scene) -> int:
     """A digest of the scene that is the same in every process (Python's str hash is not)."""
-    import hashlib
-    import json
-
-    from mbrig.sim.scene.model import scene_to_dict
 
     d = scene_to_dict(scene)
     d.pop("meta", None)  # not part of the scene's identity (nor of its equality)

@@ -14,6 +14,8 @@ from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
+from mbrig.errors import MbrigError
+from mbrig.fileio import atomic_write_json
 from mbrig.sim.scene.model import (
     OBJECT_KINDS,
     CameraModel,
@@ -27,17 +29,7 @@ from mbrig.sim.scene.model import (
     TextureSpec,
 )
 
-__all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict", "texture_from_dict"]
-
-
-def texture_from_dict(d: dict[str, Any]) -> TextureSpec:
-    if not isinstance(d, dict):
-        raise SceneError(f"texture must be an object, got {d!r}")
-    known = {f.name for f in fields(TextureSpec)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise SceneError(f"texture: unknown field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    return TextureSpec(**d)  # a board given as a dict becomes a BoardSpec there
+__all__ = ["load_scene", "save_scene", "scene_from_dict", "scene_to_dict"]
 
 
 def _build(cls: type, d: Any, where: str) -> Any:
@@ -101,7 +93,7 @@ def scene_from_dict(d: dict[str, Any]) -> Scene:
         od = dict(od)
         if "texture" in od:
             try:
-                od["texture"] = texture_from_dict(od["texture"])
+                od["texture"] = TextureSpec.from_dict(od["texture"])
             except SceneError as exc:
                 raise SceneError(f"objects[{i}]: {exc}") from exc
         try:
@@ -129,7 +121,6 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 
 def save_scene(scene: Scene, path: str | os.PathLike[str]) -> Path:
     """Write a scene as JSON, atomically."""
-    from mbrig.fileio import atomic_write_json
 
     return atomic_write_json(path, scene_to_dict(scene))
 
@@ -150,7 +141,6 @@ def load_scene(path: str | os.PathLike[str]) -> Scene:
     except SceneError as exc:
         raise SceneError(f"{path}: {exc}") from exc
     except Exception as exc:  # BoardSpecError etc.
-        from mbrig.errors import MbrigError
 
         if isinstance(exc, MbrigError):
             raise SceneError(f"{path}: {exc}") from exc

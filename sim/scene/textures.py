@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import skimage.data
 
 from mbrig.sim.scene.model import SceneError, TextureSpec
 
@@ -204,7 +205,6 @@ def _to_linear(img_u8: np.ndarray) -> np.ndarray:
 def _skimage_image(name: str) -> np.ndarray:
     """The bundled image ``name`` as uint8 (read-only: cached, as scikit-image decodes it again on
     every call)."""
-    import skimage.data
 
     if name not in SKIMAGE_TEXTURES:
         raise SceneError(f"texture name {name!r} is not one of the bundled skimage.data images: {', '.join(SKIMAGE_TEXTURES)}")

@@ -32,8 +32,16 @@ from collections.abc import Callable
 
 from mbrig.capture import zaber_protocol as zp
 from mbrig.capture.zaber_profile import StageProfile
-from mbrig.sim.zaber.faults import (ALL_FAULTS, ANSWER_FAULTS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS,
-                                    REPLY_FAULTS, SHORT_FAULT_USTEPS, ArmedFaults)
+from mbrig.sim.zaber.faults import (
+    ALL_FAULTS,
+    ANSWER_FAULTS,
+    DRIVER_FAULTS,
+    KNOWN_FAULTS,
+    MOTION_FAULTS,
+    REPLY_FAULTS,
+    SHORT_FAULT_USTEPS,
+    ArmedFaults,
+)
 from mbrig.sim.zaber.motion import Motion, plan_phases, stop_phases
 from mbrig.sim.zaber.settings import WRITABLE, SimIdentity, axis_settings, device_settings, help_lines, initial_settings
 

@@ -36,10 +36,19 @@ import logging
 from dataclasses import dataclass
 from types import TracebackType
 
-from mbrig.sim.zaber.device import (ALL_FAULTS, ANSWER_FAULTS, CONDITIONS, DRIVER_FAULTS, KNOWN_FAULTS, MOTION_FAULTS,
-                                    REPLY_FAULTS, SimDevice, SimIdentity)
-from mbrig.sim.zaber.server import LineServer
 from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
+from mbrig.sim.zaber.device import (
+    ALL_FAULTS,
+    ANSWER_FAULTS,
+    CONDITIONS,
+    DRIVER_FAULTS,
+    KNOWN_FAULTS,
+    MOTION_FAULTS,
+    REPLY_FAULTS,
+    SimDevice,
+    SimIdentity,
+)
+from mbrig.sim.zaber.server import LineServer
 
 __all__ = ["ZaberSimulator", "FaultConfig", "SimIdentity", "ALL_FAULTS", "MOTION_FAULTS", "REPLY_FAULTS", "ANSWER_FAULTS",
            "DRIVER_FAULTS", "KNOWN_FAULTS", "CONDITIONS"]

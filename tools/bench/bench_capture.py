@@ -27,6 +27,15 @@ from typing import Any
 
 import numpy as np
 
+from mbrig.capture.camera import CameraSettings, grab_average
+from mbrig.capture.engine import CaptureEngine
+from mbrig.capture.plan import CapturePlan
+from mbrig.capture.session_run import open_scene_session
+from mbrig.errors import UsageError
+from mbrig.formats.session import SessionFolder
+from mbrig.sim.rig import SimRigConfig, open_sim_rig
+from mbrig.sim.zaber.motion import move_time_s
+
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
 HELP = "capture loop: time per scene above the physical minimum (virtual rig, real-time stage)"
@@ -86,12 +95,6 @@ MinFn = Callable[[float, list[float], float], float]
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.capture.camera import CameraSettings
-    from mbrig.capture.plan import CapturePlan
-    from mbrig.errors import UsageError
-    from mbrig.sim.rig import SimRigConfig, open_sim_rig
-    from mbrig.sim.zaber.motion import move_time_s
-
     if args.scenes < 1:
         raise UsageError(f"--scenes must be >= 1, got {args.scenes}")
     if not args.time_scale > 0:
@@ -124,7 +127,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _bare_loop(rig: Any, camera: _TimedCamera, plan: Any, scenes: int, physical_min: MinFn) -> Rows:
     """The baseline: move and wait, settle, flush, grab; nothing written."""
-    from mbrig.capture.camera import grab_average
 
     stage, n_flush = rig.stage, plan.flush_count(camera.buffer_size)
     bare: Rows = []
@@ -147,9 +149,6 @@ def _bare_loop(rig: Any, camera: _TimedCamera, plan: Any, scenes: int, physical_
 def _engine_loop(rig: Any, camera: _TimedCamera, plan: Any, out: Path, scenes: int, physical_min: MinFn) -> tuple[Rows, Any]:
     """The capture engine into session ``out`` (continued if it exists); returns the rows and the
     session check after the run."""
-    from mbrig.capture.engine import CaptureEngine
-    from mbrig.capture.session_run import open_scene_session
-    from mbrig.formats.session import SessionFolder
 
     stage = rig.stage
     folder = SessionFolder(out)

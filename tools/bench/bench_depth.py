@@ -45,6 +45,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mbrig.errors import UsageError
+from mbrig.fileio import atomic_write_json
+from mbrig.formats.rectified import RectifiedSet
 from mbrig.formats.run import SPLIT_FILE
 from mbrig.sim.stats import summary_line, virtual_set_stats
 from mbrig.tools.bench.depth_jobs import Job, default_parallel, finished_run, job_list, load_curves, run_jobs
@@ -64,10 +67,6 @@ from mbrig.tools.depth_experiment import SUPERVISED, write_three_way_split
 from mbrig.tools.recipe_flags import add_switches
 from mbrig.train.eval_report import fit_references
 from mbrig.train.virtual_sets import write_virtual_set
-
-from mbrig.errors import UsageError
-from mbrig.fileio import atomic_write_json
-from mbrig.formats.rectified import RectifiedSet
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 

@@ -33,7 +33,9 @@ figure) and >= 85 % of the convolution limit; ResNet-18 >= 8 fps.
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
+import os
 import statistics
 import tempfile
 import time
@@ -42,9 +44,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
+from mbrig.tools.bench.infer_split import format_split, split_forward
+from mbrig.train.config import ModelConfig, input_multiple
+from mbrig.train.export import trace_torchscript, write_onnx
+from mbrig.train.fast_inference import CompileError, PackedConv2d, compile_inference, fast_inference_net, plain_ops
+from mbrig.train.models import build_model
+from mbrig.train.predict import load_model
 
 if TYPE_CHECKING:
     from mbrig.tools.bench.infer_split import Split
@@ -96,7 +105,6 @@ def _parse_hw(text: str, flag: str) -> ImageSize:
 
 def _check_divisible(encoder: str, hw: tuple[int, int], flag: str) -> None:
     """A UsageError (one line) when ``hw`` cannot go through ``encoder``."""
-    from mbrig.train.config import input_multiple
 
     m = input_multiple(encoder)
     if not ImageSize(*hw).divisible_by(m):
@@ -132,7 +140,6 @@ def conv3x3_probe(device: torch.device) -> tuple[dict[str, Callable[[], object]]
     Each runs as ``F.conv2d`` on NCHW tensors and, on CPU, also as a pre-packed oneDNN
     convolution on NHWC tensors (the fast graph's kernel). The limit is the best GFLOP/s any of
     them reaches (timed beside the model, in turns)."""
-    from mbrig.train.fast_inference import PackedConv2d
 
     shapes = [(64, 64, 128, 256), (128, 128, 64, 128), (256, 256, 32, 64), (512, 512, 16, 32)]
     fns: dict[str, Callable[[], object]] = {}
@@ -154,9 +161,6 @@ def conv3x3_probe(device: torch.device) -> tuple[dict[str, Callable[[], object]]
 def count_gflop(module: torch.nn.Module, x: torch.Tensor) -> float:
     """GFLOP of one forward pass (2 per multiply-add), by torch's FLOP counter (the fast graph is
     counted with its standard ops, which do the same arithmetic as its oneDNN calls)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
-    from mbrig.train.fast_inference import plain_ops
 
     with torch.inference_mode(), plain_ops(), FlopCounterMode(display=False) as fc:
         module(x)
@@ -169,7 +173,6 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
     if "eager" in wanted:
         out["eager"] = lambda: plain(x)
     if "channels_last" in wanted:
-        import copy
 
         m_cl = copy.deepcopy(plain).to(memory_format=torch.channels_last)
         x_cl = x.contiguous(memory_format=torch.channels_last)
@@ -177,7 +180,6 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
     if "fast" in wanted:
         out["fast"] = lambda: fast(x)
     if "torchscript" in wanted:
-        from mbrig.train.export import trace_torchscript
 
         ts = trace_torchscript(fast, x)
         out["torchscript"] = lambda: ts(x)
@@ -187,7 +189,6 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
         except ImportError:
             print("  onnx: skipped (pip install 'mbrig[onnx]')")
         else:
-            from mbrig.train.export import write_onnx
 
             path = tmp / f"m{x.shape[2]}x{x.shape[3]}.onnx"
             write_onnx(fast.cpu(), x.cpu(), path)
@@ -200,7 +201,6 @@ def _backends(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, wa
             feed = {"image": x.cpu().numpy()}
             out["onnx"] = lambda: sess.run(["disp"], feed)
     if "inductor" in wanted:
-        from mbrig.train.fast_inference import CompileError, compile_inference
 
         t0 = time.perf_counter()
         try:
@@ -229,7 +229,6 @@ def _splits(plain: torch.nn.Module, fast: torch.nn.Module, x: torch.Tensor, want
             rows: list[Row], passes: int) -> list[SplitRow]:
     """The per-layer-group split of the eager graph and of the fast graph (those of them among the
     backends; the fast one when neither is), in passes of their own after the timing."""
-    from mbrig.tools.bench.infer_split import split_forward
 
     best = {name: b for name, b, _ in rows}
     graphs = [g for g in ("eager", "fast") if g in wanted] or ["fast"]
@@ -255,7 +254,6 @@ def _report(label: str, enc: str, hw: tuple[int, int], net_gflop: float, fast_gf
               f"{executed / best:13.1f} {100 * frac:7.1f}% {100 * net_frac:9.1f}%")
         parts.append(f"{name} {1 / best:.2f} fps ({100 * frac:.0f}% exec, {100 * net_frac:.0f}% network)")
     if splits:
-        from mbrig.tools.bench.infer_split import format_split
 
         for graph, split, best_s in splits:
             print("\n".join(format_split(graph, split, limit, best_s)))
@@ -263,12 +261,6 @@ def _report(label: str, enc: str, hw: tuple[int, int], net_gflop: float, fast_gf
 
 
 def _run(args: argparse.Namespace) -> int:
-    import os
-
-    from mbrig.train.config import ModelConfig
-    from mbrig.train.fast_inference import fast_inference_net
-    from mbrig.train.models import build_model
-
     if args.threads:
         torch.set_num_threads(args.threads)
     threads = torch.get_num_threads()
@@ -286,7 +278,6 @@ def _run(args: argparse.Namespace) -> int:
 
     cases: list[tuple[str, torch.nn.Module, tuple[int, int]]] = []
     if args.checkpoint:
-        from mbrig.train.predict import load_model
 
         loaded = load_model(args.checkpoint, device=device, graph="plain")
         train_size = _parse_hw(args.train_size, "--train-size") if args.train_size else (loaded.input_size or ref_size)

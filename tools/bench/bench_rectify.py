@@ -16,6 +16,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
+from mbrig.calibrate.board_views import TrueCamera, noise_texture
+from mbrig.calibrate.rectify import compute_rectification
+from mbrig.calibrate.rectify_session import Rectifier, rectify_session, scene_jobs
+from mbrig.errors import UsageError
+from mbrig.formats.rectified import RectifiedSet
+
 HELP = "rectification throughput of mbrig vs. a bare OpenCV read+remap+write loop (1280x720 triplets)"
 DESCRIPTION = __doc__
 EPILOG = "example:\n  mbrig bench rectify --scenes 12 --workers 2\n"
@@ -31,12 +40,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _make_session(root: Path, n: int, size: tuple[int, int]):
-    import cv2
-    import numpy as np
-
-    from mbrig.calibrate.rectify import compute_rectification
-    from mbrig.calibrate.board_views import TrueCamera, noise_texture
-
     cam = TrueCamera.default(size)
     rng = np.random.default_rng(0)
     base = noise_texture(rng, (size[0] + 64, size[1]))
@@ -52,8 +55,6 @@ def _make_session(root: Path, n: int, size: tuple[int, int]):
 
 
 def _bare_loop(jobs, maps, out_root: Path) -> None:
-    import cv2
-
     for j in jobs:
         out = out_root / j.name
         out.mkdir(parents=True, exist_ok=True)
@@ -64,10 +65,6 @@ def _bare_loop(jobs, maps, out_root: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.calibrate.rectify_session import Rectifier, rectify_session, scene_jobs
-    from mbrig.formats.rectified import RectifiedSet
-    from mbrig.errors import UsageError
-
     if min(args.scenes, args.workers, args.repeats) < 1 or min(args.width, args.height) < 16:
         raise UsageError("--scenes, --workers and --repeats must be >= 1 and --width/--height >= 16")
     size = (args.width, args.height)

@@ -22,7 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize, parse_image_size
+from mbrig.sim.scene import render as R
+from mbrig.sim.scene.model import Realism
+from mbrig.sim.scene.presets import make_scene
+from mbrig.sim.scene.render import render, render_threads
+from mbrig.sim.scene.textures import TEXTURE_GAMMA
+from mbrig.train.virtual_sets import write_virtual_set
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -49,8 +56,6 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _brute_force(scene, position_mm: float) -> np.ndarray:
     """Every object against every ray, ss x ss rays in every pixel; same primitives and shading."""
-    from mbrig.sim.scene import render as R
-    from mbrig.sim.scene.textures import TEXTURE_GAMMA
 
     cam = scene.camera
     R_cw, t_cw = scene.world_to_camera(position_mm)
@@ -74,11 +79,6 @@ def _time(fn, items) -> tuple[float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.sim.scene.presets import make_scene
-    from mbrig.sim.scene.render import render, render_threads
-    from mbrig.sim.scene.model import Realism
-    from mbrig.errors import UsageError
-
     if args.scenes < 1 or args.width < 16 or args.height < 16:
         raise UsageError("--scenes must be >= 1 and --width/--height >= 16")
     if args.set_scenes < 0 or args.set_workers < 1:
@@ -123,7 +123,6 @@ def _data_set_rate(args: argparse.Namespace, positions: tuple[float, ...]) -> st
     """Write new scenes as ``bench depth`` does (``write_virtual_set``: scene, textures, views,
     PNG files) in one process and then in ``--set-workers``; print a line and return the
     SUMMARY's part."""
-    from mbrig.train.virtual_sets import write_virtual_set
 
     height, width = args.set_size
     workers = int(args.set_workers)

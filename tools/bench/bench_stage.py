@@ -15,6 +15,13 @@ import argparse
 import statistics
 import time
 
+import serial
+
+from mbrig.capture.zaber import ZaberStage
+from mbrig.errors import UsageError
+from mbrig.sim.zaber.motion import move_time_s
+from mbrig.sim.zaber.simulator import ZaberSimulator
+
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
 HELP = "driver round-trip latency and move overhead vs. raw pyserial on a simulated stage"
@@ -40,13 +47,6 @@ def _raw_move(port, target: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import serial
-
-    from mbrig.sim.zaber.motion import move_time_s
-    from mbrig.sim.zaber.simulator import ZaberSimulator
-    from mbrig.capture.zaber import ZaberStage
-    from mbrig.errors import UsageError
-
     if args.queries < 1 or args.moves < 1 or not args.time_scale > 0:
         raise UsageError(f"--queries and --moves must be >= 1 and --time-scale > 0, got "
                          f"{args.queries}, {args.moves}, {args.time_scale:g}")

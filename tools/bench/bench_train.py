@@ -34,8 +34,16 @@ from pathlib import Path
 import torch
 
 from mbrig.errors import UsageError
+from mbrig.formats.rectified import RectifiedSet
 from mbrig.imagesize import ImageSize
+from mbrig.tools.bench.train_split import analyse_step
 from mbrig.tools.recipe_flags import add_switches, given_switches, recipe_with_switches, switches_text
+from mbrig.train.config import ModelConfig
+from mbrig.train.data import TripletDataset, discover_scenes
+from mbrig.train.distributed import pick_device
+from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
+from mbrig.train.trainer import train
+from mbrig.train.virtual_sets import write_layered_set, write_virtual_set
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -98,7 +106,6 @@ def _load() -> str:
 
 def _replicate(session: Path, distinct: int, needed: int) -> None:
     """Hard-link (copy where links fail) the distinct scene folders until ``needed`` exist."""
-    from mbrig.formats.rectified import RectifiedSet
 
     rect = RectifiedSet(session).path
     for j in range(distinct, needed):
@@ -119,7 +126,6 @@ def _replicate(session: Path, distinct: int, needed: int) -> None:
 
 def _decode_seconds(scenes, height: int, width: int, n: int) -> float:
     """Seconds to read, decode and resize one sample (three views), median of ``n`` in this process."""
-    from mbrig.train.data import TripletDataset
 
     ds = TripletDataset(scenes, height, width, augment=True)
     times = []
@@ -136,15 +142,6 @@ def _speedup_text(speedup: float | None, graph: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mbrig.train.config import ModelConfig
-    from mbrig.train.data import discover_scenes
-    from mbrig.train.distributed import pick_device
-    from mbrig.train.virtual_sets import write_layered_set, write_virtual_set
-    from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-    from mbrig.train.trainer import train
-
-    from mbrig.tools.bench.train_split import analyse_step
-
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     if not models or any(m not in ("multi", "single") for m in models):
         raise UsageError(f"--models {args.models!r}: a comma list of multi, single")

@@ -31,13 +31,14 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from mbrig.fileio import atomic_write_json
 from mbrig.formats.run import RunFolder
 from mbrig.tools.depth_curves import EXTENSION_NOTE, extend_run, load_points, run_epochs, train_with_curve
 from mbrig.tools.depth_experiment import SUPERVISED, ModelSpec, TrainBudget, TrainedRun, _train_config
 from mbrig.train.evaluate import select_scenes
 from mbrig.train.metrics import parse_ranges
-
-from mbrig.fileio import atomic_write_json
 
 __all__ = ["Job", "CURVE_FILE", "job_list", "job_dir", "default_parallel", "run_jobs", "load_curves", "finished_run"]
 
@@ -109,7 +110,6 @@ def _curve_path(out: Path, job: Job) -> Path:
 def _run_job(inputs: _JobInputs) -> dict[str, Any]:
     """Train one job to its budget (or on from its checkpoint), scoring it on the validation split
     at the curve points; returns the TrainedRun's fields and the notes (worker process entry)."""
-    import torch
 
     job, budget = inputs.job, inputs.budget
     if budget.threads:

@@ -12,15 +12,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from mbrig.errors import UsageError
+from mbrig.imagesize import ImageSize
 from mbrig.sim.scene.presets import CLUTTERED_NEAREST_M, SMALL_OBJECTS_NEAREST_M, STREET_NEAREST_M
 from mbrig.sim.stats import PRESET_POSITIONS_MM as SIM_POSITIONS_MM
 from mbrig.tools.args import parse_size
 from mbrig.tools.depth_experiment import MODELS_ALL, SUPERVISED, ModelSpec, TrainBudget, replace_budget
 from mbrig.tools.recipe_flags import SWITCHES, given_switches, recipe_with_switches
 from mbrig.train.config import ConfigError, input_multiple
-
-from mbrig.errors import UsageError
-from mbrig.imagesize import ImageSize
 
 __all__ = ["BUDGETS", "PRESET_POSITIONS_MM", "PRESET_NEAR_M", "MARKER", "Plan", "settings_plan", "resume_plan",
            "data_dir", "command_line", "models_text"]
@@ -104,9 +105,6 @@ def _check_budget(budget: Any) -> None:
 
 
 def settings_plan(args: argparse.Namespace) -> Plan:
-    import torch
-
-
     name = "tiny" if args.tiny else (args.budget or ("gpu" if torch.cuda.is_available() else "cpu"))
     preset = args.preset or "small-objects"
     scenes, val, test, fields = BUDGETS[name]

@@ -9,6 +9,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from mbrig.errors import UsageError
+from mbrig.fileio import atomic_write_json, atomic_write_text
 from mbrig.tools.bench.depth_jobs import job_list
 from mbrig.tools.bench.depth_plan import MARKER, Plan, command_line, models_text
 from mbrig.tools.bench.depth_verdict import compute_verdict, load_table, summary_words, verdict_markdown
@@ -17,9 +19,6 @@ from mbrig.tools.depth_experiment import evaluate_test_split, full_range_compari
 from mbrig.train.evaluate import evaluate_models, format_scene_csv, select_scenes
 from mbrig.train.metrics import parse_ranges
 from mbrig.train.predict import load_model
-
-from mbrig.errors import UsageError
-from mbrig.fileio import atomic_write_json, atomic_write_text
 
 __all__ = ["evaluate_seeds", "report", "range_value", "SCORE_ONLY_NOTE"]
 

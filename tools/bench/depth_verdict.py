@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mbrig.train.metrics import LOWER_IS_BETTER
-from mbrig.train.paired_bootstrap import Interval, best_of_ratio_interval, gain_word, ratio_interval, verdict_word
 
 from mbrig.errors import UsageError
+from mbrig.train.metrics import LOWER_IS_BETTER
+from mbrig.train.paired_bootstrap import Interval, best_of_ratio_interval, gain_word, ratio_interval, verdict_word
 
 __all__ = ["SceneTable", "Comparison", "Verdict", "read_scene_rows", "load_table", "compute_verdict",
            "verdict_markdown", "summary_words", "COPRIMARY", "SINGLES", "GOALS"]

@@ -35,6 +35,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry
+
+from mbrig.train.fast_inference import plain_ops
 
 __all__ = ["GroupTime", "Split", "HEADS", "ACTIVATION", "MOVES", "OTHER", "group_of", "split_forward",
            "format_split"]
@@ -167,7 +170,6 @@ class _GroupTimer(TorchDispatchMode):
         packet = func.overloadpacket
         group = group_of(self.stack[-1], packet.__name__, self.levels)
         if self.flops:
-            from torch.utils.flop_counter import flop_registry
 
             if packet not in flop_registry:  # conv2d and the like: count the ops they decompose into
                 with self:
@@ -193,7 +195,6 @@ def split_forward(module: nn.Module, x: Tensor, passes: int = 1) -> Split:
     """Time ``module(x)`` by layer group over ``passes`` forward passes (median per group), after
     one untimed pass; then count each group's GFLOP in one more pass. ``module`` is
     an ``InferenceNet`` or a ``FastInferenceNet`` (anything with ``encoder`` and ``decoder.levels``)."""
-    from mbrig.train.fast_inference import plain_ops
 
     if passes < 1:
         raise ValueError("passes must be >= 1")

@@ -11,15 +11,23 @@ steps of several variants in turns (A B A B), so load from other processes falls
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable, Mapping
 
 import torch
 from torch import Tensor, nn
+from torch.utils.flop_counter import FlopCounterMode
 
+from mbrig.tools.bench.bench_infer import conv3x3_probe
 from mbrig.train.config import LossConfig, ModelConfig
+from mbrig.train.fast_train import decoder_forward, fast_compute_loss, supports, training_loss
+from mbrig.train.losses import compute_loss
+from mbrig.train.models import build_model
 from mbrig.train.recipe import Recipe, upsample_disp
+from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
+from mbrig.train.warp import sample_horizontal
 
 __all__ = ["SECTIONS", "step_flops", "time_split", "time_steps", "make_step"]
 
@@ -36,7 +44,6 @@ def _sync(device: torch.device) -> None:
 def make_step(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
               batch: Mapping[str, Tensor], amp: bool = False, recipe: Recipe | None = None) -> Callable[[], float]:
     """One optimiser step of ``graph`` on ``batch`` (with ``recipe``'s loss) as a function (returns the loss)."""
-    from mbrig.train.fast_train import training_loss
 
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
@@ -52,7 +59,6 @@ def make_step(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: Mod
 
 def step_flops(step: Callable[[], float]) -> float:
     """GFLOP of one call of ``step`` (forward + backward + optimiser; the optimiser adds none)."""
-    from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as fc:
         step()
@@ -60,8 +66,6 @@ def step_flops(step: Callable[[], float]) -> float:
 
 
 def _decoders(model: nn.Module, graph: str) -> Callable[[list[Tensor]], dict[str, list[Tensor]]]:
-    from mbrig.train.fast_train import decoder_forward
-
     def run(dec: nn.Module, feats: list[Tensor]) -> list[Tensor]:
         return decoder_forward(dec, feats) if graph == "fast" else dec(feats)
 
@@ -83,8 +87,6 @@ def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor
                      device: torch.device, recipe: Recipe | None = None) -> tuple[float, float]:
     """Seconds of the loss's warps and SSIM (forward + backward) run alone on the step's shapes
     (every scale at full resolution with the recipe's ``full_res_loss``)."""
-    from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
-    from mbrig.train.warp import sample_horizontal
 
     ssim = ssim_dissimilarity_fused if graph == "fast" else ssim_dissimilarity
     rec = recipe if recipe is not None else Recipe()
@@ -115,8 +117,6 @@ def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor
 def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
                batch: Mapping[str, Tensor], device: torch.device, recipe: Recipe | None = None) -> dict[str, float]:
     """Seconds per section (:data:`SECTIONS`) of one training step of ``graph`` on ``batch``."""
-    from mbrig.train.fast_train import fast_compute_loss, supports
-    from mbrig.train.losses import compute_loss
 
     loss_fn = fast_compute_loss if graph == "fast" and supports(loss_cfg, recipe) else compute_loss
     decode = _decoders(model, graph)
@@ -170,8 +170,6 @@ def time_steps(steps: Mapping[str, Callable[[], float]], n: int, device: torch.d
 
 
 def _probe_limit(device: torch.device) -> tuple[dict[str, Callable[[], object]], dict[str, float]]:
-    from mbrig.tools.bench.bench_infer import conv3x3_probe
-
     with torch.inference_mode():
         fns, gflop = conv3x3_probe(device)
     return {k: (lambda f=f: _no_grad(f)) for k, f in fns.items()}, gflop
@@ -184,10 +182,6 @@ def _no_grad(fn: Callable[[], object]) -> object:
 
 def _models(kind: str, encoder: str, graphs: tuple[str, ...], device: torch.device, channels_last: bool
             ) -> dict[str, tuple[nn.Module, torch.optim.Optimizer]]:
-    import copy
-
-    from mbrig.train.models import build_model
-
     torch.manual_seed(0)
     base = build_model(ModelConfig(kind=kind, encoder=encoder)).to(device).train()
     if channels_last:

@@ -9,8 +9,6 @@ argmin (parabola-refined) per pair. Usage:
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import sys
 
 import cv2
 import numpy as np
@@ -21,6 +19,7 @@ from mbrig.sim.scene.model import Realism
 from mbrig.sim.scene.presets import make_scene
 from mbrig.sim.scene.render import render
 from mbrig.train.losses import appearance_map
+from mbrig.train.recipe import presmooth
 from mbrig.train.warp import reconstruct_left
 
 W, H = 256, 128
@@ -93,14 +92,13 @@ def main() -> None:
     names = [v for v in a.variants.split(";") if v] or list(VARIANTS) + list(SPECIAL)
     f = make_scene("small-objects", seed=0).with_ideal_mount().with_resolution(W, H).camera.fx
     print(f"f = {f:.2f} px at W = {W}; far pixels 1.5-2.0 m; s = disparity / true disparity")
-    print(f"| variant | small pair argmin s | wide pair argmin s |")
-    print(f"|---|---:|---:|")
+    print("| variant | small pair argmin s | wide pair argmin s |")
+    print("|---|---:|---:|")
     for name in names:
         curves = {"small": np.zeros(len(S)), "wide": np.zeros(len(S))}
         for i in range(a.scenes):
             (L, R1, R2), depth = views(a.first + i, name)
             if a.presmooth > 0:
-                from mbrig.train.recipe import presmooth
                 L, R1, R2 = (presmooth(v, a.presmooth) for v in (L, R1, R2))
             z = torch.from_numpy(depth)[None, None].float()
             far = ((z >= 1.5) & (z <= 2.0)).float()

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import torch
 
+from mbrig.train.checkpoint import load_checkpoint
 from mbrig.train.metrics import DepthRange, MetricAccumulator, image_metrics
 
 DATA = Path("/tmp/exp12data/so")
@@ -35,8 +36,6 @@ def _summarise(acc: MetricAccumulator) -> dict:
 
 
 def evaluate_run(run: Path, model_name: str) -> dict:
-    from mbrig.train.checkpoint import load_checkpoint
-
     model, cfg, meta = load_checkpoint(run)
     model.eval()
     rig = json.loads((DATA / "rig.json").read_text())

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import torch
 
+from mbrig.train.config import LossConfig
+
 torch.set_num_threads(1)
 from mbrig.train.config import ModelConfig
 from mbrig.train.recipe import Recipe
@@ -46,7 +48,6 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
     kind, pair = ("multi", "wide") if a.model == "multi" else ("single", a.model.split("_")[1])
-    from mbrig.train.config import LossConfig
     cfg = TrainConfig(model=ModelConfig(kind=kind, pair=pair, encoder="resnet18"),
                       loss=LossConfig(num_scales=a.scales),
                       data=DataConfig(height=128, width=256, workers=0, val_fraction=0.0, test_fraction=0.0),

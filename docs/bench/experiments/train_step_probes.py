@@ -18,16 +18,20 @@ Options: --threads N (default 2), --rounds R (default 8). Prints median and best
 from __future__ import annotations
 
 import argparse
+import copy
 import threading
 import time
 from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from torch.profiler import ProfilerActivity, profile
 
+from mbrig.tools.bench.train_split import make_step
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_inference import interleave_phases, subpixel_upconv_weight
-from mbrig.train.fast_train import _multi, _upconv, decoder_forward, model_forward
+from mbrig.train.fast_train import _multi, _upconv, decoder_forward, fast_compute_loss, model_forward
+from mbrig.train.losses import compute_loss
 from mbrig.train.models import build_model
 from mbrig.train.networks import DECODER_CHANNELS, DISP_LEVELS, DisparityDecoder
 from mbrig.train.recipe import Recipe
@@ -156,9 +160,6 @@ def _multi_setup() -> tuple[ModelConfig, torch.nn.Module, dict[str, torch.Tensor
 def _steps(variants: tuple[tuple[str, str, bool], ...]) -> dict[str, Callable[[], float]]:
     """Whole training steps (multi ResNet-18, batch 4, 128x256, paper loss), one model copy each:
     (name, graph, channels_last) -> step function."""
-    import copy
-
-    from mbrig.tools.bench.train_split import make_step
 
     mc, base, batch = _multi_setup()
     steps = {}
@@ -180,8 +181,6 @@ def probe_channels_last(rounds: int) -> None:
 
 
 def probe_ops(rounds: int) -> None:
-    from torch.profiler import ProfilerActivity, profile
-
     step = _steps((("fast", "fast", False),))["fast"]
     for _ in range(max(rounds, 2)):
         step()
@@ -206,11 +205,6 @@ def probe_ops(rounds: int) -> None:
 
 
 def probe_coarse(rounds: int) -> None:
-    import copy
-
-    from mbrig.train.fast_train import fast_compute_loss
-    from mbrig.train.losses import compute_loss
-
     mc, base, batch = _multi_setup()
     lc, rec = LossConfig(), Recipe(coarse_scales=2)
 
