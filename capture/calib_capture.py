@@ -277,17 +277,9 @@ def open_calib_session(folder: SessionFolder, *, kind: str, rig: dict[str, Any],
     if existing is not None:
         check_same_camera(folder, existing, camera)
     moved = folder.recover() if existing is not None else []
-    info = existing if existing is not None else {"format": "mbrig-session/1", "started": utc_now()}
-    info.setdefault("rig", rig)
-    info.setdefault("camera", camera)
-    if stage is not None:
-        info.setdefault("stage", stage)
-    info["software"] = software_versions()
-    info["board"] = board.to_dict()
+    entries: dict[str, Any] = {"board": board.to_dict()}
     if kind == "stage" and positions_mm is not None:
-        info["stage_calibration"] = {"positions_mm": list(positions_mm)}
-    runs = list(info.get("runs", []))
-    runs.append({"started": utc_now(), "kind": kind, "command": command, "moved_aside": [folder.rel(p) for p in moved]})
-    info["runs"] = runs
-    folder.write_session_info(info)
+        entries["stage_calibration"] = {"positions_mm": list(positions_mm)}
+    folder.record_capture(existing, kind=kind, devices={"rig": rig, "camera": camera, "stage": stage},
+                          software=software_versions(), command=command, moved_aside=moved, **entries)
 

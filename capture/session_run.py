@@ -16,7 +16,7 @@ from mbrig.capture.engine import CaptureEngine, CaptureInterrupted, SceneResult
 from mbrig.capture.errors import CaptureError
 from mbrig.capture.plan import CapturePlan, format_positions
 from mbrig.capture.stage import StageLimits
-from mbrig.formats.session import SessionFolder, utc_now
+from mbrig.formats.session import SessionFolder
 
 __all__ = ["open_scene_session", "run_scenes", "software_versions", "check_same_camera", "check_reachable"]
 
@@ -81,15 +81,14 @@ def open_scene_session(
     if resume:
         if existing is None:
             raise CaptureError(f"{folder.path}: nothing to resume (no {folder.session_json.name}); drop --resume to start a session there")
-        info = existing
-        planned = folder.plan_positions(info)
+        planned = folder.plan_positions(existing)
         if planned is not None and planned != tuple(plan.positions_mm):
             raise CaptureError(
                 f"positions_mm {','.join(f'{p:g}' for p in plan.positions_mm)} differ from the session's "
                 f"{','.join(f'{p:g}' for p in planned)}: resume with the same plan or use a new --out",
                 field="positions_mm",
             )
-        old_rig = info.get("rig") or {}
+        old_rig = existing.get("rig") or {}
         for key in ("kind", "preset", "seed"):
             if key in old_rig and old_rig.get(key) != rig.get(key):
                 raise CaptureError(
@@ -106,20 +105,10 @@ def open_scene_session(
     if moved:
         log.warning("%d unfinished capture(s) moved aside into %s", len(moved), folder.aside_dir)
     first = folder.next_id("scene")
-    info = existing if existing is not None else {"format": "mbrig-session/1", "started": utc_now()}
-    runs = list(info.get("runs", []))
-    runs.append({"started": utc_now(), "kind": "scene", "first_scene": first, "command": command,
-                 "moved_aside": [folder.rel(p) for p in moved]})
-    info.update(
-        software=software_versions(),
-        rig=rig,
-        **folder.positions_entry(plan.positions_mm),
-        plan=plan.to_json(),
-        camera=camera,
-        stage=stage,
-        runs=runs,
-    )
-    folder.write_session_info(info)
+    folder.record_capture(existing, kind="scene", devices={"rig": rig, "camera": camera, "stage": stage},
+                          software=software_versions(), command=command, moved_aside=moved,
+                          run={"first_scene": first}, **folder.positions_entry(plan.positions_mm),
+                          plan=plan.to_json())
     return first
 
 

@@ -253,3 +253,25 @@ def test_readers_follow_every_change_to_the_journal(tmp_path):
     assert folder.completed_scenes() == [7]
     folder.journal_path.unlink()
     assert folder.completed_scenes() == [] and folder.journal() == []
+
+
+def test_session_json_has_one_builder_for_every_capture_kind(tmp_path):
+    """record_capture starts session.json, keeps the first capture's devices, keeps a later run's
+    differing devices in its run entry, and replaces the named entries (plan, board)."""
+    folder = SessionFolder(tmp_path / "s")
+    sw = {"mbrig": "0.1.0"}
+    first = folder.record_capture(None, kind="intrinsics", devices={"rig": {"kind": "sim"}, "camera": {"id": 0},
+                                                                    "stage": None},
+                                  software=sw, command="capture intrinsics", board={"squares_x": 5})
+    assert first["format"] == "mbrig-session/1" and first["rig"] == {"kind": "sim"} and "stage" not in first
+    assert [r["kind"] for r in first["runs"]] == ["intrinsics"] and first["board"] == {"squares_x": 5}
+    again = folder.record_capture(folder.session_info, kind="scene",
+                                  devices={"rig": {"kind": "sim", "port": "socket://x:1"}, "camera": {"id": 0},
+                                           "stage": {"serial": 7}},
+                                  software={"mbrig": "0.2.0"}, run={"first_scene": 0},
+                                  **folder.positions_entry((0, 2, 10)), board={"squares_x": 6})
+    assert folder.session_info == again and again["started"] == first["started"]
+    assert again["rig"] == {"kind": "sim"} and again["stage"] == {"serial": 7} and again["software"]["mbrig"] == "0.2.0"
+    run = again["runs"][-1]
+    assert run["kind"] == "scene" and run["first_scene"] == 0 and run["rig"]["port"] == "socket://x:1"
+    assert "camera" not in run and again["board"] == {"squares_x": 6} and folder.positions_mm == (0.0, 2.0, 10.0)

@@ -31,7 +31,7 @@ import fcntl
 import json
 import logging
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from mbrig.formats.session_rules import check_journal_entry, check_meta, check_s
 
 __all__ = [
     "SESSION_FILE",
+    "SESSION_FORMAT",
     "JOURNAL_FILE",
     "META_FILE",
     "POSITIONS_KEY",
@@ -59,6 +60,8 @@ log = logging.getLogger(__name__)
 KINDS: tuple[str, ...] = ("scene", "intrinsics", "stage")
 #: the session's description: rig, plan, camera read-back, stage identity, runs
 SESSION_FILE = "session.json"
+#: session.json's ``format`` (written by :meth:`SessionFolder.record_capture`)
+SESSION_FORMAT = "mbrig-session/1"
 #: one fsynced line per completed capture
 JOURNAL_FILE = "journal.jsonl"
 #: each capture folder's record of its views
@@ -193,6 +196,34 @@ class SessionFolder:
     def write_session_info(self, info: dict[str, Any]) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.session_json, info)
+
+    def record_capture(self, existing: dict[str, Any] | None, *, kind: str, devices: dict[str, Any],
+                       software: dict[str, str], command: str = "", moved_aside: Sequence[Path] = (),
+                       run: dict[str, Any] | None = None, **entries: Any) -> dict[str, Any]:
+        """The one builder of session.json, for every kind of capture (scene, intrinsics, stage):
+        start it (``existing`` None) or continue it, record this capture run, and write it
+        atomically; returns the info written.
+
+        ``devices`` (``rig``, ``camera``, ``stage``; None values are skipped) are the session's as
+        the first capture recorded them; a later run whose devices differ keeps its own in its run
+        entry, so nothing is lost. ``software`` is the latest run's. ``entries`` (the scene plan,
+        the board, ...) replace those of the same name. ``run`` adds fields to the run entry
+        (``first_scene``)."""
+        info = dict(existing) if existing is not None else {"format": SESSION_FORMAT, "started": utc_now()}
+        entry: dict[str, Any] = {"started": utc_now(), "kind": kind, **(run or {}), "command": command,
+                                 "moved_aside": [self.rel(p) for p in moved_aside]}
+        for name, value in devices.items():
+            if value is None:
+                continue
+            if name not in info:
+                info[name] = value
+            elif info[name] != value:
+                entry[name] = value
+        info["software"] = software
+        info.update(entries)
+        info["runs"] = [*info.get("runs", []), entry]
+        self.write_session_info(info)
+        return info
 
     def update_session_info(self, **entries: Any) -> dict[str, Any]:
         """Merge top-level entries into session.json (written atomically) and return it."""
