@@ -12,10 +12,10 @@ The workflow in four calls (each also a command, see docs/calibration.md)::
 
 from __future__ import annotations
 
-from mbrig.formats.board import BoardSpec, load_board_spec
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_detections, calibrate_intrinsics
 from mbrig.calibrate.pipeline import find_board, run_check, run_intrinsics, run_rectify, run_stage
+from mbrig.formats.board import BoardSpec, load_board_spec
 from mbrig.formats.rigfile import Rig, load_rig, save_rig
 
 check_rectification = run_check

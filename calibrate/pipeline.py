@@ -250,12 +250,12 @@ def run_check(
     rect_root = rectified.path
     refuse_links_out(session, [rect_root, rect_root / "check.json", session / "rectify_check.json",
                                *([] if picture else [rect_root / "epipolar_check.png"])], "session")
-    scenes = sorted(p for p in rect_root.iterdir() if p.is_dir() and rectified.view_path(p.name, VIEW_NAMES[0]).is_file()) if rect_root.is_dir() else []
+    scenes = [sc for sc in rectified.scenes() if sc.views[VIEW_NAMES[0]].is_file()]
     if scenes:
         per = {}
         first = None
         for d in scenes[:max_scenes]:
-            ims = [cv2.imread(os.fspath(rectified.view_path(d.name, n)), cv2.IMREAD_COLOR) for n in VIEW_NAMES]
+            ims = [cv2.imread(os.fspath(d.views[n]), cv2.IMREAD_COLOR) for n in VIEW_NAMES]
             if any(im is None for im in ims):
                 continue
             first = first or ims

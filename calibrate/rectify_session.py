@@ -62,13 +62,11 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
             depths = folder.scene_depths(i)
             jobs.append(SceneJob(folder.id_name(i), tuple(views), depths[0] if depths and depths[0].name == "depth0.npy" else None))
     else:
-        root = session / "scenes"
-        if not root.is_dir():
+        if not folder.scene_dir(0).parent.is_dir():
             raise CalibrationError(f"{session}: no scenes/ folder; capture scenes first (`mbrig capture scenes --out {session}`)")
-        for d in sorted(p for p in root.iterdir() if p.is_dir() and p.name.isdigit()):
-            views = tuple(sorted(d.glob("pos*.png"), key=lambda p: int(p.stem[3:]) if p.stem[3:].isdigit() else 1 << 30))
-            depth = d / "depth0.npy"
-            jobs.append(SceneJob(d.name, views, depth if depth.is_file() else None))
+        for i in folder.unjournaled_ids("scene"):
+            views, depth = folder.unjournaled_scene(i)
+            jobs.append(SceneJob(folder.id_name(i), tuple(views), depth))
     if not jobs:
         resume = " --resume" if folder.exists() else ""
         raise CalibrationError(f"{session}: no completed scenes to rectify; capture some (`mbrig capture scenes --out {session}{resume}`)")

@@ -15,7 +15,14 @@ from pathlib import Path
 import numpy as np
 
 from mbrig.calibrate.intrinsics import IntrinsicsResult
-from mbrig.calibrate.quality import assess, corner_coverage, cross_validate, projection_uncertainty, residual_heatmap, ros_coverage
+from mbrig.calibrate.quality import (
+    assess,
+    corner_coverage,
+    cross_validate,
+    projection_uncertainty,
+    residual_heatmap,
+    ros_coverage,
+)
 from mbrig.fileio import atomic_write_bytes, atomic_write_json
 
 __all__ = ["quality_report", "write_report"]

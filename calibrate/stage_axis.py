@@ -16,7 +16,6 @@ covariance of the fit. The RMS is recomputed here from the residuals of real cor
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from scipy.optimize import least_squares
 from mbrig.calibrate.detect import Detection, DetectionFailure, board_size_hint, detect_images
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.errors import SessionFormatError
 from mbrig.formats.session import SessionFolder
 
 __all__ = ["rotations_at", "StageView", "StageResult", "read_stage_captures", "calibrate_stage", "calibrate_stage_views", "pose_from_detection"]
@@ -146,15 +146,15 @@ def read_stage_captures(session: str | os.PathLike[str]) -> list[StageView]:
     if folder.is_journaled():
         ids = folder.stage_captures()
     else:
-        ids = sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+        ids = folder.unjournaled_ids("stage")
     views: list[StageView] = []
     for i in ids:
         capture_dir = folder.stage_dir(i)
         meta_path = folder.meta_path(capture_dir)
         try:
-            meta = json.loads(meta_path.read_text())
-        except (OSError, ValueError) as exc:
-            raise CalibrationError(f"{meta_path}: missing or unreadable ({exc}); re-capture stage set {i:04d}") from exc
+            meta = folder.read_meta(capture_dir)
+        except SessionFormatError as exc:
+            raise CalibrationError(f"{exc}, or re-capture stage set {i:04d}") from exc
         got = _meta_views(meta, capture_dir, i)
         if not got:
             raise CalibrationError(f"{meta_path}: lists no views (\"views\" or \"positions_mm\"); re-capture stage set {i:04d}")

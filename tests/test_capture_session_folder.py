@@ -233,7 +233,7 @@ def test_check_reads_older_aside_names_and_a_short_plan(folder):
     assert [(e.id, e.reason, e.captured_again) for e in report.interruptions] == [(2, None, False)]
     assert report.status == "interrupted" and "  1 other item(s) in incomplete/ (not moved there by mbrig)" in report.lines()
     _fake_capture(folder, 2)
-    folder.update_session_info(plan={"count": 5})
+    folder.write_session_info({**folder.session_info, "plan": {"count": 5}})
     report = folder.check()
     assert report.unfinished == ["the plan asks for 5 scenes, the journal lists 3"] and report.exit_code == 3
 

@@ -126,5 +126,5 @@ def test_rig_reader_rules(tmp_path, caplog):
     (s / "session.json").write_text("{not json")
     assert read_rig_info(s).baselines_mm == (2.0, 10.0)
     (s / "rig.json").write_text(json.dumps({"K_rect": K}))
-    with pytest.raises(DatasetError, match="session.json: not readable JSON"):
+    with pytest.raises(DatasetError, match="session.json: unreadable"):
         read_rig_info(s)

@@ -34,11 +34,12 @@ import torch
 from torch.utils.data import Dataset
 
 from mbrig.fileio import atomic_write_json, sha256_file
+from mbrig.formats.errors import RigFileError, SessionFormatError
 from mbrig.formats.rectified import RECTIFIED_DIR, VIEW_NAMES, RectifiedSet, decode_depth_mm
-from mbrig.formats.rigfile import RIG_FILE
+from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig
 from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import DatasetError
-from mbrig.train.geometry import RigInfo, parse_rig
+from mbrig.train.geometry import RigInfo, rig_info_from_rig
 
 __all__ = [
     "VIEWS",
@@ -133,8 +134,9 @@ _STALE_WARNED: set[str] = set()  # sessions already warned about a rig.json newe
 def read_rig_info(session: str | Path) -> RigInfo:
     """Baselines and rectified intrinsics of a session folder.
 
-    Reads ``SESSION/rig.json`` and ``SESSION/session.json`` (an unreadable one is a DatasetError)
-    and hands them to :func:`mbrig.train.geometry.parse_rig`, the one reader of the rig format:
+    Reads ``SESSION/rig.json`` and ``SESSION/session.json`` through their owners
+    (:func:`mbrig.formats.rigfile.load_rig`, :attr:`SessionFolder.session_info`; an unreadable
+    one is a DatasetError) and hands them to :func:`mbrig.train.geometry.rig_info_from_rig`:
     rig.json's ``baselines_mm``, ``K_rect``, ``rect_size``; else the capture plan
     ``positions_mm`` of session.json for the baselines (noted as the source); else None.
     Warns (once per session) when rig.json changed after ``mbrig rectify`` ran.
@@ -142,16 +144,19 @@ def read_rig_info(session: str | Path) -> RigInfo:
     session = Path(session)
     folder = SessionFolder(session)
     rig_path = folder.rig_path
-    rig = _read_json(rig_path) or {}
-    stamp = _read_json(folder.rectified().stamp_path) or {}
-    if (rig and stamp.get("rig_sha256") and str(session) not in _STALE_WARNED
-            and stamp["rig_sha256"] != sha256_file(rig_path)):
-        _STALE_WARNED.add(str(session))
-        log.warning("%s: " + RIG_FILE + " changed since `mbrig rectify` ran: the rectified views are from the old calibration; "
-                    "run `mbrig rectify %s` again", session, session)
-    info = parse_rig(rig, None, source=str(rig_path))
-    if info.baselines_mm is None:  # only then does the capture plan matter
-        info = parse_rig(rig, _read_json(folder.session_json), source=str(rig_path))
+    try:
+        rig = load_rig(rig_path, require_camera=False) if rig_path.is_file() else Rig()
+        stamp = folder.rectified().read_stamp() or {}
+        if (rig_path.is_file() and stamp.get("rig_sha256") and str(session) not in _STALE_WARNED
+                and stamp["rig_sha256"] != sha256_file(rig_path)):
+            _STALE_WARNED.add(str(session))
+            log.warning("%s: " + RIG_FILE + " changed since `mbrig rectify` ran: the rectified views are from the old "
+                        "calibration; run `mbrig rectify %s` again", session, session)
+        info = rig_info_from_rig(rig, None, str(rig_path))
+        if info.baselines_mm is None and folder.session_json.is_file():  # only then does the capture plan matter
+            info = rig_info_from_rig(rig, folder.session_info, str(rig_path))
+    except (RigFileError, SessionFormatError) as exc:
+        raise DatasetError(str(exc)) from None
     return info
 
 

@@ -8,13 +8,13 @@ benchmark): load each run's inference graph, pick the scenes of a split, evaluat
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mbrig.errors import MbrigError
 from mbrig.fileio import atomic_write_text
 from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
@@ -53,8 +53,8 @@ def default_ranges(sessions: Sequence[str | Path]) -> tuple[DepthRange, ...]:
     """The Table I ranges of the sessions' preset (session.json "preset"), else small-objects."""
     for s in sessions:
         try:
-            data = json.loads(SessionFolder(s).session_json.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+            data = SessionFolder(s).session_info
+        except MbrigError:  # no or unreadable session.json: the default ranges
             continue
         if isinstance(data, dict) and data.get("preset") == "street":
             return ranges_for_preset("street")

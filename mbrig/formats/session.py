@@ -225,13 +225,6 @@ class SessionFolder:
         self.write_session_info(info)
         return info
 
-    def update_session_info(self, **entries: Any) -> dict[str, Any]:
-        """Merge top-level entries into session.json (written atomically) and return it."""
-        info = self.session_info if self.exists() else {}
-        info.update(entries)
-        self.write_session_info(info)
-        return info
-
     # -- journal ---------------------------------------------------------------------------
     def journal(self) -> list[dict[str, Any]]:
         """The journal's valid lines in order (a torn or garbled line is skipped). The entries
@@ -345,12 +338,7 @@ class SessionFolder:
         return self._files("scene", scene, "depth", ".npy")
 
     def _meta(self, directory: Path) -> dict[str, Any]:
-        path = self.meta_path(directory)
-        try:
-            meta = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise SessionFormatError(f"{path}: unreadable ({exc}); run `mbrig session check {self.path}`") from None
-        return check_meta(meta, directory, path)
+        return check_meta(self.read_meta(directory), directory, self.meta_path(directory))
 
     def scene_meta(self, scene: int) -> dict[str, Any]:
         self._entry("scene", scene)
@@ -368,6 +356,29 @@ class SessionFolder:
     def stage_meta(self, capture: int) -> dict[str, Any]:
         self._entry("stage", capture)
         return self._meta(self.stage_dir(capture))
+
+    # -- a folder without a journal (copied by hand, or written by other tools) ----------------
+    def unjournaled_ids(self, kind: str) -> list[int]:
+        """The numbered folders of ``kind`` (scene, stage) of a folder without a journal, sorted."""
+        root = (self.scene_dir(0) if kind == "scene" else self.stage_dir(0)).parent
+        if not root.is_dir():
+            return []
+        return sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
+
+    def unjournaled_scene(self, scene: int) -> tuple[list[Path], Path | None]:
+        """(views ``posK.png`` by K, ``depth0.npy`` or None) of a scene of a folder without a journal."""
+        d = self.scene_dir(scene)
+        views = sorted(d.glob("pos*.png"), key=lambda p: int(p.stem[3:]) if p.stem[3:].isdigit() else 1 << 30)
+        depth = d / "depth0.npy"
+        return views, depth if depth.is_file() else None
+
+    def read_meta(self, directory: Path) -> dict[str, Any]:
+        """A capture folder's meta.json as it is (unchecked); SessionFormatError if unreadable."""
+        path = self.meta_path(directory)
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise SessionFormatError(f"{path}: missing or unreadable ({exc}); run `mbrig session check {self.path}`") from None
 
     # -- recovery --------------------------------------------------------------------------
     @contextlib.contextmanager
