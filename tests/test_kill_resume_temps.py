@@ -145,7 +145,9 @@ def test_rectify_killed_mid_write_reruns_byte_identical(captured, tmp_path, name
     _rig_for(s)
     assert _killed(tmp_path, name, nth, ["rectify", str(s), "--workers", "1"]) == -9
     assert _tmps(s / "rectified"), "the kill should leave a temp file behind"
-    assert main(["session", "check", str(s)]) == 0
+    # the capture is intact; the rectified set the kill left (a scene without L.png, or none yet) is
+    # unfinished: 3, as an interrupted capture
+    assert main(["session", "check", str(s)]) == 3
     assert "stale temporary file" in "".join(capsys_lines(s))
     with caplog.at_level(logging.WARNING):
         assert main(["rectify", str(s), "--workers", "1"]) == 0
