@@ -237,14 +237,17 @@ def run_check(
     picture: str | os.PathLike[str] | None = None,
     max_scenes: int = 5,
 ) -> dict:
-    """dy after rectification; writes the report to SESSION/rectified/check.json and a picture."""
+    """dy after rectification; writes the report to SESSION/rectified/check.json and a picture.
 
+    The rectified scenes are checked on their own (a set imported or made without raw views, or
+    without a calibrated rig.json, is checked too); the calibration views need the rig's stage
+    calibration and ``board``."""
     session = Path(session)
     rig_path = Path(rig_path) if rig_path else session_folder(session).rig_path
-    rig = load_rig(rig_path)
-    rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
-    report: dict = {"rig": str(rig_path)}
+    report: dict = {"rig": str(rig_path) if rig_path.is_file() else None}
     if board is not None and (session / "calib" / "stage").is_dir():
+        rig = load_rig(rig_path)
+        rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
         report["calibration_views"] = check_stage_captures(session, rect, rig, board)
     rectified = RectifiedSet(session)
     rect_root = rectified.path
@@ -266,6 +269,8 @@ def run_check(
             atomic_write_image(pic_path, epipolar_picture(first))
             report["picture"] = str(pic_path)
     if "calibration_views" not in report and "scene_views" not in report:
+        if rig_path.is_file():  # a rig not yet calibrated for the stage: say what to run first
+            rectification_from_rig(load_rig(rig_path, require_camera=False), rig_path=rig_path, session=session)
         raise CalibrationError(f"{session}: nothing to check: no stage captures (with --board) and no rectified scenes")
     out = rect_root / "check.json" if rect_root.is_dir() else session / "rectify_check.json"
     atomic_write_json(out, report)

@@ -74,3 +74,13 @@ def test_an_empty_rectified_folder_is_unfinished(tmp_path, capsys):
     (tmp_path / "s" / "rectified").mkdir(parents=True)
     assert main(["session", "check", str(tmp_path / "s")]) == 3
     assert "run `mbrig rectify` first" in capsys.readouterr().out
+
+
+def test_rectify_check_runs_on_a_set_without_raw_views(tmp_path, capsys):
+    """A set made (or imported) already rectified has no raw views, no stage captures and a
+    rig.json without the raw camera: its vertical-disparity check still runs on the scenes."""
+    s = write_layered_set(tmp_path / "set", 2, size=(128, 64))
+    assert main(["rectify", str(s), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "the set has no stage captures" in out and "scene 0000 features: dy RMS" in out
+    assert json.loads((s / "rectified" / "check.json").read_text())["scene_views"]["scenes"].keys() == {"0000", "0001"}

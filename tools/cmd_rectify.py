@@ -9,6 +9,7 @@ import logging
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
 from mbrig.formats.errors import BoardSpecError
+from mbrig.formats.session import SessionFolder
 from mbrig.tools import args as args_mod
 
 DESCRIPTION = (
@@ -55,6 +56,8 @@ def run(args: argparse.Namespace) -> int:
         cv = report.get("calibration_views")
         if cv:
             print(f"board corners (stage captures): dy RMS {cv['dy_rms_px']:.3f} px, max {cv['dy_max_px']:.3f} px over {cv['n']} corners")
+        elif not SessionFolder(args.session).stage_dir(0).parent.is_dir():
+            print("board corners (stage captures): not checked: the set has no stage captures (calib/stage/)")
         elif board is None:
             print("board corners (stage captures): not checked: no board spec (pass --board board.toml)")
         sv = report.get("scene_views", {}).get("scenes", {})
