@@ -100,6 +100,17 @@ def test_sessions_with_other_baselines_are_not_mixed():
         D.combine_rig_info([a, c])
 
 
+def test_sessions_with_another_focal_length_are_not_mixed():
+    """The network's disparity is a fraction of the width: fx / w must agree, not fx itself."""
+    K = lambda f, cx: ((f, 0.0, cx), (0.0, f, 60.0), (0.0, 0.0, 1.0))  # noqa: E731
+    a = D.RigInfo((2.0, 10.0), K(200.0, 80.0), (160, 120), "A/rig.json")
+    half = D.RigInfo((2.0, 10.0), K(100.0, 40.0), (80, 60), "B/rig.json")  # the same camera at half size
+    other = D.RigInfo((2.0, 10.0), K(260.0, 80.0), (160, 120), "C/rig.json")
+    assert D.combine_rig_info([a, half]).K_rect == a.K_rect
+    with pytest.raises(DatasetError, match=r"fx/width 1.2500 \(A/rig.json\) vs 1.6250 \(C/rig.json\)"):
+        D.combine_rig_info([a, half, other])
+
+
 def test_seeded_split_is_disjoint_complete_and_reproducible(layered):
     scenes = D.discover_scenes(layered)
     s1 = D.make_split(scenes, seed=0, val_fraction=0.2, test_fraction=0.2)

@@ -161,9 +161,12 @@ def read_rig_info(session: str | Path) -> RigInfo:
 
 
 def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigInfo:
-    """One RigInfo for several sessions: they must agree on baselines within ``tolerance`` (relative).
+    """One RigInfo for several sessions: they must agree on baselines and on the rectified focal
+    length as a fraction of the width (fx / w, what turns the network's disparity into depth),
+    each within ``tolerance`` (relative); a DatasetError names both otherwise.
 
-    Sessions without baselines are ignored; the first session's K_rect and size are kept.
+    Sessions without baselines (or without K_rect) are left out of that check; the first session's
+    K_rect and size are kept.
     """
     known = [i for i in infos if i.baselines_mm is not None]
     if not known:
@@ -175,6 +178,13 @@ def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigIn
                 raise DatasetError(
                     f"sessions disagree on baselines ({ref.baselines_mm} vs {other.baselines_mm} mm); "
                     "train sessions of one rig configuration together")
+    scaled = [(i, i.focal_px / i.rect_size[0]) for i in infos if i.focal_px is not None and i.rect_size]
+    for other, f in scaled[1:]:
+        f0 = scaled[0][1]
+        if abs(f - f0) > tolerance * max(f, f0):
+            raise DatasetError(
+                f"sessions disagree on the rectified focal length: fx/width {f0:.4f} ({scaled[0][0].source}) vs "
+                f"{f:.4f} ({other.source}); train sessions of one rig configuration together")
     first_k = next((i for i in infos if i.focal_px is not None), ref)
     return RigInfo(ref.baselines_mm, first_k.K_rect, first_k.rect_size, ref.source, first_k.fx_px)
 
