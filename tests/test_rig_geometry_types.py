@@ -80,7 +80,10 @@ def test_geometry_round_trip_at_width_and_head_ranges():
     np.testing.assert_array_equal(half.depth(disp, "wide"), g.depth(disp, "wide"))  # a fraction of width: resolution free
     small, wide = g.head_ranges(0.3)
     assert small == pytest.approx(2 * 606 / 640 * 2.0 / 1000 / 0.3) and wide == pytest.approx(2 * 606 / 640 * 10.0 / 1000 / 0.3)
-    assert g.head_ranges(1e-4) == (0.08, 0.3)
+    capped = g.head_ranges(1e-4)  # past both official caps: scaled down together, the ratio kept
+    assert capped == pytest.approx((0.06, 0.3)) and capped[1] / capped[0] == pytest.approx(5.0)
+    street = RigGeometry(221.7, 256, (100.0, 540.0), "street").head_ranges(1.6)  # only the wide one passes its cap
+    assert street[1] == pytest.approx(0.3) and street[1] / street[0] == pytest.approx(5.4)
     # the one conversion caps the depth of a disparity too small (or <= 0) at max_depth_m
     from mbrig.train.geometry import depth_from_disparity
 

@@ -240,8 +240,8 @@ def test_heads_sized_to_the_rig_with_near_m(tmp_path, capsys):
     m = config_for_data(_cfg(), [rig], near_m=0.2).model
     assert m.max_disp_small == pytest.approx(0.01) and m.max_disp_wide == pytest.approx(0.05)
     assert m.baseline_ratio == pytest.approx(5.0)
-    far = config_for_data(_cfg(), [rig], near_m=0.001).model  # capped at the official ranges
-    assert (far.max_disp_small, far.max_disp_wide) == (0.08, 0.3)
+    far = config_for_data(_cfg(), [rig], near_m=0.001).model  # capped: the wide one at 0.3, the ratio kept
+    assert (far.max_disp_small, far.max_disp_wide) == pytest.approx((0.06, 0.3))
     assert config_for_data(_cfg(), [rig]).model.max_disp_small == _cfg().model.max_disp_small
     bare = tmp_path / "bare"
     bare.mkdir()

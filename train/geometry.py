@@ -121,11 +121,14 @@ class RigGeometry:
         """Disparity head ranges (small, wide) as fractions of the width for a nearest depth ``near_m`` (m).
 
         Each is ``margin`` times the disparity of a point at ``near_m``:
-        ``margin * (fx / width) * baseline / near_m``, capped at the official 0.08 and 0.3.
+        ``margin * (fx / width) * baseline / near_m``. Where one passes the official 0.08 or 0.3,
+        both are scaled down by the same factor, so the wide one stays the baseline ratio r times
+        the small one (``r * small == wide``, which the multi model's distillation term assumes).
         """
         f_frac = self.fx_px / self.width_px
         small, wide = (margin * f_frac * b / 1000.0 / near_m for b in self.baselines_mm)
-        return min(small, OFFICIAL_MAX_DISP[0]), min(wide, OFFICIAL_MAX_DISP[1])
+        scale = min(1.0, OFFICIAL_MAX_DISP[0] / small, OFFICIAL_MAX_DISP[1] / wide)
+        return small * scale, wide * scale
 
     def to_dict(self) -> dict[str, Any]:
         return {"fx_px": self.fx_px, "width_px": self.width_px, "baselines_mm": list(self.baselines_mm), "source": self.source}
