@@ -79,3 +79,17 @@ def test_the_prior_rows_of_a_table_never_see_the_evaluated_scenes(session, tmp_p
     expect_c = float(np.mean([abs(g - TRAIN_CONSTANT_M) / g for g in test_gt]))
     assert rows["best constant"].metrics["abs_rel"] == pytest.approx(expect_c, rel=1e-4)
     assert rows["per-pixel median"].n_images == len(SPLIT["test"])
+
+
+def test_split_all_fits_the_priors_on_the_runs_own_training_split(session, tmp_path):
+    """`mbrig eval RUN --split all --references` uses no split file for the scenes, but the priors
+    still come from the run's training split (RUN/split.json), not a seeded one."""
+    from mbrig.train.eval_report import _run_references
+
+    lay, split = session
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "split.json").write_text(split.read_text())
+    median, constant = _priors(_run_references(run, [lay], None, None, "all"))
+    np.testing.assert_allclose(median.predict((H, W)), TRAIN_MEDIAN_M, atol=1e-6)
+    assert constant.predict((H, W))[0, 0] == pytest.approx(TRAIN_CONSTANT_M)

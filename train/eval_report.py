@@ -69,6 +69,18 @@ def _run_split_file(run: str | Path) -> Path | None:
     return None
 
 
+def _run_references(run: Any, sessions: Sequence[str | Path], used: Path | None, train_cfg: Any,
+                    split: str) -> list[PriorReference]:
+    """The priors fitted on the training split of the split evaluated, or with ``--split all``
+    (which uses no split file) on the run's own training split: its split.json, else its seeded
+    split."""
+    ref_split = used
+    if ref_split is None and not isinstance(run, LoadedModel):
+        ref_split = _run_split_file(run)
+    data_cfg = getattr(train_cfg, "data", None) if ref_split is None else None
+    return fit_references(sessions, ref_split, data_cfg, split)
+
+
 def fit_references(sessions: Sequence[str | Path], split_file: str | Path | None = None, data_cfg: Any = None,
                    evaluated: str = "test") -> list[PriorReference]:
     """The prior references fitted on the TRAINING split of the sessions (``split_file``, else the
@@ -133,7 +145,7 @@ def evaluate_runs(
         raise
     ranges = tuple(ranges) if ranges else default_ranges(sessions)
     refs: Sequence[PriorReference] = () if references is False else (
-        fit_references(sessions, used, data_cfg, split) if references is True else references)
+        _run_references(runs[0], sessions, used, train_cfg, split) if references is True else references)
     result = evaluate_models(models, scenes, ranges, pp_modes=(False, True) if pp else (False,),
                              median_scaling=median_scaling, fx_px=fx_px, baselines_mm=baselines_mm,
                              figure_scenes=figure_scenes, size=size, progress=progress, references=refs)
