@@ -93,3 +93,17 @@ def test_split_all_fits_the_priors_on_the_runs_own_training_split(session, tmp_p
     median, constant = _priors(_run_references(run, [lay], None, None, "all"))
     np.testing.assert_allclose(median.predict((H, W)), TRAIN_MEDIAN_M, atol=1e-6)
     assert constant.predict((H, W))[0, 0] == pytest.approx(TRAIN_CONSTANT_M)
+
+
+def test_ground_truth_beyond_the_ranges_is_named_not_dropped_silently(session, tmp_path, caplog):
+    lay, split = session
+    model = LoadedModel(ConstantDisparity(0.05).eval(), "multi", "wide", "resnet18", (H, W), 32, label="const")
+    with caplog.at_level("WARNING"):
+        report = evaluate_runs([model], [lay], tmp_path / "eval", split="test", split_file=split,
+                               ranges=[DepthRange(0.5, 5.5)], figure_scenes=0)
+    # the test scenes are 5 m and 6 m planes: half the valid pixels lie beyond 5.5 m
+    want = "50.0% of the valid ground-truth pixels lie beyond 5.5 m"
+    assert any(want in n for n in report.result.notes) and want in caplog.text
+    quiet = evaluate_runs([model], [lay], tmp_path / "eval2", split="test", split_file=split,
+                          ranges=[DepthRange(0.5, 10.0)], figure_scenes=0)
+    assert not any("beyond" in n for n in quiet.result.notes)

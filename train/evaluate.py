@@ -294,8 +294,11 @@ def evaluate_models(
     it: Iterable[Any] = list(enumerate(scenes))
     if progress is not None:
         it = progress(it)
+    far_end = max(r.max_m for r in ranges)
+    counts = np.zeros(2, np.int64)  # valid ground-truth pixels, those beyond every range
     for i, scene in it:
         image, gt, geo_gt = _scene_inputs(scene, geo_cache, fx_px, baselines_mm)
+        counts += (np.count_nonzero(gt > 0), np.count_nonzero(gt > far_end))
         fig = _score_models(models, image, gt, geo_gt, ranges, pp_modes, median_scaling, size, rec, scene.key,
                             i in pick)
         for ri, ref in enumerate(references):
@@ -308,8 +311,12 @@ def evaluate_models(
             for mi, m in enumerate(models) for pp in pp_modes for r in ranges]
     rows += [_mean_row(acc, ("ref", ri, r), ref.label, ref.model, False, median_scaling, r, ref.source)
              for ri, ref in enumerate(references) for r in ranges]
-    return EvalResult(rows, ranges, [s.key for s in scenes], [m.label for m in models], samples,
-                      _notes(acc, geo_cache, ranges, models, references, median_scaling),
+    notes = _notes(acc, geo_cache, ranges, models, references, median_scaling)
+    if counts[1]:
+        notes.append(f"{counts[1] / counts[0]:.1%} of the valid ground-truth pixels lie beyond {far_end:g} m, the end of "
+                     "the farthest range, and are not scored (give --ranges to include them)")
+        log.warning("%s", notes[-1])
+    return EvalResult(rows, ranges, [s.key for s in scenes], [m.label for m in models], samples, notes,
                       _scene_rows(rec, models, references, median_scaling))
 
 
