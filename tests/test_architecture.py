@@ -4,6 +4,7 @@
   ``mbrig`` base (errors, fileio, imagesize, formats) < calibrate < capture < sim < train < tools;
 * each on-disk name is a string constant of exactly one product module (its format's owner);
 * no product file over 500 lines, no function over 80 lines;
+* wide signatures counted: functions over 8 parameters may only become fewer;
 * imports at the top: a function-local import only for what may load lazily (matplotlib, the
   optional extras, torch's heavy subsystems) or to break a load-time cycle, under 40 in all.
 """
@@ -171,3 +172,25 @@ def test_the_import_check_sees_a_nested_import(tmp_path):
     bad = tmp_path / "m.py"
     bad.write_text("def f(x):\n    if x:\n        from mbrig.errors import UsageError\n    return x\n")
     assert _local_imports(bad) == [(3, "mbrig.errors")]
+
+
+#: functions over 8 parameters (self not counted) allowed; lower it as configs replace them (goal 5)
+MAX_WIDE_SIGNATURES = 27
+
+
+def _wide_signatures() -> list[str]:
+    found = []
+    for path in _product_files():
+        for fn in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = fn.args
+                n = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs) - (a.args[:1] != [] and a.args[0].arg in ("self", "cls"))
+                if n > 8:
+                    found.append(f"{path.relative_to(ROOT)}:{fn.lineno} {fn.name} ({n})")
+    return found
+
+
+def test_wide_signatures_only_become_fewer():
+    wide = _wide_signatures()
+    assert len(wide) <= MAX_WIDE_SIGNATURES, (f"{len(wide)} functions take over 8 parameters (at most "
+                                              f"{MAX_WIDE_SIGNATURES}): group some into a config\n" + "\n".join(wide))

@@ -237,7 +237,7 @@ def test_tiny_bench_scene_rows_average_to_the_table_for_every_seed(tiny_bench):
 
 
 def test_tiny_bench_curves_are_scored_on_the_validation_split(tiny_bench):
-    from mbrig.train.evaluate import evaluate_models, select_scenes
+    from mbrig.train.evaluate import EvalConfig, evaluate_models, select_scenes
     from mbrig.train.metrics import parse_ranges
     from mbrig.train.predict import load_model
 
@@ -253,7 +253,7 @@ def test_tiny_bench_curves_are_scored_on_the_validation_split(tiny_bench):
         pts = curves["curves"][title]
         assert [p["step"] for p in pts] == [1, 2] and pts[-1]["images_seen"] == 3
         assert {row[0].split("/")[-1] for row in pts[-1]["scenes"]} == set(split["val"])
-        fresh = evaluate_models([load_model(out / "runs" / job)], val, parse_ranges("small-objects"), figure_scenes=0)
+        fresh = evaluate_models([load_model(out / "runs" / job)], val, EvalConfig(ranges=parse_ranges("small-objects"), figure_scenes=0))
         full = next(r for r in fresh.rows if r.depth_range.label == "0.1-2 m")
         assert pts[-1]["ranges"]["0.1-2 m"]["abs_rel"] == pytest.approx(full.metrics["abs_rel"], rel=1e-6)
 

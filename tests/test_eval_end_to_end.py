@@ -16,7 +16,7 @@ from mbrig.tools.cli import main
 from mbrig.train.checkpoint import save_checkpoint
 from mbrig.train.config import ModelConfig
 from mbrig.train.data import discover_scenes
-from mbrig.train.evaluate import evaluate_models, format_markdown, select_scenes
+from mbrig.train.evaluate import EvalConfig, evaluate_models, format_markdown, select_scenes
 from mbrig.train.metrics import DepthRange, compute_depth_errors
 from mbrig.train.models import build_model
 from mbrig.train.predict import LoadedModel
@@ -73,7 +73,7 @@ def test_metric_conversion_uses_each_models_baseline_and_the_ranges(layered):
     z_small = f_px * 0.002 / (d * W)  # 0.036 m for the small one (single(small))
     models = [_constant(d, "multi", "wide", "m"), _constant(d, "single", "small", "s")]
     ranges = (DepthRange(0.1, 0.5), DepthRange(0.5, 2.0), DepthRange(0.1, 2.0))
-    result = evaluate_models(models, scenes, ranges, figure_scenes=0)
+    result = evaluate_models(models, scenes, EvalConfig(ranges=ranges, figure_scenes=0))
     assert len(result.rows) == 6
     for row in result.rows:
         z = z_wide if row.label == "m" else z_small
@@ -103,8 +103,8 @@ def test_median_scaling_by_hand(tmp_path):
     session = write_layered_set(tmp_path / "s", 2, size=(W, H), seed=1)
     scenes = select_scenes([session], split="all")
     r = DepthRange(0.1, 80.0)
-    res = evaluate_models([_constant(0.01, "multi", "wide", "m")], scenes, (r,), median_scaling=True, figure_scenes=0)
-    plain = evaluate_models([_constant(0.01, "multi", "wide", "m")], scenes, (r,), figure_scenes=0)
+    res = evaluate_models([_constant(0.01, "multi", "wide", "m")], scenes, EvalConfig(ranges=(r,), median_scaling=True, figure_scenes=0))
+    plain = evaluate_models([_constant(0.01, "multi", "wide", "m")], scenes, EvalConfig(ranges=(r,), figure_scenes=0))
     assert res.rows[0].median_scaling and "[median-scaled]" in res.rows[0].method
     assert not plain.rows[0].median_scaling
     want = []
@@ -203,7 +203,7 @@ def test_saturated_ground_truth_is_not_counted(tmp_path):
     gt[:, : W // 2] = 65535  # the uint16 mm ceiling: beyond 65.5 m, not a measurement
     cv2.imwrite(str(scene.depth), gt)
     r = DepthRange(0.1, 80.0)
-    (row,) = evaluate_models([_constant(0.05, "multi", "wide", "m")], [scene], (r,), figure_scenes=0).rows
+    (row,) = evaluate_models([_constant(0.05, "multi", "wide", "m")], [scene], EvalConfig(ranges=(r,), figure_scenes=0)).rows
     g = gt[:, W // 2 :].astype(np.float64) / 1000.0
     g = g[g > 0]
     want = compute_depth_errors(g, np.clip(np.full(g.size, 0.9 * W * 0.010 / (0.05 * W)), 0.1, 80.0))
@@ -227,8 +227,8 @@ def test_focal_length_is_taken_at_the_evaluation_resolution(layered, tmp_path):
     (twice / "rig.json").write_text(json.dumps(rig))
     ranges = (DepthRange(0.1, 0.5), DepthRange(0.1, 2.0))
     model = [_constant(0.05, "multi", "wide", "m")]
-    plain = evaluate_models(model, select_scenes([layered], split="all"), ranges, figure_scenes=0)
-    scaled = evaluate_models(model, select_scenes([twice], split="all"), ranges, figure_scenes=0)
+    plain = evaluate_models(model, select_scenes([layered], split="all"), EvalConfig(ranges=ranges, figure_scenes=0))
+    scaled = evaluate_models(model, select_scenes([twice], split="all"), EvalConfig(ranges=ranges, figure_scenes=0))
     for a, b in zip(plain.rows, scaled.rows):
         for k in ("abs_rel", "rmse", "a1"):
             assert b.metrics[k] == pytest.approx(a.metrics[k], rel=1e-9)
@@ -238,7 +238,7 @@ def test_focal_length_is_taken_at_the_evaluation_resolution(layered, tmp_path):
     gt = cv2.imread(str(s0.depth), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0
     m = (gt >= 0.1) & (gt <= 0.5)
     want = compute_depth_errors(gt[m], np.full(m.sum(), 0.18))
-    one = evaluate_models(model, [s0], ranges[:1], figure_scenes=0).rows[0]
+    one = evaluate_models(model, [s0], EvalConfig(ranges=ranges[:1], figure_scenes=0)).rows[0]
     assert one.metrics["abs_rel"] == pytest.approx(want["abs_rel"], rel=1e-6)
 
 
@@ -247,6 +247,6 @@ def test_runs_of_one_name_are_labelled_by_path(tmp_path):
 
     session = write_layered_set(tmp_path / "s", 2, size=(W, H), seed=1)
     runs = [_write_run(tmp_path / d / "run", ModelConfig(kind="multi", encoder="resnet18")) for d in ("a", "b")]
-    report = evaluate_runs(runs, [session], tmp_path / "eval", split="all", figure_scenes=0)
+    report = evaluate_runs(runs, [session], tmp_path / "eval", EvalConfig(split="all", figure_scenes=0))
     assert report.result.models == [str(r) for r in runs]
     assert {row.label for row in report.result.rows} == {str(r) for r in runs}

@@ -108,7 +108,7 @@ def test_occlusion_mask_default_threshold_is_one_pixel():
 def test_eval_metrics_against_values_computed_by_hand(tmp_path):
     """One scene whose depth.png is 0.15 m on the left half and 0.30 m on the right (row 0 invalid),
     a model that predicts 0.18 m everywhere: the seven numbers, worked out on paper."""
-    from mbrig.train.evaluate import evaluate_models, select_scenes
+    from mbrig.train.evaluate import EvalConfig, evaluate_models, select_scenes
     from mbrig.train.metrics import DepthRange
     from mbrig.train.virtual_sets import write_layered_set
     from tests.test_eval_end_to_end import H, W, _constant
@@ -120,8 +120,8 @@ def test_eval_metrics_against_values_computed_by_hand(tmp_path):
     gt[1:, W // 2:] = 300
     cv2.imwrite(str(scene.depth), gt)
     # z = f * B / (d * W) with write_layered_set's f = 0.9 W and the wide baseline 10 mm: 0.9 * 0.010 / 0.05 = 0.18 m
-    (row,) = evaluate_models([_constant(0.05, "multi", "wide", "m")], [scene], (DepthRange(0.1, 2.0),),
-                             figure_scenes=0).rows
+    (row,) = evaluate_models([_constant(0.05, "multi", "wide", "m")], [scene],
+                             EvalConfig(ranges=(DepthRange(0.1, 2.0),), figure_scenes=0)).rows
     # halves: |g - p| / g = 0.03 / 0.15 = 0.2 and 0.12 / 0.30 = 0.4
     want = {
         "abs_rel": 0.3,

@@ -19,7 +19,7 @@ from torch import nn
 
 from mbrig.formats.rectified import RectifiedSet, encode_depth_mm
 from mbrig.fileio import atomic_write_image
-from mbrig.train.eval_report import evaluate_runs, fit_references
+from mbrig.train.eval_report import EvalConfig, evaluate_runs, fit_references
 from mbrig.train.metrics import DepthRange
 from mbrig.train.predict import LoadedModel
 from mbrig.train.virtual_sets import write_layered_set
@@ -69,8 +69,8 @@ def test_the_prior_rows_of_a_table_never_see_the_evaluated_scenes(session, tmp_p
     lay, split = session
     model = LoadedModel(ConstantDisparity(0.05).eval(), "multi", "wide", "resnet18", (H, W), 32, label="const")
     rng = DepthRange(0.5, 10.0)
-    report = evaluate_runs([model], [lay], tmp_path / "eval", split="test", split_file=split, ranges=[rng],
-                           figure_scenes=0, references=True)
+    report = evaluate_runs([model], [lay], tmp_path / "eval", EvalConfig(split_file=split, ranges=(rng,), figure_scenes=0),
+                           references=True)
     rows = {r.model: r for r in report.result.rows if r.method.startswith("prior")}
     test_gt = [DEPTH_M[s] for s in SPLIT["test"]]
     # abs_rel of the training median 1.5 m against each test scene's constant, averaged over the images
@@ -99,11 +99,11 @@ def test_ground_truth_beyond_the_ranges_is_named_not_dropped_silently(session, t
     lay, split = session
     model = LoadedModel(ConstantDisparity(0.05).eval(), "multi", "wide", "resnet18", (H, W), 32, label="const")
     with caplog.at_level("WARNING"):
-        report = evaluate_runs([model], [lay], tmp_path / "eval", split="test", split_file=split,
-                               ranges=[DepthRange(0.5, 5.5)], figure_scenes=0)
+        report = evaluate_runs([model], [lay], tmp_path / "eval",
+                               EvalConfig(split_file=split, ranges=(DepthRange(0.5, 5.5),), figure_scenes=0))
     # the test scenes are 5 m and 6 m planes: half the valid pixels lie beyond 5.5 m
     want = "50.0% of the valid ground-truth pixels lie beyond 5.5 m"
     assert any(want in n for n in report.result.notes) and want in caplog.text
-    quiet = evaluate_runs([model], [lay], tmp_path / "eval2", split="test", split_file=split,
-                          ranges=[DepthRange(0.5, 10.0)], figure_scenes=0)
+    quiet = evaluate_runs([model], [lay], tmp_path / "eval2",
+                          EvalConfig(split_file=split, ranges=(DepthRange(0.5, 10.0),), figure_scenes=0))
     assert not any("beyond" in n for n in quiet.result.notes)

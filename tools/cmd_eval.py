@@ -9,7 +9,7 @@ from pathlib import Path
 from mbrig.errors import UsageError
 from mbrig.tools.args import add_progress, parse_size, progress_bar
 from mbrig.train.distributed import pick_device as _pick
-from mbrig.train.eval_report import EVAL_FILES, evaluate_runs
+from mbrig.train.eval_report import EVAL_FILES, EvalConfig, evaluate_runs
 from mbrig.train.metrics import parse_ranges
 
 __all__ = ["DESCRIPTION", "EPILOG", "register", "run", "parse_baselines", "pick_device"]
@@ -111,12 +111,11 @@ def run(args: argparse.Namespace) -> int:
     if args.figure_scenes < 0:
         raise UsageError("--figure-scenes must be >= 0")
     _check_out(Path(args.out), args.overwrite)
-    report = evaluate_runs(
-        args.runs, args.data, args.out, split=args.split, split_file=args.split_file, ranges=ranges,
-        pp=args.pp, median_scaling=args.median_scaling, figure_scenes=args.figure_scenes, size=size,
-        device=pick_device(args.device), fx_px=args.focal_px, baselines_mm=baselines,
-        progress=lambda it: progress_bar(args, it, desc="eval", unit="scene"), references=args.references,
-    )
+    config = EvalConfig(split=args.split, split_file=args.split_file, ranges=ranges or (), pp=args.pp,
+                        median_scaling=args.median_scaling, figure_scenes=args.figure_scenes, size=size,
+                        device=pick_device(args.device), fx_px=args.focal_px, baselines_mm=baselines)
+    report = evaluate_runs(args.runs, args.data, args.out, config, references=args.references,
+                           progress=lambda it: progress_bar(args, it, desc="eval", unit="scene"))
     res = report.result
     if report.split_file is not None:
         print(f"split: {report.split_file}")

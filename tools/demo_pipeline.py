@@ -55,6 +55,8 @@ from mbrig.tools.depth_experiment import (
     write_split_file,
 )
 from mbrig.train.data import discover_scenes
+from mbrig.train.evaluate import EvalConfig
+from mbrig.train.metrics import parse_ranges
 
 __all__ = ["DemoConfig", "StepRecord", "DemoResult", "run_demo", "prepare_out", "eval_line", "STEPS", "MARKER"]
 
@@ -343,9 +345,10 @@ class _Demo:
 
     # ------------------------------------------------------------------ 8. eval
     def step_eval(self, rec: StepRecord) -> None:
-        outcome = evaluate_test_split(self.trained, [self.session], self.split_file, self.eval_dir, ranges="small-objects",
-                                pp=self.cfg.pp, figure_scenes=self.cfg.figure_scenes, device=self.cfg.budget.device,
-                                title="Demo evaluation", references=True)
+        config = EvalConfig(split_file=self.split_file, ranges=parse_ranges("small-objects"), pp=self.cfg.pp,
+                            figure_scenes=self.cfg.figure_scenes, device=self.cfg.budget.device)
+        outcome = evaluate_test_split(self.trained, [self.session], self.eval_dir, config, title="Demo evaluation",
+                                      references=True)
         rec.data["table_md"] = outcome.table_md
         rec.lines += outcome.notes
         cmp = full_range_comparison(outcome.result)

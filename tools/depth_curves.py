@@ -32,7 +32,7 @@ from mbrig.fileio import atomic_write_bytes, atomic_write_json, atomic_write_tex
 from mbrig.formats.run import CONFIG_FILE, LAST_FILE
 from mbrig.tools.depth_experiment import TrainedRun
 from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
-from mbrig.train.evaluate import evaluate_models
+from mbrig.train.evaluate import EvalConfig, evaluate_models
 from mbrig.train.metrics import METRIC_NAMES
 from mbrig.train.predict import load_model
 from mbrig.train.train_config import TrainConfig
@@ -106,7 +106,7 @@ def _score_point(run_dir: Path, scenes: Sequence[Any], ranges: Sequence[Any],
     (plain rows); a per-scene row is ``[scene, range label, *METRIC_NAMES, n_pixels]``."""
 
     model = load_model(Path(run_dir) / LAST_FILE, device=device)
-    res = evaluate_models([model], scenes, ranges, figure_scenes=0)
+    res = evaluate_models([model], scenes, EvalConfig(ranges=tuple(ranges), figure_scenes=0))
     per_scene = [[r.scene, r.depth_range.label, *[float(r.metrics.get(k, math.nan)) for k in METRIC_NAMES], r.n_pixels]
                  for r in res.scene_rows]
     return {r.depth_range.label: {**r.metrics, "n_images": r.n_images} for r in res.rows}, per_scene

@@ -31,7 +31,6 @@ from mbrig.tools.recipe_flags import recipe_with_switches, switches_text
 from mbrig.train import eval_report
 from mbrig.train.config import ModelConfig
 from mbrig.train.evaluate import METRIC_HEADERS
-from mbrig.train.metrics import parse_ranges
 from mbrig.train.predict import load_model
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
 from mbrig.train.trainer import config_for_data, train
@@ -245,18 +244,18 @@ def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequ
     return out
 
 
-def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], split_file: Path, out_dir: Path, *,
-                        ranges: str = "small-objects", pp: bool = True, figure_scenes: int = 2, device: str = "auto",
-                        title: str = "Evaluation", progress: bool = False, references: Any = False) -> EvalOutcome:
-    """Evaluate the runs on the test scenes of ``split_file`` (:func:`mbrig.train.eval_report.evaluate_runs`:
-    eval.md, eval.csv, qualitative.png), plus metrics_table.png, in ``out_dir``; ``progress``: a bar over
-    the scenes; ``references``: True or the fitted priors (:mod:`mbrig.train.references`) add their rows."""
+def evaluate_test_split(runs: Sequence[TrainedRun], sessions: Sequence[str | Path], out_dir: Path,
+                        config: eval_report.EvalConfig, *, title: str = "Evaluation", progress: bool = False,
+                        references: Any = False) -> EvalOutcome:
+    """Evaluate the runs (:func:`mbrig.train.eval_report.evaluate_runs`: eval.md, eval.csv,
+    qualitative.png) on ``config``'s split (its ``device``: ``auto`` picks one), plus
+    metrics_table.png, in ``out_dir``; ``progress``: a bar over the scenes; ``references``: True
+    or the fitted priors (:mod:`mbrig.train.references`) add their rows."""
 
-    device = pick_device(device)
+    config = dataclasses.replace(config, device=pick_device(config.device))
     out_dir = Path(out_dir)
-    models = [load_model(r.run_dir, device=device, label=r.spec.name) for r in runs]
-    report = eval_report.evaluate_runs(models, [str(s) for s in sessions], out_dir, split="test", split_file=split_file,
-                                       ranges=parse_ranges(ranges), pp=pp, figure_scenes=figure_scenes, title=title,
+    models = [load_model(r.run_dir, device=config.device, label=r.spec.name) for r in runs]
+    report = eval_report.evaluate_runs(models, [str(s) for s in sessions], out_dir, config, title=title,
                                        progress=_scene_bar if progress else None, references=references)
     files: dict[str, Path] = {"eval.md": report.md_path, "eval.csv": report.csv_path,
                               "metrics_table.png": metrics_table_png(report.result, out_dir / "metrics_table.png",

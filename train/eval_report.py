@@ -20,12 +20,20 @@ from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
 from mbrig.train.errors import DatasetError
 from mbrig.train.eval_figure import write_figure
-from mbrig.train.evaluate import EvalResult, evaluate_models, format_markdown, select_scenes, write_csv, write_scene_csv
+from mbrig.train.evaluate import (
+    EvalConfig,
+    EvalResult,
+    evaluate_models,
+    format_markdown,
+    select_scenes,
+    write_csv,
+    write_scene_csv,
+)
 from mbrig.train.metrics import DepthRange, ranges_for_preset
 from mbrig.train.predict import LoadedModel, load_model
 from mbrig.train.references import PriorReference, priors_from_scenes
 
-__all__ = ["EvalReport", "SCENES_CSV", "EVAL_FILES", "default_ranges", "evaluate_runs", "fit_references"]
+__all__ = ["EvalConfig", "EvalReport", "SCENES_CSV", "EVAL_FILES", "default_ranges", "evaluate_runs", "fit_references"]
 
 log = logging.getLogger(__name__)
 
@@ -96,36 +104,21 @@ def fit_references(sessions: Sequence[str | Path], split_file: str | Path | None
     return priors_from_scenes(train_scenes, source=f"training split ({len(train_scenes)} scenes)")
 
 
-def evaluate_runs(
-    runs: Sequence[str | Path | LoadedModel],
-    sessions: Sequence[str | Path],
-    out_dir: str | Path,
-    *,
-    split: str = "test",
-    split_file: str | Path | None = None,
-    ranges: Sequence[DepthRange] | None = None,
-    pp: bool = False,
-    median_scaling: bool = False,
-    figure_scenes: int = 2,
-    size: tuple[int, int] | None = None,
-    device: str = "cpu",
-    fx_px: float | None = None,
-    baselines_mm: Sequence[float] | None = None,
-    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
-    title: str = "Evaluation",
-    references: bool | Sequence[PriorReference] = False,
-) -> EvalReport:
+def evaluate_runs(runs: Sequence[str | Path | LoadedModel], sessions: Sequence[str | Path], out_dir: str | Path,
+                  config: EvalConfig = EvalConfig(), *, progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+                  title: str = "Evaluation", references: bool | Sequence[PriorReference] = False) -> EvalReport:
     """Evaluate run folders / checkpoint files (or loaded models) and write the report files.
 
-    Split: ``split_file``, else the first run's ``split.json`` (the trainer writes it), else the
-    trainer's seeded split with the first run's settings; ``split="all"`` takes every scene.
-    ``title`` heads eval.md. ``references``: True adds the prior rows (:mod:`mbrig.train.references`)
+    Split (``config.split`` of): ``config.split_file``, else the first run's ``split.json`` (the
+    trainer writes it), else the trainer's seeded split with the first run's settings;
+    ``split="all"`` takes every scene. ``config.ranges`` empty: the sessions' preset's. ``title``
+    heads eval.md. ``references``: True adds the prior rows (:mod:`mbrig.train.references`)
     fitted on the TRAINING split of the same split (:func:`fit_references`); or the fitted priors.
     """
-
     if not runs:
         raise DatasetError("no run to evaluate")
-    models = [r if isinstance(r, LoadedModel) else load_model(r, device=device) for r in runs]
+    split, split_file = config.split, config.split_file
+    models = [r if isinstance(r, LoadedModel) else load_model(r, device=config.device) for r in runs]
     labels = [m.label for m in models]
     if len(set(labels)) < len(labels):  # two runs of one name: label them by path
         models = [m if isinstance(r, LoadedModel) else dataclasses.replace(m, label=str(r))
@@ -143,12 +136,11 @@ def evaluate_runs(
             raise DatasetError(f"{exc} (the split of the run's {auto_split}; for sessions the run did not train on "
                                "use --split all or --split-file FILE)") from None
         raise
-    ranges = tuple(ranges) if ranges else default_ranges(sessions)
+    if not config.ranges:
+        config = dataclasses.replace(config, ranges=default_ranges(sessions))
     refs: Sequence[PriorReference] = () if references is False else (
         _run_references(runs[0], sessions, used, train_cfg, split) if references is True else references)
-    result = evaluate_models(models, scenes, ranges, pp_modes=(False, True) if pp else (False,),
-                             median_scaling=median_scaling, fx_px=fx_px, baselines_mm=baselines_mm,
-                             figure_scenes=figure_scenes, size=size, progress=progress, references=refs)
+    result = evaluate_models(models, scenes, config, progress=progress, references=refs)
     table = format_markdown(result)
     out = Path(out_dir)
     notes = "".join(f"- {n}\n" for n in result.notes)

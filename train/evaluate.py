@@ -26,21 +26,16 @@ import cv2
 import numpy as np
 
 from mbrig.fileio import atomic_write_text
+from mbrig.formats.rigfile import RIG_FILE
 from mbrig.train.data import SceneRef, discover_scenes, read_depth_m, read_rgb, read_rig_info, resolve_split
 from mbrig.train.errors import DatasetError
-from mbrig.formats.rigfile import RIG_FILE
 from mbrig.train.geometry import RigGeometry
-from mbrig.train.metrics import (
-    LOWER_IS_BETTER,
-    METRIC_NAMES,
-    DepthRange,
-    MetricAccumulator,
-    image_metrics,
-)
+from mbrig.train.metrics import LOWER_IS_BETTER, METRIC_NAMES, DepthRange, MetricAccumulator, image_metrics
 from mbrig.train.predict import LoadedModel, infer_disparity
 from mbrig.train.references import GT_SATURATED_M, PriorReference
 
 __all__ = [
+    "EvalConfig",
     "EvalRow",
     "SceneRow",
     "EvalResult",
@@ -71,6 +66,39 @@ METRIC_HEADERS: dict[str, str] = {
     "a2": "δ<1.25²",
     "a3": "δ<1.25³",
 }
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What an evaluation is asked (``mbrig eval``'s flags; the same for every model and reference).
+
+    Scenes: ``split`` (test, val, train, all) of ``split_file`` (None: the run's split.json, else
+    its seeded split; used by :func:`mbrig.train.eval_report.evaluate_runs`). Scoring:
+    ``ranges`` (empty: the sessions' preset's, :func:`mbrig.train.eval_report.default_ranges`),
+    ``pp`` (also the +pp rows), ``median_scaling`` (per image, a diagnostic), ``figure_scenes``
+    (kept for the qualitative figure), ``size`` (H, W) the models run at (None: each its own),
+    ``device``, and ``fx_px`` / ``baselines_mm`` in place of the rig's."""
+
+    split: str = "test"
+    split_file: str | Path | None = None
+    ranges: tuple[DepthRange, ...] = ()
+    pp: bool = False
+    median_scaling: bool = False
+    figure_scenes: int = 2
+    size: tuple[int, int] | None = None
+    device: str = "cpu"
+    fx_px: float | None = None
+    baselines_mm: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ranges", tuple(self.ranges))
+        if self.baselines_mm is not None:
+            object.__setattr__(self, "baselines_mm", tuple(float(b) for b in self.baselines_mm))
+
+    @property
+    def pp_modes(self) -> tuple[bool, ...]:
+        """(False,) for the plain rows only, (False, True) with the +pp rows."""
+        return (False, True) if self.pp else (False,)
 
 
 @dataclass(frozen=True)
@@ -232,21 +260,20 @@ class _SceneAcc:
 
 
 def _score_models(models: Sequence[LoadedModel], image: np.ndarray, gt: np.ndarray, geo_gt: RigGeometry,
-                  ranges: Sequence[DepthRange], pp_modes: Sequence[bool], median_scaling: bool,
-                  size: tuple[int, int] | None, acc: "_SceneAcc", scene: str,
+                  config: EvalConfig, acc: "_SceneAcc", scene: str,
                   keep: bool) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
     """Add every model variant's metrics of one scene to ``acc`` (keys (model index, pp, range));
     with ``keep``, return the plain variants' (disparities, depths) for the figure."""
     fig_disp: list[np.ndarray] = []
     fig_depth: list[np.ndarray] = []
     for mi, m in enumerate(models):
-        for pp in pp_modes:
-            disp = infer_disparity(m, image, pp=pp, size=size)
+        for pp in config.pp_modes:
+            disp = infer_disparity(m, image, pp=pp, size=config.size)
             if disp.shape != gt.shape:
                 disp = cv2.resize(disp, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
             depth = geo_gt.depth(disp, m.depth_pair)
-            for r in ranges:
-                acc.add((mi, pp, r), scene, gt, r, image_metrics(depth, gt, r, median_scaling=median_scaling))
+            for r in config.ranges:
+                acc.add((mi, pp, r), scene, gt, r, image_metrics(depth, gt, r, median_scaling=config.median_scaling))
             if keep and not pp:
                 fig_disp.append(disp)
                 fig_depth.append(depth)
@@ -261,30 +288,22 @@ def _mean_row(acc: MetricAccumulator, key: Any, label: str, model: str, pp: bool
     return EvalRow(label, model, pp, median_scaling, r, mean, n_img, source)
 
 
-def evaluate_models(
-    models: Sequence[LoadedModel],
-    scenes: Sequence[SceneRef],
-    ranges: Sequence[DepthRange],
-    pp_modes: Sequence[bool] = (False,),
-    median_scaling: bool = False,
-    fx_px: float | None = None,
-    baselines_mm: Sequence[float] | None = None,
-    figure_scenes: int = 2,
-    size: tuple[int, int] | None = None,
-    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
-    references: Sequence[PriorReference] = (),
-) -> EvalResult:
-    """Evaluate every model variant on every scene; per-image metrics averaged per range.
+def evaluate_models(models: Sequence[LoadedModel], scenes: Sequence[SceneRef], config: EvalConfig, *,
+                    progress: Callable[[Iterable[Any]], Iterable[Any]] | None = None,
+                    references: Sequence[PriorReference] = ()) -> EvalResult:
+    """Evaluate every model variant on every scene; per-image metrics averaged per range of
+    ``config.ranges`` (which must be given here).
 
-    ``pp_modes``: (False,) for plain rows, (False, True) for plain and +pp rows. ``figure_scenes``
-    scenes (spread over the list) keep their predictions for the qualitative figure.
-    ``references``: prior-only predictors (:mod:`mbrig.train.references`, fitted on the training
-    split) scored by the same code after the models, one plain row per range each (Method
-    ``prior (...)``).
+    ``config.pp``: the +pp rows too. ``config.figure_scenes`` scenes (spread over the list) keep
+    their predictions for the qualitative figure. ``references``: prior-only predictors
+    (:mod:`mbrig.train.references`, fitted on the training split) scored by the same code after
+    the models, one plain row per range each (Method ``prior (...)``).
     """
     if not models and not references:
         raise DatasetError("no model to evaluate: pass at least one RUN")
-    ranges = tuple(ranges)
+    if not config.ranges:
+        raise DatasetError("no depth range to evaluate in: give the ranges (e.g. 0.1-0.5,0.5-2)")
+    ranges, median_scaling, figure_scenes = config.ranges, config.median_scaling, config.figure_scenes
     rec = _SceneAcc()
     acc = rec.acc
     geo_cache: dict[Path, RigGeometry] = {}
@@ -297,10 +316,9 @@ def evaluate_models(
     far_end = max(r.max_m for r in ranges)
     counts = np.zeros(2, np.int64)  # valid ground-truth pixels, those beyond every range
     for i, scene in it:
-        image, gt, geo_gt = _scene_inputs(scene, geo_cache, fx_px, baselines_mm)
+        image, gt, geo_gt = _scene_inputs(scene, geo_cache, config.fx_px, config.baselines_mm)
         counts += (np.count_nonzero(gt > 0), np.count_nonzero(gt > far_end))
-        fig = _score_models(models, image, gt, geo_gt, ranges, pp_modes, median_scaling, size, rec, scene.key,
-                            i in pick)
+        fig = _score_models(models, image, gt, geo_gt, config, rec, scene.key, i in pick)
         for ri, ref in enumerate(references):
             depth = ref.predict(gt.shape)
             for r in ranges:
@@ -308,7 +326,7 @@ def evaluate_models(
         if fig is not None:
             samples.append(FigureSample(scene.key, image, gt, fig[0], fig[1], geo_gt))
     rows = [_mean_row(acc, (mi, pp, r), m.label, m.description, pp, median_scaling, r, m.source)
-            for mi, m in enumerate(models) for pp in pp_modes for r in ranges]
+            for mi, m in enumerate(models) for pp in config.pp_modes for r in ranges]
     rows += [_mean_row(acc, ("ref", ri, r), ref.label, ref.model, False, median_scaling, r, ref.source)
              for ri, ref in enumerate(references) for r in ranges]
     notes = _notes(acc, geo_cache, ranges, models, references, median_scaling)

@@ -16,7 +16,7 @@ from mbrig.tools.bench.depth_plan import MARKER, Plan, command_line, models_text
 from mbrig.tools.bench.depth_verdict import compute_verdict, load_table, summary_words, verdict_markdown
 from mbrig.tools.cmd_eval import pick_device
 from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison, prior_comparison
-from mbrig.train.evaluate import evaluate_models, format_scene_csv, select_scenes
+from mbrig.train.evaluate import EvalConfig, evaluate_models, format_scene_csv, select_scenes
 from mbrig.train.metrics import parse_ranges
 from mbrig.train.predict import load_model
 
@@ -74,8 +74,9 @@ def evaluate_seeds(plan: Plan, runs: list[Any], data: Path, split: Path, priors:
     for i, seed in enumerate(plan.train_seeds):
         seed_runs = [r for r, j in zip(runs, _jobs_of(plan)) if j.seed == seed]
         folder = plan.out / "eval" / ("" if i == 0 else f"s{seed}")
-        outcome = evaluate_test_split(seed_runs, [data], split, folder, ranges=plan.preset, pp=True, figure_scenes=2,
-                                      device=plan.budget.device, title=f"{title}, training seed {seed}",
+        config = EvalConfig(split_file=split, ranges=parse_ranges(plan.preset), pp=True, figure_scenes=2,
+                            device=plan.budget.device)
+        outcome = evaluate_test_split(seed_runs, [data], folder, config, title=f"{title}, training seed {seed}",
                                       progress=progress, references=priors if i == 0 else False)
         scaled = _median_scaled(seed_runs, data, split, plan)
         for j, res in enumerate((outcome.result, scaled)):
@@ -91,8 +92,8 @@ def _median_scaled(runs: list[Any], data: Path, split: Path, plan: Plan) -> Any:
     image's scale error and keeps the structure error)."""
     device = pick_device(plan.budget.device)
     models = [load_model(r.run_dir, device=device, label=r.spec.name) for r in runs if r.spec.kind != "supervised"]
-    return evaluate_models(models, select_scenes([data], "test", split), parse_ranges(plan.preset), median_scaling=True,
-                           figure_scenes=0)
+    config = EvalConfig(ranges=parse_ranges(plan.preset), median_scaling=True, figure_scenes=0)
+    return evaluate_models(models, select_scenes([data], "test", split), config)
 
 
 def _jobs_of(plan: Plan) -> list[Any]:

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from mbrig.tools.depth_curves import write_curves
-from mbrig.train.eval_report import evaluate_runs
+from mbrig.train.eval_report import EvalConfig, evaluate_runs
 from mbrig.train.predict import load_model
 
 
@@ -42,7 +42,8 @@ def score_snapshots(snapshots: list[str], name: str, data: str, split_file: str,
     seen = [int(m.extra["meta"].get("images_seen", 0)) for m in loaded]
     steps = [int(m.extra["meta"].get("step", 0)) for m in loaded]
     models = [dataclasses.replace(m, label=f"{name} @ {n}") for m, n in zip(loaded, seen)]
-    report = evaluate_runs(models, [data], out, split_file=split_file, figure_scenes=0, references=True, title=title)
+    report = evaluate_runs(models, [data], out, EvalConfig(split_file=split_file, figure_scenes=0), references=True,
+                           title=title)
     points = []
     for model, n, step in zip(models, seen, steps):
         ranges = {r.depth_range.label: {**r.metrics, "n_images": r.n_images}
