@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from typing import TYPE_CHECKING, Any
 
@@ -180,6 +181,8 @@ def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
         if value is not None and not 0 < value <= MAX_FRAME_PX:
             raise UsageError(f"{flag} {value}: give a frame size in 1..{MAX_FRAME_PX} px "
                              f"(default {'640x480' if sim else '1280x720'})")
+    if args.fourcc is not None and (len(args.fourcc) != 4 or not args.fourcc.isascii()):
+        raise UsageError(f"--fourcc {args.fourcc}: a pixel format is four ASCII characters (MJPG, YUYV)")
     width = args.width or (640 if sim else 1280)
     height = args.height or (480 if sim else 720)
     return CameraSettings(
@@ -187,6 +190,17 @@ def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
         auto_exposure=args.auto_exposure, exposure=None if args.auto_exposure else args.exposure,
         white_balance_k=args.white_balance, focus=args.focus,
     )
+
+
+def finite_mm(text: str) -> float:
+    """``type=`` for a position in mm: a finite number (``nan``, ``inf`` and words refused by argparse)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of mm") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number of mm")
+    return value
 
 
 def add_progress(p: Any) -> None:

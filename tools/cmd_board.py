@@ -116,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "board_cmd", None)
     if cmd == "spec":
 
+        if Path(args.out).suffix.lower() not in (".toml", ".json"):
+            raise UsageError(f"--out {args.out}: a board spec is board.toml or board.json (the readers go by the extension)")
         spec = BoardSpec(args.squares_x, args.squares_y, args.square_mm, args.marker_mm, args.dictionary, args.legacy)
         print(f"wrote {save_board_spec(spec, args.out)}")
         return 0

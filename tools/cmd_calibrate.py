@@ -64,9 +64,12 @@ def _span(lo: float, hi: float, plan: list[float]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     cmd = getattr(args, "calib_cmd", None)
+    if getattr(args, "workers", None) is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: give 1 or more detection threads (default: all cores)")
     if cmd == "intrinsics":
-
         src = Path(args.source)
+        if not src.exists() and not any(ch in args.source for ch in "*?["):
+            raise UsageError(f"{src}: no such folder or image; name the session folder, a folder of photos or a glob")
         session = src if src.is_dir() else None
         board = find_board(args.board, session)
         images = expand_images(args.source)
@@ -90,8 +93,13 @@ def run(args: argparse.Namespace) -> int:
     if cmd == "stage":
         if not 0.0 <= args.alpha <= 1.0:
             raise UsageError(f"--alpha {args.alpha:g}: give 0 (only valid pixels) .. 1 (every source pixel)")
+        plan_mm = args_mod.parse_positions_list(args.positions)
+        if plan_mm is not None and (len(plan_mm) < 2 or len(set(plan_mm)) < len(plan_mm)):
+            raise UsageError(f"--positions {args.positions}: give the scene plan's distinct positions, the reference "
+                             "view's first, e.g. 0,2,10")
         board = find_board(args.board, args.session)
-        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=args_mod.parse_positions_list(args.positions), alpha=args.alpha, workers=args.workers, progress=args_mod.show_progress(args), rotations=args.rotations)
+        stage, rig = run_stage(args.session, board, rig_path=args.rig, plan_mm=plan_mm, alpha=args.alpha,
+                               workers=args.workers, progress=args_mod.show_progress(args), rotations=args.rotations)
         sig = rig.quality["stage"]["axis_sigma_mrad"]
         print(f"stage axis (camera frame) {', '.join(f'{a:+.6f}' for a in stage.axis_cam)}  (sigma x/y/z {sig[0]:.2f}/{sig[1]:.2f}/{sig[2]:.2f} mrad)")
         print(f"stage scale {stage.scale:.5f} +/- {stage.scale_sigma:.5f} mm per commanded mm; RMS {stage.rms_px:.3f} px over {stage.n_views} views in {stage.n_captures} captures")

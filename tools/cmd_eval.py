@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 from pathlib import Path
 
 from mbrig.errors import UsageError
@@ -110,6 +111,10 @@ def run(args: argparse.Namespace) -> int:
     ranges = parse_ranges(args.ranges) if args.ranges else None
     if args.figure_scenes < 0:
         raise UsageError("--figure-scenes must be >= 0")
+    if args.focal_px is not None and not (math.isfinite(args.focal_px) and args.focal_px > 0):
+        raise UsageError(f"--focal-px {args.focal_px:g}: give the rectified focal length in px (> 0)")
+    if args.split_file is not None and not Path(args.split_file).is_file():
+        raise UsageError(f"--split-file {args.split_file}: no such file (a JSON split: {{\"train\": [...], \"test\": [...]}})")
     _check_out(Path(args.out), args.overwrite)
     config = EvalConfig(split=args.split, split_file=args.split_file, ranges=ranges or (), pp=args.pp,
                         median_scaling=args.median_scaling, figure_scenes=args.figure_scenes, size=size,

@@ -110,7 +110,7 @@ def register(parser: argparse.ArgumentParser) -> None:
                                   "--port socket://127.0.0.1:9550\n",
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         if name == "move":
-            p.add_argument("mm", type=float, help="target position in mm")
+            p.add_argument("mm", type=args_mod.finite_mm, help="target position in mm")
             p.add_argument("--by", action="store_true", help="relative move")
             p.add_argument("--no-wait", action="store_true",
                            help="return once the move has started (then it goes straight, no one-sided approach)")

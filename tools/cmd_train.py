@@ -251,6 +251,8 @@ def _read_rig(data_dirs: Sequence[str]) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     progress = args_mod.show_progress(args)
+    if args.max_steps is not None and args.max_steps < 0:
+        raise UsageError(f"--max-steps {args.max_steps}: give 0 or more steps")
     if args.resume:
         extra = [f"--{n.replace('_', '-')}" for n in (*args._config_fields, *_RUN_ARGS)
                  if getattr(args, n, None) is not None]
