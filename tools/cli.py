@@ -1,10 +1,14 @@
 """The ``mbrig`` command: one entry point, a subcommand per job.
 
-Each subcommand lives in a module ``mbrig.tools.cmd_<name>`` that defines
+Each subcommand has its line for ``mbrig --help`` in :data:`COMMANDS` and lives in a module
+``mbrig.tools.cmd_<name>`` that defines
 
-* ``HELP``: one line for ``mbrig --help``;
-* ``register(parser)``: adds its arguments (and an example in the parser's epilog);
+* ``DESCRIPTION`` and ``EPILOG`` (an example) for ``mbrig NAME --help``;
+* ``register(parser)``: adds its arguments;
 * ``run(args) -> int``: does the work (through the packages) and returns the exit code.
+
+Only the module of the command being run is imported (:func:`build_parser`), so each may import
+what it needs at its top.
 
 A user's mistake or a device fault is an :class:`mbrig.MbrigError`: it is printed as one
 line ``mbrig: error: ...`` with a non-zero exit; ``--debug`` shows the traceback. An error
