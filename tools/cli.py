@@ -66,6 +66,9 @@ FIELD_FLAGS: dict[str, str] = {
     "flush_frames": "--flush",
     "average_frames": "--average",
     "pause_s": "--pause",
+    "batch_size": "--batch",
+    "checkpoint_every_steps": "--checkpoint-every",
+    "log_every_steps": "--log-every",
 }
 
 

@@ -62,17 +62,18 @@ class DataConfig(DictConfig):
         if int(self.height) < 8 or int(self.width) < 8:
             raise TrainError(f"training size {self.height}x{self.width} is too small (HxW, px)")
         if not 0.0 <= self.color_aug_prob <= 1.0:
-            raise TrainError(f"color_aug_prob must be in [0, 1], got {self.color_aug_prob}")
+            raise TrainError(f"color_aug_prob must be in [0, 1], got {self.color_aug_prob}", field="color_aug_prob")
         object.__setattr__(self, "gamma_range", _pair(self.gamma_range, "gamma_range"))
         object.__setattr__(self, "brightness_range", _pair(self.brightness_range, "brightness_range"))
         object.__setattr__(self, "color_range", _pair(self.color_range, "color_range"))
         if self.workers < 0:
-            raise TrainError(f"workers must be >= 0, got {self.workers}")
+            raise TrainError(f"workers must be >= 0, got {self.workers}", field="workers")
         if not (0 <= self.val_fraction < 1 and 0 <= self.test_fraction < 1
                 and self.val_fraction + self.test_fraction < 1):
+            bad = "val_fraction" if not 0 <= self.val_fraction < 1 else "test_fraction"
             raise TrainError(
                 f"val_fraction {self.val_fraction} and test_fraction {self.test_fraction} must be in [0, 1) "
-                "and leave scenes for training")
+                "and leave scenes for training", field=bad)
 
 
 @dataclass(frozen=True)
@@ -97,11 +98,11 @@ class OptimConfig(DictConfig):
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
-            raise TrainError(f"epochs must be >= 1, got {self.epochs}")
+            raise TrainError(f"epochs must be >= 1, got {self.epochs}", field="epochs")
         if self.batch_size < 1:
-            raise TrainError(f"batch size must be >= 1, got {self.batch_size}")
+            raise TrainError(f"batch size must be >= 1, got {self.batch_size}", field="batch_size")
         if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise TrainError(f"learning rate must be a positive finite number, got {self.lr}")
+            raise TrainError(f"learning rate must be a positive finite number, got {self.lr}", field="lr")
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
         object.__setattr__(self, "lr_milestones", tuple(float(m) for m in self.lr_milestones))
         object.__setattr__(self, "lr_factors", tuple(float(f) for f in self.lr_factors))
@@ -159,10 +160,13 @@ class TrainConfig(DictConfig):
     def __post_init__(self) -> None:
         if self.graph not in ("fast", "plain"):
             raise TrainError(f"graph must be 'fast' or 'plain', got {self.graph!r}")
-        if self.checkpoint_every_steps < 0 or self.log_every_steps < 1:
-            raise TrainError("checkpoint_every_steps must be >= 0 and log_every_steps >= 1")
+        if self.checkpoint_every_steps < 0:
+            raise TrainError(f"checkpoint_every_steps must be >= 0 (0: at epoch ends only), got "
+                             f"{self.checkpoint_every_steps}", field="checkpoint_every_steps")
+        if self.log_every_steps < 1:
+            raise TrainError(f"log_every_steps must be >= 1, got {self.log_every_steps}", field="log_every_steps")
         if self.threads < 0:
-            raise TrainError(f"threads must be >= 0, got {self.threads}")
+            raise TrainError(f"threads must be >= 0, got {self.threads}", field="threads")
         levels = self.loss.num_scales - 1 + self.recipe.coarse_scales
         if self.recipe.coarse_scales and min(self.data.height, self.data.width) // 2**levels < 2:
             raise TrainError(f"recipe coarse_scales {self.recipe.coarse_scales}: at {self.data.height}x{self.data.width} "
