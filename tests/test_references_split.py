@@ -107,3 +107,33 @@ def test_ground_truth_beyond_the_ranges_is_named_not_dropped_silently(session, t
     quiet = evaluate_runs([model], [lay], tmp_path / "eval2",
                           EvalConfig(split_file=split, ranges=(DepthRange(0.5, 10.0),), figure_scenes=0))
     assert not any("beyond" in n for n in quiet.result.notes)
+
+
+def test_a_transductive_split_is_refused_unless_the_file_asks_for_it(session, tmp_path, caplog):
+    """Testing on the training scenes on purpose: a split file with "transductive": true may list
+    a scene in train and test (never in val too); the table says what it measures."""
+    from mbrig.train import data as D
+
+    lay, _ = session
+    scenes = D.discover_scenes(lay)
+    both = {"train": ["0000", "0001"], "val": ["0002"], "test": ["0000", "0001"]}
+    plain = tmp_path / "plain.json"
+    plain.write_text(json.dumps(both))
+    with pytest.raises(D.DatasetError, match='in both train and test .*"transductive": true'):
+        D.resolve_split(scenes, plain)
+    asked = tmp_path / "transductive.json"
+    asked.write_text(json.dumps({**both, "transductive": True}))
+    split = D.resolve_split(scenes, asked)
+    assert [s.scene_id for s in split["train"]] == [s.scene_id for s in split["test"]] == ["0000", "0001"]
+    with pytest.raises(D.DatasetError, match="in both train and val"):
+        asked.write_text(json.dumps({**both, "val": ["0000"], "transductive": True}))
+        D.resolve_split(scenes, asked)
+    asked.write_text(json.dumps({**both, "transductive": True}))
+    again = tmp_path / "again.json"
+    D.write_split(again, split)  # the trainer's split.json keeps the request
+    assert json.loads(again.read_text())["transductive"] is True
+    model = LoadedModel(ConstantDisparity(0.05).eval(), "multi", "wide", "resnet18", (H, W), 32, label="const")
+    with caplog.at_level("WARNING"):
+        report = evaluate_runs([model], [lay], tmp_path / "eval",
+                               EvalConfig(split_file=asked, ranges=(DepthRange(0.5, 10.0),), figure_scenes=0))
+    assert report.n_scenes == 2 and any(n.startswith("transductive:") for n in report.result.notes)

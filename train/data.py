@@ -51,6 +51,8 @@ __all__ = [
     "combine_rig_info",
     "load_split_file",
     "split_sessions",
+    "split_is_transductive",
+    "TRANSDUCTIVE_KEY",
     "SESSIONS_KEY",
     "make_split",
     "resolve_split",
@@ -69,6 +71,8 @@ VIEWS: tuple[str, ...] = VIEW_NAMES
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 #: a split file's list of the sessions' folder names, in the order they were given
 SESSIONS_KEY = "sessions"
+#: a split file's ``"transductive": true``: its test scenes may also be training scenes, on purpose
+TRANSDUCTIVE_KEY = "transductive"
 
 
 @dataclass(frozen=True)
@@ -197,9 +201,11 @@ def load_split_file(path: str | Path) -> dict[str, list[str]]:
     data = _read_json(path)
     if data is None:
         raise DatasetError(f"{path}: no such split file (JSON {{\"train\": [...], \"val\": [...], \"test\": [...]}})")
-    unknown = set(data) - set(SPLITS) - {SESSIONS_KEY}
+    unknown = set(data) - set(SPLITS) - {SESSIONS_KEY, TRANSDUCTIVE_KEY}
     if unknown:
         raise DatasetError(f"{path}: unknown split names {sorted(unknown)}; use train, val, test")
+    if not isinstance(data.get(TRANSDUCTIVE_KEY, False), bool):
+        raise DatasetError(f"{path}: \"{TRANSDUCTIVE_KEY}\" must be true or false")
     names = data.get(SESSIONS_KEY, [])
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise DatasetError(f"{path}: \"{SESSIONS_KEY}\" must be a list of session folder names")
@@ -210,6 +216,13 @@ def load_split_file(path: str | Path) -> dict[str, list[str]]:
             raise DatasetError(f"{path}: \"{name}\" must be a list of scene ids (strings such as \"0007\" or \"SESSION/0007\")")
         out[name] = ids
     return out
+
+
+def split_is_transductive(path: str | Path | None) -> bool:
+    """Whether a split file asks for a transductive split (``"transductive": true``: a scene may be
+    in train and test both, to measure fitting rather than generalisation; never in val too)."""
+    data = _read_json(Path(path)) if path is not None else None
+    return bool(data and data.get(TRANSDUCTIVE_KEY) is True)
 
 
 def split_sessions(path: str | Path) -> list[str]:
@@ -275,7 +288,8 @@ def resolve_split(scenes: Sequence[SceneRef], split_file: str | Path | None = No
     """The train/val/test scenes: from a split file when given, else :func:`make_split`.
 
     A split-file entry that names no scene is an error (a typo would silently shrink a split); a
-    scene in two splits is an error; scenes the file does not name are left out (with a note).
+    scene in two splits is an error, except in train and test of a file that says
+    ``"transductive": true``; scenes the file does not name are left out (with a note).
     """
     if split_file is None:
         return make_split(scenes, seed, val_fraction, test_fraction)
@@ -287,21 +301,22 @@ def resolve_split(scenes: Sequence[SceneRef], split_file: str | Path | None = No
     by_id: dict[str, list[SceneRef]] = {}
     for s in scenes:
         by_id.setdefault(s.scene_id, []).append(s)
+    both_ok = {"train", "test"} if split_is_transductive(split_file) else set()
     out: dict[str, list[SceneRef]] = {}
     seen: dict[str, str] = {}
     for name in SPLITS:
-        chosen: list[SceneRef] = []
+        chosen: dict[str, SceneRef] = {}
         for entry in ids[name]:
             found = [by_key[entry]] if entry in by_key else by_id.get(entry, [])
             if not found:
                 raise DatasetError(f"{split_file}: {name} scene {entry!r} is in none of the sessions given")
             for s in found:
-                if s.key in seen and seen[s.key] != name:
-                    raise DatasetError(f"{split_file}: scene {s.key} is in both {seen[s.key]} and {name}")
-                if s.key not in seen:
-                    seen[s.key] = name
-                    chosen.append(s)
-        out[name] = sorted(chosen, key=lambda s: s.key)
+                if s.key in seen and seen[s.key] != name and {seen[s.key], name} != both_ok:
+                    more = "" if both_ok else " (to test on training scenes on purpose, add \"transductive\": true)"
+                    raise DatasetError(f"{split_file}: scene {s.key} is in both {seen[s.key]} and {name}{more}")
+                seen.setdefault(s.key, name)
+                chosen[s.key] = s
+        out[name] = sorted(chosen.values(), key=lambda s: s.key)
     left = len(scenes) - len(seen)
     if left:
         log.info("%s: %d scene(s) named in no split are not used", split_file, left)
@@ -317,6 +332,8 @@ def write_split(path: str | Path, split: dict[str, list[SceneRef]], sessions: Se
     """Write a split as a split file (keys, and ``sessions``: the session names in the order
     given, when known), atomically; :func:`load_split_file` reads it back."""
     out: dict[str, Any] = {name: [s.key for s in split.get(name, [])] for name in SPLITS}
+    if set(out["train"]) & set(out["test"]):
+        out[TRANSDUCTIVE_KEY] = True
     if sessions:
         out[SESSIONS_KEY] = [Path(d).resolve().name for d in sessions]
     return atomic_write_json(path, out)

@@ -18,6 +18,7 @@ from mbrig.errors import MbrigError
 from mbrig.fileio import atomic_write_text
 from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
+from mbrig.train.data import split_is_transductive
 from mbrig.train.errors import DatasetError
 from mbrig.train.eval_figure import write_figure
 from mbrig.train.evaluate import (
@@ -141,6 +142,11 @@ def evaluate_runs(runs: Sequence[str | Path | LoadedModel], sessions: Sequence[s
     refs: Sequence[PriorReference] = () if references is False else (
         _run_references(runs[0], sessions, used, train_cfg, split) if references is True else references)
     result = evaluate_models(models, scenes, config, progress=progress, references=refs)
+    if split == "test" and split_is_transductive(used):
+        note = (f"transductive: {used} asks for it, so the test scenes are training scenes too; this measures "
+                "how well the models fit their own scenes, not how they generalise")
+        result.notes.append(note)
+        log.warning("%s", note)
     table = format_markdown(result)
     out = Path(out_dir)
     notes = "".join(f"- {n}\n" for n in result.notes)
