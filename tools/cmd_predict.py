@@ -11,7 +11,7 @@ from mbrig.errors import UsageError
 from mbrig.tools import args as args_mod
 from mbrig.tools.args import parse_size
 from mbrig.tools.cmd_eval import add_model_options, parse_baselines, pick_device
-from mbrig.train.predict import RawImageRectifier, list_images, load_model, predict_camera, predict_images
+from mbrig.train.predict import PredictSetup, RawImageRectifier, list_images, load_model, predict_camera, predict_images
 
 __all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -75,16 +75,16 @@ def run(args: argparse.Namespace) -> int:
     if geometry is None:
         print("note: no focal length/baselines known (no --calib, none in the checkpoint): writing disparity only")
     out = Path(args.out)
+    setup = PredictSetup(rectifier=rectifier, geometry=geometry, pp=args.pp, size=size, overwrite=args.overwrite)
     if args.camera is not None:
-        results = predict_camera(loaded, args.camera, out, frames=args.frames, rectifier=rectifier,
-                                 geometry=geometry, pp=args.pp, size=size, overwrite=args.overwrite)
+        results = predict_camera(loaded, args.camera, out, setup, frames=args.frames)
     else:
         images = list_images(args.input)
         failures: list[str] | None = [] if Path(args.input).is_dir() else None  # a folder goes on past a bad image
-        results = predict_images(loaded, images, out, rectifier=rectifier, geometry=geometry, pp=args.pp, size=size,
+        results = predict_images(loaded, images, out, setup,
                                  progress=(lambda it: args_mod.progress_bar(args, it, total=len(images), desc="predict",
                                                                             unit="img"))
-                                 if len(images) > 1 else None, failures=failures, overwrite=args.overwrite)
+                                 if len(images) > 1 else None, failures=failures)
     print(f"{loaded.label} ({loaded.description}): {len(results)} image(s) -> {out}/"
           + (f"  [depth with f = {geometry.fx_px:.1f} px at width {geometry.width_px}, "
              f"baseline {loaded.baseline_mm(geometry):g} mm]" if geometry is not None else ""))

@@ -43,23 +43,11 @@ from mbrig.train.raw_rectify import RawImageRectifier
 from mbrig.train.train_config import TrainConfig
 
 __all__ = [
-    "LoadedModel",
-    "load_model",
-    "as_graph",
-    "GRAPHS",
-    "build_inference_net",
-    "loaded_from_model",
-    "choose_input_size",
-    "infer_disparity",
-    "colorize_disparity",
-    "RawImageRectifier",
-    "PredictionFiles",
-    "write_prediction",
-    "list_images",
-    "predict_images",
-    "predict_camera",
-    "size_warning",
-    "IMAGE_SUFFIXES",
+    "LoadedModel", "load_model", "as_graph", "GRAPHS", "build_inference_net", "loaded_from_model",
+    "choose_input_size", "infer_disparity", "colorize_disparity", "RawImageRectifier", "PredictionFiles",
+    "write_prediction", "list_images", "predict_images", "predict_camera", "size_warning", "IMAGE_SUFFIXES",
+    "PredictSetup", "read_image", "check_image_size", "MIN_IMAGE_PX", "prediction_paths", "output_stems",
+    "check_outputs",
 ]
 
 log = logging.getLogger(__name__)
@@ -376,38 +364,47 @@ def check_image_size(image_hw: tuple[int, ...], what: str) -> None:
         raise DatasetError(f"{what}: the image is {w}x{h} px; predict needs at least {MIN_IMAGE_PX}x{MIN_IMAGE_PX} px")
 
 
-__all__ += ["read_image", "check_image_size", "MIN_IMAGE_PX", "prediction_paths", "output_stems", "check_outputs"]
+
+
+@dataclass(frozen=True)
+class PredictSetup:
+    """How each image is predicted (``mbrig predict``'s flags): ``rectifier`` for raw images (None:
+    rectified already), ``geometry`` for metric depth (None: disparity only), ``pp``, ``size`` (H, W)
+    the network runs at (None: the run's), ``overwrite`` an earlier prediction's files."""
+    rectifier: RawImageRectifier | None = None
+    geometry: RigGeometry | None = None
+    pp: bool = False
+    size: tuple[int, int] | None = None
+    overwrite: bool = False
 
 
 def _predict_one(loaded: LoadedModel, image_rgb: np.ndarray, out_dir: Path, stem: str,
-                 rectifier: RawImageRectifier | None, geometry: RigGeometry | None, pp: bool,
-                 size: tuple[int, int] | None) -> PredictionFiles:
-    if rectifier is not None:
-        image_rgb = rectifier(image_rgb)
-    disp = infer_disparity(loaded, image_rgb, pp=pp, size=size)
+                 setup: PredictSetup) -> PredictionFiles:
+    if setup.rectifier is not None:
+        image_rgb = setup.rectifier(image_rgb)
+    disp = infer_disparity(loaded, image_rgb, pp=setup.pp, size=setup.size)
     depth = None
-    if geometry is not None:
+    if setup.geometry is not None:
         # the focal length belongs to geometry.width_px; the image may be at another width
-        depth = geometry.at_width(image_rgb.shape[1]).depth(disp, loaded.depth_pair)
+        depth = setup.geometry.at_width(image_rgb.shape[1]).depth(disp, loaded.depth_pair)
     return write_prediction(out_dir, stem, disp, depth)
 
 
 def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: str | Path,
-                   rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
-                   pp: bool = False, size: tuple[int, int] | None = None,
+                   setup: PredictSetup = PredictSetup(), *,
                    progress: Callable[[Iterator[Any]], Iterator[Any]] | None = None,
-                   failures: list[str] | None = None, overwrite: bool = False) -> list[PredictionFiles]:
+                   failures: list[str] | None = None) -> list[PredictionFiles]:
     """Predict each image file into ``out_dir`` (stems keep the input names; inputs sharing a stem
     keep their extension too: :func:`output_stems`).
 
     Before anything is written, an earlier prediction's file that would be replaced is refused
-    unless ``overwrite`` (:func:`check_outputs`). ``failures``: when given, an unreadable or too
+    unless ``setup.overwrite`` (:func:`check_outputs`). ``failures``: when given, an unreadable or too
     small image is skipped (one WARNING line) and its ``"PATH: why"`` appended there, so a folder
-    goes on past it; else it raises. Without a ``rectifier``, an image whose size is far from the
+    goes on past it; else it raises. Without ``setup.rectifier``, an image whose size is far from the
     training size is warned about once per size (:func:`size_warning`)."""
     out_dir = Path(out_dir)
     stems = dict(zip((str(p) for p in images), output_stems(images)))
-    check_outputs(out_dir, list(stems.values()), geometry is not None, overwrite)
+    check_outputs(out_dir, list(stems.values()), setup.geometry is not None, setup.overwrite)
     results = []
     warned: set[tuple[int, int]] = set()
     it: Any = images if progress is None else progress(iter(images))
@@ -422,12 +419,12 @@ def predict_images(loaded: LoadedModel, images: Sequence[str | Path], out_dir: s
             failures.append(str(exc))
             log.warning("skipped %s", exc)
             continue
-        if rectifier is None and image.shape[:2] not in warned:
+        if setup.rectifier is None and image.shape[:2] not in warned:
             warned.add(image.shape[:2])
-            message = size_warning(image.shape[:2], loaded, geometry)
+            message = size_warning(image.shape[:2], loaded, setup.geometry)
             if message:
                 log.warning("%s: %s", p, message)
-        results.append(_predict_one(loaded, image, out_dir, stem, rectifier, geometry, pp, size))
+        results.append(_predict_one(loaded, image, out_dir, stem, setup))
     return results
 
 
@@ -453,16 +450,15 @@ def size_warning(image_hw: tuple[int, int], loaded: LoadedModel, geometry: RigGe
             "--calib rig.json)")
 
 
-def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames: int = 1,
-                   flush: int = 5, rectifier: RawImageRectifier | None = None, geometry: RigGeometry | None = None,
-                   pp: bool = False, size: tuple[int, int] | None = None, overwrite: bool = False) -> list[PredictionFiles]:
+def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, setup: PredictSetup = PredictSetup(), *,
+                   frames: int = 1, flush: int = 5) -> list[PredictionFiles]:
     """Grab ``frames`` frames from a camera (index, device path or video file) and predict each.
 
     ``flush`` frames are read and discarded first from a camera (UVC buffers deliver stale
     frames), none from a video file, which is read from its first frame. Earlier outputs are
-    refused unless ``overwrite`` (:func:`check_outputs`).
+    refused unless ``setup.overwrite`` (:func:`check_outputs`).
     """
-    check_outputs(out_dir, [f"frame{i:04d}" for i in range(frames)], geometry is not None, overwrite)
+    check_outputs(out_dir, [f"frame{i:04d}" for i in range(frames)], setup.geometry is not None, setup.overwrite)
     src: int | str = int(camera) if camera.isdigit() else camera
     is_file = isinstance(src, str) and Path(src).is_file()
     cap = cv2.VideoCapture(src)
@@ -486,7 +482,7 @@ def predict_camera(loaded: LoadedModel, camera: str, out_dir: str | Path, frames
                 raise DatasetError(f"camera {camera!r}: delivered no frame {i}; check the cable or that no other program holds it")
             check_image_size(frame.shape[:2], f"camera {camera!r} frame {i}")
             rgb = np.ascontiguousarray(frame[:, :, ::-1])
-            results.append(_predict_one(loaded, rgb, Path(out_dir), f"frame{i:04d}", rectifier, geometry, pp, size))
+            results.append(_predict_one(loaded, rgb, Path(out_dir), f"frame{i:04d}", setup))
         return results
     finally:
         cap.release()
