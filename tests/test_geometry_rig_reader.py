@@ -18,8 +18,8 @@ from mbrig.train.data import RigInfo, read_rig_info
 from mbrig.train.errors import DatasetError
 from mbrig.train.evaluate import session_geometry
 from mbrig.train.geometry import RigGeometry, geometry_from_rig_dict, parse_rig
+from mbrig.train.rig_heads import config_for_data, rig_meta_for_checkpoint
 from mbrig.train.train_config import DataConfig, TrainConfig
-from mbrig.train.trainer import config_for_data, rig_meta_for_checkpoint
 
 torch.set_num_threads(1)
 
@@ -43,10 +43,9 @@ def _same(g: RigGeometry | None, fx: float, width: int, base: tuple[float, float
 
 @pytest.mark.timeout(60)
 def test_one_rig_json_gives_the_same_geometry_everywhere(session, tmp_path):
+    from mbrig.formats.rigfile import load_rig
     from mbrig.train.models import build_model
     from mbrig.train.predict import RawImageRectifier, load_model
-
-    from mbrig.formats.rigfile import load_rig
 
     raw = json.loads((session / "rig.json").read_text())
     assert raw["format"] == "mbrig-rig" and len(raw["baselines_mm"]) == 2 and not raw["mirrored"]

@@ -19,14 +19,19 @@ import pytest
 import torch
 
 from mbrig.tools.cli import main
-from mbrig.train.checkpoint import (capture_rng_state, load_checkpoint, read_checkpoint, restore_rng_state,
-                                    save_checkpoint)
+from mbrig.train.checkpoint import (
+    capture_rng_state,
+    load_checkpoint,
+    read_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
 from mbrig.train.config import ModelConfig
 from mbrig.train.errors import CheckpointError, TrainError
 from mbrig.train.runlog import read_csv
-from mbrig.train.virtual_sets import write_layered_set
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig, lr_factor
 from mbrig.train.trainer import resume, train
+from mbrig.train.virtual_sets import write_layered_set
 
 #: several seconds or more in all: left out of `make test-fast`
 pytestmark = pytest.mark.slow
@@ -212,7 +217,7 @@ def test_resume_refuses_other_data_and_runs_are_not_overwritten(reference, sessi
 
 
 def test_baseline_ratio_comes_from_the_rig(tmp_path, session, capsys):
-    from mbrig.train.trainer import config_for_data
+    from mbrig.train.rig_heads import config_for_data
 
     rig = tmp_path / "rig"
     rig.mkdir()
@@ -230,7 +235,7 @@ def test_baseline_ratio_comes_from_the_rig(tmp_path, session, capsys):
 
 def test_heads_sized_to_the_rig_with_near_m(tmp_path, capsys):
     """--near-m sizes the heads to twice the disparity of the nearest point; --max-disp sets them."""
-    from mbrig.train.trainer import config_for_data
+    from mbrig.train.rig_heads import config_for_data
 
     rig = tmp_path / "rig"
     rig.mkdir()

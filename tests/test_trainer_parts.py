@@ -14,11 +14,12 @@ import torch
 
 from mbrig.train.checkpoint import FORMAT, VERSION, load_checkpoint, read_checkpoint
 from mbrig.train.config import ConfigError, ModelConfig, config_from_dict
-from mbrig.train.errors import CheckpointError
-from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-from mbrig.train.trainer import (RunLogs, checkpoint_payload, load_state, new_state, prepare_run, save_state,
-                                 train_epoch, validate)
 from mbrig.train.distributed import DistInfo
+from mbrig.train.errors import CheckpointError
+from mbrig.train.runlog import RunLogs
+from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
+from mbrig.train.train_state import checkpoint_payload, load_state, new_state, save_state
+from mbrig.train.trainer import prepare_run, train_epoch, validate
 from mbrig.train.virtual_sets import write_layered_set
 
 #: several seconds or more in all: left out of `make test-fast`

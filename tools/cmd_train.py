@@ -19,8 +19,10 @@ from mbrig.tools.recipe_flags import add_switches
 from mbrig.train import data as D
 from mbrig.train.config import ENCODERS, MODEL_KINDS, PAIRS
 from mbrig.train.recipe import recipe_by_name
+from mbrig.train.rig_heads import config_for_data
+from mbrig.train.run_folder import existing_run_files
 from mbrig.train.train_config import TrainConfig
-from mbrig.train.trainer import config_for_data, existing_run_files, resume, train
+from mbrig.train.trainer import resume, train
 
 DESCRIPTION = """\
 Trains on one or more rectified SESSION folders (SESSION/rectified/NNNN/{L,R1,R2}.png, written by

@@ -32,8 +32,9 @@ from mbrig.train import eval_report
 from mbrig.train.config import ModelConfig
 from mbrig.train.evaluate import METRIC_HEADERS
 from mbrig.train.predict import load_model
+from mbrig.train.rig_heads import config_for_data
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-from mbrig.train.trainer import config_for_data, train
+from mbrig.train.trainer import train
 
 __all__ = [
     "ModelSpec",

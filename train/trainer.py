@@ -53,7 +53,7 @@ from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distribu
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
 from mbrig.train.fast_train import training_loss
 from mbrig.train.losses import compute_loss
-from mbrig.train.rig_heads import config_for_data, head_ranges_for_rig, rig_meta_for_checkpoint
+from mbrig.train.rig_heads import rig_meta_for_checkpoint
 from mbrig.train.run_folder import (
     RUN_FILES,
     check_last_is_the_runs,
@@ -63,12 +63,9 @@ from mbrig.train.run_folder import (
 )
 from mbrig.train.runlog import RunLogs, disparity_picture, truncate_csv_after_step
 from mbrig.train.train_config import TrainConfig
-from mbrig.train.train_state import StepSchedule, TrainState, checkpoint_payload, load_state, new_state, save_state
+from mbrig.train.train_state import TrainState, checkpoint_payload, load_state, new_state, save_state
 
-__all__ = ["RunSummary", "RunData", "RunLogs", "TrainState", "train", "resume", "prepare_run", "train_epoch",
-           "train_step", "validate", "save_state", "load_state", "new_state", "checkpoint_payload",
-           "config_for_data", "head_ranges_for_rig", "rig_meta_for_checkpoint", "StepSchedule", "RUN_FILES",
-           "existing_run_files"]
+__all__ = ["RunSummary", "RunData", "train", "resume", "prepare_run", "train_epoch", "train_step", "validate"]
 
 log = logging.getLogger(__name__)
 

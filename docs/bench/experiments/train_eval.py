@@ -19,8 +19,9 @@ from mbrig.train.config import LossConfig
 torch.set_num_threads(1)
 from mbrig.train.config import ModelConfig
 from mbrig.train.recipe import Recipe
+from mbrig.train.rig_heads import config_for_data
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
-from mbrig.train.trainer import config_for_data, train
+from mbrig.train.trainer import train
 
 DATA = Path("/tmp/exp12data/so")
 SPLIT = Path("/tmp/exp12data/so_split.json")
