@@ -314,9 +314,9 @@ def run_main(argv: list[str]) -> int:
         return int(exc.code or 0)
 
 
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize("name, setup, needle", CASES, ids=[c[0] for c in CASES])
-def test_a_bad_input_holds(base, tmp_path, capsys, name, setup, needle):
+def check_case(base: dict[str, Path], tmp_path: Path, capsys, name: str, setup: Callable[[Ctx], list[str]],
+               needle: str) -> None:
+    """Run one case on copies of the session and run: it must hold (see the module docstring)."""
     ctx = Ctx(tmp_path)
     shutil.copytree(base["session"], ctx.S, symlinks=True)
     shutil.copytree(base["run"], ctx.R, symlinks=True)
@@ -327,7 +327,14 @@ def test_a_bad_input_holds(base, tmp_path, capsys, name, setup, needle):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0, (name, argv)
     assert 1 <= len(err) <= 2 and not any("Traceback" in e for e in err), err
+    assert "unrecognized arguments" not in err[-1], err  # a case must reach the flag it names
     assert needle in err[-1], (needle, err)
     assert _tree(tmp_path) == before, "a refused command wrote or changed something"
     if ctx.out.is_dir():
         assert [p.name for p in ctx.out.iterdir()] == ["L.png"] and (ctx.out / "L.png").read_bytes() == b"foreign"
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name, setup, needle", CASES, ids=[c[0] for c in CASES])
+def test_a_bad_input_holds(base, tmp_path, capsys, name, setup, needle):
+    check_case(base, tmp_path, capsys, name, setup, needle)

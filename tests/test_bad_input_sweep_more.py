@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import pytest
 
-from test_bad_input_sweep import SIM, TRAIN, Ctx, _tree, base, rig_dict, run_main  # noqa: F401 (base: the fixture)
+from test_bad_input_sweep import SIM, TRAIN, Ctx, base, check_case, rig_dict, run_main  # noqa: F401 (base: the fixture)
 
 #: several seconds or more in all: left out of `make test-fast`
 pytestmark = pytest.mark.slow
@@ -277,19 +277,7 @@ CASES: list[tuple[str, Callable[[Ctx], list[str]], str]] = [
 @pytest.mark.timeout(120)
 @pytest.mark.parametrize("name, setup, needle", CASES, ids=[c[0] for c in CASES])
 def test_a_bad_input_holds(base, tmp_path, capsys, name, setup, needle):  # noqa: F811 (base is the fixture)
-    ctx = Ctx(tmp_path)
-    shutil.copytree(base["session"], ctx.S, symlinks=True)
-    shutil.copytree(base["run"], ctx.R, symlinks=True)
-    argv = setup(ctx)
-    capsys.readouterr()
-    before = _tree(tmp_path)
-    rc = run_main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc != 0, (name, argv)
-    assert 1 <= len(err) <= 2 and not any("Traceback" in e for e in err), err
-    assert "unrecognized arguments" not in err[-1], err  # the case must reach the flag it names
-    assert needle in err[-1], (needle, err)
-    assert _tree(tmp_path) == before, "a refused command wrote or changed something"
+    check_case(base, tmp_path, capsys, name, setup, needle)
 
 
 def test_the_sweep_covers_more_than_the_issue_s_164_cases():
