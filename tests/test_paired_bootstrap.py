@@ -85,3 +85,19 @@ def test_words_follow_the_interval_against_the_goal():
     assert verdict_word(Interval(1.0, 0.96, 1.02, 0.95, 1, 1, 1), 0.95, lower_is_better=False) == "met"
     assert gain_word(Interval(1.02, 1.01, 1.03, 0.95, 1, 1, 1), lower_is_better=False) == "better"
     assert iv.text() == "0.850 [0.800, 0.900]"
+
+
+def test_the_difference_of_two_unpaired_comparisons():
+    """One scene per preset: every replicate draws it, so the interval is the point, and the
+    point is the hand-computed difference of the two best-of ratios."""
+    from mbrig.train.paired_bootstrap import difference_interval
+
+    first = (np.array([0.30]), {"small": np.array([0.32]), "wide": np.array([0.40])})  # 0.30 / 0.32
+    second = (np.array([0.27]), {"small": np.array([0.36]), "wide": np.array([0.30])})  # 0.27 / 0.30
+    iv = difference_interval(first, second, n_boot=200)
+    assert iv.value == pytest.approx(0.9 - 0.9375) and iv.lo == pytest.approx(iv.value) and iv.hi == pytest.approx(iv.value)
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0.2, 0.4, 50)
+    same = (a, {"b": a + rng.uniform(0.0, 0.1, 50)})  # the same comparison twice, resampled apart
+    iv = difference_interval(same, same, n_boot=2000)
+    assert iv.value == pytest.approx(0.0, abs=1e-12) and iv.lo < 0 < iv.hi

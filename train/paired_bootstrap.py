@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Interval", "ratio_interval", "best_of_ratio_interval", "verdict_word", "gain_word", "resample_indices"]
+__all__ = ["Interval", "ratio_interval", "best_of_ratio_interval", "difference_interval", "verdict_word", "gain_word", "resample_indices"]
 
 log = logging.getLogger(__name__)
 
@@ -112,10 +112,10 @@ def ratio_interval(a: np.ndarray, b: np.ndarray, *, n_boot: int = 10000, level: 
         return _interval(vals["a"].mean() / vals["b"].mean(), ra / rb, level, s, n)
 
 
-def best_of_ratio_interval(a: np.ndarray, others: Mapping[str, np.ndarray], *, lower_is_better: bool = True,
-                           n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple[Interval, str]:
-    """mean(a) / the best mean among ``others`` (lowest when ``lower_is_better``, else highest),
-    the best taken within each replicate; returns (interval, the name best on the full sample)."""
+def _best_of_replicates(a: np.ndarray, others: Mapping[str, np.ndarray], lower_is_better: bool, n_boot: int,
+                        seed: int) -> tuple[float, np.ndarray, str, int, int]:
+    """(full-sample ratio, replicate ratios (n_boot,), the best other's name, seeds, scenes) of
+    mean(a) / the best mean among ``others``, the best taken within each replicate."""
     if not others:
         raise ValueError("best_of_ratio_interval needs at least one other model")
     vals = _paired({"__a__": a, **others})
@@ -125,11 +125,29 @@ def best_of_ratio_interval(a: np.ndarray, others: Mapping[str, np.ndarray], *, l
     names = list(others)
     reps = np.stack([_replicate_means(vals[k], si, ci) for k in names])  # (models, n_boot)
     full = np.array([vals[k].mean() for k in names])
-    pick = np.argmin if lower_is_better else np.argmax
+    best = int(np.argmin(full) if lower_is_better else np.argmax(full))
     best_rep = reps.min(axis=0) if lower_is_better else reps.max(axis=0)
-    best = int(pick(full))
     with np.errstate(divide="ignore", invalid="ignore"):
-        return _interval(vals["__a__"].mean() / full[best], ra / best_rep, level, s, n), names[best]
+        return float(vals["__a__"].mean() / full[best]), ra / best_rep, names[best], s, n
+
+
+def best_of_ratio_interval(a: np.ndarray, others: Mapping[str, np.ndarray], *, lower_is_better: bool = True,
+                           n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> tuple[Interval, str]:
+    """mean(a) / the best mean among ``others`` (lowest when ``lower_is_better``, else highest),
+    the best taken within each replicate; returns (interval, the name best on the full sample)."""
+    value, reps, best, s, n = _best_of_replicates(a, others, lower_is_better, n_boot, seed)
+    return _interval(value, reps, level, s, n), best
+
+
+def difference_interval(first: tuple[np.ndarray, Mapping[str, np.ndarray]],
+                        second: tuple[np.ndarray, Mapping[str, np.ndarray]], *, lower_is_better: bool = True,
+                        n_boot: int = 10000, level: float = 0.95, seed: int = 0) -> Interval:
+    """second's best-of ratio minus first's (each ``(a, others)`` as :func:`best_of_ratio_interval`),
+    for two comparisons on *different* scenes (two presets): each is resampled on its own, and
+    the interval is that of the difference of their replicates. Below 0: the second ratio is lower."""
+    v1, r1, _, s1, n1 = _best_of_replicates(*first, lower_is_better, n_boot, seed)
+    v2, r2, _, s2, n2 = _best_of_replicates(*second, lower_is_better, n_boot, seed + 1)
+    return _interval(v2 - v1, r2 - r1, level, min(s1, s2), min(n1, n2))
 
 
 def verdict_word(iv: Interval, goal: float, lower_is_better: bool = True) -> str:
