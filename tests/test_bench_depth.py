@@ -209,6 +209,23 @@ def test_tiny_bench_trains_every_seed_with_one_budget_and_ends_with_the_verdict(
     assert "diagnostic, median-scaled" in verdict and "beats the priors" in verdict
 
 
+def test_the_verdict_compares_two_benchmarks_on_other_scenes(tiny_bench, capsys):
+    """`bench verdict A --against B`: each table's full-range ratio and their difference; a table
+    against itself differs by exactly 0 on the full sample."""
+    out, _, _ = tiny_bench
+    capsys.readouterr()
+    assert main(["bench", "verdict", str(out), "--against", str(out / "eval" / "scenes.csv"), "--boot", "200"]) == 0
+    text = capsys.readouterr().out
+    rows = [line for line in text.splitlines() if line.startswith(("| abs_rel |", "| rmse_log |", "| a1 |"))]
+    assert len(rows) == 3 and "here - there" in text
+    cells = {row.split("|")[1].strip(): [c.strip() for c in row.strip("|").split("|")[1:]] for row in rows}
+    for metric, (here, there, diff) in cells.items():
+        assert here == there, metric
+        if not here.startswith("nan"):  # a tiny model's δ<1.25 can be 0: no ratio
+            assert diff.startswith(("0.000", "-0.000")), (metric, diff)
+    assert not cells["abs_rel"][0].startswith("nan")
+
+
 def test_tiny_bench_table_has_the_prior_and_supervised_rows(tiny_bench):
     out, rc, text = tiny_bench
     methods = [line.split("|")[2].strip() for line in text.splitlines() if line.startswith("| 0.1-2 m |")]

@@ -17,7 +17,14 @@ import logging
 
 from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_text
-from mbrig.tools.bench.depth_verdict import compute_verdict, load_table, summary_words, verdict_markdown
+from mbrig.tools.bench.depth_verdict import (
+    COPRIMARY,
+    compute_verdict,
+    load_table,
+    preset_difference,
+    summary_words,
+    verdict_markdown,
+)
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -29,6 +36,7 @@ EPILOG = """\
 examples:
   mbrig bench verdict out/bench-depth
   mbrig bench verdict docs/bench/so-seeds01/scenes.csv out/so-seed2 --out verdict.md
+  mbrig bench verdict out/cluttered --against docs/bench/verdict-small-objects-cpu/scenes.csv.gz
 """
 
 
@@ -37,6 +45,9 @@ def register(parser: argparse.ArgumentParser) -> None:
                         help="a bench depth folder (its eval/scenes.csv) or a per-scene CSV file")
     parser.add_argument("--boot", type=int, default=10000, help="bootstrap replicates (default 10000)")
     parser.add_argument("--out", metavar="FILE", default=None, help="also write the verdict as markdown to FILE")
+    parser.add_argument("--against", nargs="+", metavar="PATH", default=None,
+                        help="per-scene results of another benchmark on other scenes (another preset): also the "
+                             "difference of the two full-range ratios multi / best single, with its interval")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,5 +62,14 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         text = "# The verdict\n\nFrom " + ", ".join(table.sources) + "\n\n" + md
         print(f"wrote {atomic_write_text(args.out, text)}")
+    if args.against:
+        other = load_table(args.against)
+        lines = ["", f"against {', '.join(other.sources)} (other scenes, each resampled on its own): full-range "
+                     "multi / best single here, there, and here minus there", "",
+                 "| metric | here | there | here - there |", "|---|---:|---:|---:|"]
+        for metric in COPRIMARY:
+            here, there, diff = preset_difference(table, other, metric, n_boot=args.boot)
+            lines.append(f"| {metric} | {here.text()} | {there.text()} | {diff.text()} |")
+        print("\n".join(lines))
     print(f"SUMMARY verdict: full range multi / best single {summary_words(verdict)}")
     return 0

@@ -37,9 +37,16 @@ import numpy as np
 
 from mbrig.errors import UsageError
 from mbrig.train.metrics import LOWER_IS_BETTER
-from mbrig.train.paired_bootstrap import Interval, best_of_ratio_interval, gain_word, ratio_interval, verdict_word
+from mbrig.train.paired_bootstrap import (
+    Interval,
+    best_of_ratio_interval,
+    difference_interval,
+    gain_word,
+    ratio_interval,
+    verdict_word,
+)
 
-__all__ = ["SceneTable", "Comparison", "Verdict", "read_scene_rows", "load_table", "compute_verdict",
+__all__ = ["SceneTable", "Comparison", "Verdict", "read_scene_rows", "load_table", "compute_verdict", "preset_difference",
            "verdict_markdown", "summary_words", "COPRIMARY", "SINGLES", "GOALS"]
 
 log = logging.getLogger(__name__)
@@ -323,3 +330,27 @@ def summary_words(v: Verdict, change: str = "") -> str:
             parts.append(f"{name} {c.interval.text()} (goal within 5 %: {c.goal_word})")
     co = [f"{METRIC_TITLES[m]} {c.gain}" for m in COPRIMARY if (c := v.cell("full", m)) is not None]
     return "; ".join(parts) + f"; multi vs best single: {', '.join(co)}; {len(v.seeds)} seed(s) x {v.n_scenes} test scenes"
+
+
+def _full_range_sides(table: SceneTable, metric: str) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(multi, {single: values}) over the full range, on the seeds every one of them has."""
+    present = [r for r in ("multi", *SINGLES) if table.seeds(r)]
+    if "multi" not in present or len(present) < 2:
+        raise UsageError("a comparison needs per-scene rows of multi and a single model in each table")
+    seeds = sorted(set.intersection(*[set(table.seeds(r)) for r in present]))
+    label = table.role("full")
+    a, keys = table.values("multi", label, metric, seeds)
+    return a, {o: table.values(o, label, metric, seeds, scenes=keys)[0] for o in present[1:]}
+
+
+def preset_difference(table: SceneTable, other: SceneTable, metric: str = "abs_rel",
+                      n_boot: int = 10000) -> tuple[Interval, Interval, Interval]:
+    """(this table's full-range multi / best single, the other's, this minus the other) for two
+    benchmarks on different scenes (e.g. the cluttered preset against small-objects), each
+    resampled on its own (:func:`mbrig.train.paired_bootstrap.difference_interval`). For an error
+    metric, a difference below 0 means multi gains more here than in the other table."""
+    here, there = _full_range_sides(table, metric), _full_range_sides(other, metric)
+    lower = LOWER_IS_BETTER[metric]
+    return (best_of_ratio_interval(*here, lower_is_better=lower, n_boot=n_boot)[0],
+            best_of_ratio_interval(*there, lower_is_better=lower, n_boot=n_boot)[0],
+            difference_interval(there, here, lower_is_better=lower, n_boot=n_boot))
