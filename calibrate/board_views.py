@@ -20,26 +20,20 @@ import numpy as np
 from mbrig.calibrate.detect import Detection
 from mbrig.fileio import atomic_write_image, atomic_write_json, atomic_write_npy, sha256_file
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.rigfile import Rig
 from mbrig.formats.session import SessionFolder
 
-__all__ = ["write_synthetic_session", "SyntheticSession", "StageTruth", "noise_texture", "render_texture", "TexturedPlane", "TrueCamera", "random_board_poses", "project_board", "render_board", "stage_pose"]
+__all__ = ["write_synthetic_session", "SyntheticSession", "StageTruth", "noise_texture", "render_texture", "TexturedPlane", "default_camera", "random_board_poses", "project_board", "render_board", "stage_pose"]
 
 
-@dataclass(frozen=True)
-class TrueCamera:
-    """A pinhole camera with OpenCV distortion: ``K`` (3, 3), ``dist`` (5,) or (8,), size (w, h)."""
-
-    K: np.ndarray
-    dist: np.ndarray
-    size: tuple[int, int]
-
-    @staticmethod
-    def default(size: tuple[int, int] = (640, 480)) -> "TrueCamera":
-        w, h = size
-        f = 0.95 * w
-        K = np.array([[f, 0, w / 2 + 3.7], [0, f * 1.002, h / 2 - 2.9], [0, 0, 1]], dtype=np.float64)
-        dist = np.array([-0.12, 0.08, 0.0004, -0.0003, 0.0], dtype=np.float64)
-        return TrueCamera(K, dist, size)
+def default_camera(size: tuple[int, int] = (640, 480)) -> Rig:
+    """The synthetic sessions' true camera, a :class:`~mbrig.formats.rigfile.Rig` of the camera alone: fx 0.95
+    of the width, fy 0.2 % more, the principal point a few px off centre, mild barrel distortion."""
+    w, h = size
+    f = 0.95 * w
+    K = np.array([[f, 0, w / 2 + 3.7], [0, f * 1.002, h / 2 - 2.9], [0, 0, 1]], dtype=np.float64)
+    dist = np.array([-0.12, 0.08, 0.0004, -0.0003, 0.0], dtype=np.float64)
+    return Rig.from_camera(K, dist, size)
 
 
 def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
@@ -47,7 +41,7 @@ def _rotation(rx: float, ry: float, rz: float) -> np.ndarray:
 
 
 def random_board_poses(
-    board: BoardSpec, camera: TrueCamera, n: int, rng: np.random.Generator, tilt_deg: float = 35.0, fill: float = 0.55
+    board: BoardSpec, camera: Rig, n: int, rng: np.random.Generator, tilt_deg: float = 35.0, fill: float = 0.55
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` (rvec, tvec) board-to-camera poses, board tilted up to ``tilt_deg``, spread over the image.
 
@@ -57,14 +51,14 @@ def random_board_poses(
 
     w, h = camera.size
     bw, bh = board.size_m
-    fx = camera.K[0, 0]
+    fx = camera.K_array[0, 0]
     poses = []
     for _ in range(n):
         R = _rotation(np.deg2rad(rng.uniform(-tilt_deg, tilt_deg)), np.deg2rad(rng.uniform(-tilt_deg, tilt_deg)), np.deg2rad(rng.uniform(-20, 20)))
         dist_m = fx * bw / (fill * w) * rng.uniform(0.8, 1.25)
         u = rng.uniform(0.3, 0.7) * w
         v = rng.uniform(0.3, 0.7) * h
-        ray = np.linalg.solve(camera.K, np.array([u, v, 1.0]))
+        ray = np.linalg.solve(camera.K_array, np.array([u, v, 1.0]))
         centre = ray / ray[2] * dist_m
         t = centre - R @ np.array([bw / 2, bh / 2, 0.0])
         poses.append((cv2.Rodrigues(R)[0].ravel(), t))
@@ -73,7 +67,7 @@ def random_board_poses(
 
 def project_board(
     board: BoardSpec,
-    camera: TrueCamera,
+    camera: Rig,
     rvec: np.ndarray,
     tvec: np.ndarray,
     noise_px: float = 0.0,
@@ -90,7 +84,7 @@ def project_board(
     ids = np.arange(len(obj), dtype=np.int32)
     R = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0]
     z = (obj @ R.T + np.asarray(tvec).reshape(1, 3))[:, 2]
-    img, _ = cv2.projectPoints(obj, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), camera.K, camera.dist)
+    img, _ = cv2.projectPoints(obj, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), camera.K_array, camera.dist_array)
     img = img.reshape(-1, 2)
     if noise_px > 0:
         rng = rng or np.random.default_rng(0)
@@ -103,16 +97,16 @@ def project_board(
 _RAY_CACHE: dict[bytes, np.ndarray] = {}
 
 
-def _camera_rays(camera: TrueCamera, s: int) -> np.ndarray:
+def _camera_rays(camera: Rig, s: int) -> np.ndarray:
     """Normalised rays (x, y, 1) of each supersampled pixel, (h*s*w*s, 3); cached per camera."""
 
-    key = camera.K.tobytes() + camera.dist.tobytes() + repr((camera.size, s)).encode()
+    key = camera.K_array.tobytes() + camera.dist_array.tobytes() + repr((camera.size, s)).encode()
     if key not in _RAY_CACHE:
         w, h = camera.size
         us, vs = np.meshgrid((np.arange(w * s) + 0.5) / s - 0.5, (np.arange(h * s) + 0.5) / s - 0.5)
         pix = np.stack([us.ravel(), vs.ravel()], axis=1).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-6)
-        norm = cv2.undistortPoints(pix, camera.K, camera.dist, None, None, None, crit).reshape(-1, 2)
+        norm = cv2.undistortPoints(pix, camera.K_array, camera.dist_array, None, None, None, crit).reshape(-1, 2)
         if len(_RAY_CACHE) > 4:
             _RAY_CACHE.clear()
         _RAY_CACHE[key] = np.concatenate([norm, np.ones((len(norm), 1))], axis=1).astype(np.float32)
@@ -135,7 +129,7 @@ class TexturedPlane:
 
 def render_texture(
     plane: TexturedPlane,
-    camera: TrueCamera,
+    camera: Rig,
     rvec: np.ndarray,
     tvec: np.ndarray,
     background: int = 110,
@@ -189,7 +183,7 @@ def render_texture(
 
 def render_board(
     board: BoardSpec,
-    camera: TrueCamera,
+    camera: Rig,
     rvec: np.ndarray,
     tvec: np.ndarray,
     px_per_square: int = 48,
@@ -264,7 +258,7 @@ class SyntheticSession:
 
 def write_synthetic_session(
     folder: str | os.PathLike[str],
-    camera: TrueCamera,
+    camera: Rig,
     board: BoardSpec,
     rng: np.random.Generator,
     plan: SyntheticSession = SyntheticSession(),
@@ -325,4 +319,4 @@ def write_synthetic_session(
             files += [p, dp]
         atomic_write_json(sf.meta_path(d), {"positions_mm": [float(p) for p in plan_mm]})
         entry("scene", s, files + [sf.meta_path(d)])
-    return {"K": camera.K, "dist": camera.dist, "size": camera.size, "axis_cam": axis, "scale": scale, "plan_mm": list(plan_mm)}
+    return {"K": camera.K_array, "dist": camera.dist_array, "size": camera.size, "axis_cam": axis, "scale": scale, "plan_mm": list(plan_mm)}

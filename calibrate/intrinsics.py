@@ -26,6 +26,7 @@ from mbrig.calibrate.detect import (
 )
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.rigfile import Rig
 
 __all__ = [
     "estimated_dist_mask",
@@ -98,6 +99,12 @@ class IntrinsicsResult:
     std_intrinsics: np.ndarray
     dropped: tuple[Dropped, ...] = field(default_factory=tuple)
     n_corners_rejected: int = 0
+
+    @property
+    def camera(self) -> Rig:
+        """The calibrated camera as a :class:`~mbrig.formats.rigfile.Rig` (``size``, ``K``, ``dist``, ``model``):
+        what ``mbrig calibrate intrinsics`` writes to rig.json, with the fit's figures in ``quality``."""
+        return Rig.from_camera(self.K, self.dist, tuple(self.image_size), self.model)
 
     @property
     def n_views(self) -> int:

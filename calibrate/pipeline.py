@@ -21,7 +21,7 @@ import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import IntrinsicsResult, calibrate_intrinsics
-from mbrig.calibrate.rectify import compute_rectification, rectification_from_rig
+from mbrig.calibrate.rectify import compute_rectification, require_rectification
 from mbrig.calibrate.rectify_session import (
     check_scene_features,
     check_stage_captures,
@@ -101,7 +101,7 @@ def rig_from_intrinsics(result: IntrinsicsResult, figures: dict | None = None) -
     """A rig.json holding the intrinsics (and their quality figures)."""
     intrinsics = {k: v for k, v in (figures or {}).items() if k != "per_view_rms_px"}
     intrinsics.update(rms_px=result.rms_px, n_views=result.n_views)
-    return Rig(size=tuple(result.image_size), K=result.K.tolist(), dist=result.dist.tolist(), model=result.model, quality={"intrinsics": intrinsics})
+    return result.camera.with_(quality={"intrinsics": intrinsics})
 
 
 def run_intrinsics(
@@ -152,7 +152,7 @@ def rig_with_stage(rig: Rig, stage: StageResult, plan_mm: Sequence[float], alpha
         raise CalibrationError(f"the capture plan {plan} has fewer than two positions")
     centres = stage.camera_centres_mm(plan)
     rots = stage.view_rotations(plan)
-    rect = compute_rectification(rig.K_array, rig.dist_array, rig.size, centres, rots, alpha=alpha)
+    rect = compute_rectification(rig, centres, rots, alpha=alpha)
     base, sig = stage.baselines_mm(plan)
     quality = dict(rig.quality)
     quality["stage"] = {
@@ -177,11 +177,11 @@ def rig_with_stage(rig: Rig, stage: StageResult, plan_mm: Sequence[float], alpha
         baselines_sigma_mm=[float(s) for s in sig[1:]],
         view_rotations=[R.tolist() for R in rots],
         rotation_dev_urad=stage.rotation_dev_urad.tolist(),
-        R_rect=rect.R_rect.tolist(),
-        K_rect=rect.K_rect.tolist(),
-        rect_size=tuple(rect.rect_size),
+        R_rect=rect.R_rect,
+        K_rect=rect.K_rect,
+        rect_size=rect.rect_size,
         mirrored=rect.mirrored,
-        alpha=float(alpha),
+        alpha=rect.alpha,
         quality=quality,
     )
 
@@ -217,7 +217,7 @@ def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str
     folder.require_ok("rectify it")  # a journal that `session check` calls NOT OK is not used
     rig_path = Path(rig_path) if rig_path else folder.rig_path
     rig = load_rig(rig_path)
-    rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
+    require_rectification(rig, rig_path=rig_path, session=session)
     if rig.positions_mm:  # a rig calibrated for another plan would rectify with the wrong baselines and rotations
         plan = plan_positions(session, default=rig.positions_mm)
         if len(plan) != len(rig.positions_mm) or not np.allclose(plan, rig.positions_mm, atol=1e-6):
@@ -227,7 +227,7 @@ def run_rectify(session: str | os.PathLike[str], rig_path: str | os.PathLike[str
             raise CalibrationError(
                 f"{rig_path} is calibrated for the positions {fmt(rig.positions_mm)} mm but {session}'s scenes were "
                 f"captured at {fmt(plan)} mm; run `mbrig calibrate stage {session} --positions {fmt(plan)}` first")
-    return rectify_session(session, rect, rig_path=rig_path, workers=workers, progress=progress, force=force)
+    return rectify_session(session, rig, rig_path=rig_path, workers=workers, progress=progress, force=force)
 
 
 def run_check(
@@ -247,8 +247,8 @@ def run_check(
     report: dict = {"rig": str(rig_path) if rig_path.is_file() else None}
     if board is not None and (session / "calib" / "stage").is_dir():
         rig = load_rig(rig_path)
-        rect = rectification_from_rig(rig, rig_path=rig_path, session=session)
-        report["calibration_views"] = check_stage_captures(session, rect, rig, board)
+        require_rectification(rig, rig_path=rig_path, session=session)
+        report["calibration_views"] = check_stage_captures(session, rig, board)
     rectified = RectifiedSet(session)
     rect_root = rectified.path
     refuse_links_out(session, [rect_root, rect_root / "check.json", session / "rectify_check.json",
@@ -270,7 +270,7 @@ def run_check(
             report["picture"] = str(pic_path)
     if "calibration_views" not in report and "scene_views" not in report:
         if rig_path.is_file():  # a rig not yet calibrated for the stage: say what to run first
-            rectification_from_rig(load_rig(rig_path, require_camera=False), rig_path=rig_path, session=session)
+            require_rectification(load_rig(rig_path, require_camera=False), rig_path=rig_path, session=session)
         raise CalibrationError(f"{session}: nothing to check: no stage captures (with --board) and no rectified scenes")
     out = rect_root / "check.json" if rect_root.is_dir() else session / "rectify_check.json"
     atomic_write_json(out, report)

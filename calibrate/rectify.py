@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -24,52 +23,24 @@ from mbrig.calibrate.errors import CalibrationError
 from mbrig.formats.rectified import VIEW_NAMES
 from mbrig.formats.rigfile import RIG_FILE, Rig
 
-__all__ = ["float_maps", "Rectification", "compute_rectification", "rectification_from_rig", "rectify_points", "view_maps", "depth_factor_map", "VIEW_NAMES"]
+__all__ = ["float_maps", "compute_rectification", "require_rectification", "rectify_points", "view_maps", "depth_factor_map", "VIEW_NAMES"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class Rectification:
-    """What remaps a session's views.
-
-    ``K``/``dist``/``size``: the camera; ``R_rect`` (3, 3) camera frame of L -> rectified;
-    ``K_rect`` (3, 3) of the written (possibly mirrored) images; ``rect_size`` (w, h);
-    ``view_rotations`` R_i per view; ``baselines_mm`` per view (0 for L); ``mirrored``.
-    """
-
-    K: np.ndarray
-    dist: np.ndarray
-    size: tuple[int, int]
-    R_rect: np.ndarray
-    K_rect: np.ndarray
-    rect_size: tuple[int, int]
-    view_rotations: tuple[np.ndarray, ...]
-    baselines_mm: tuple[float, ...]
-    mirrored: bool
-
-    @property
-    def K_rect_unmirrored(self) -> np.ndarray:
-        K = self.K_rect.copy()
-        if self.mirrored:
-            K[0, 2] = self.rect_size[0] - 1 - K[0, 2]
-        return K
-
-    def view_rotation_rect(self, i: int) -> np.ndarray:
-        """The rotation handed to OpenCV for view i: R_rect @ R_i.T."""
-        return self.R_rect @ self.view_rotations[i].T
-
-
 def compute_rectification(
-    K: np.ndarray,
-    dist: np.ndarray,
-    size: tuple[int, int],
+    rig: Rig,
     camera_centres_mm: Sequence[Sequence[float]],
     view_rotations: Sequence[np.ndarray] | None = None,
     alpha: float = 0.0,
     rect_size: tuple[int, int] | None = None,
-) -> Rectification:
-    """The common rectification of views whose centres (camera frame of L, mm) are collinear."""
+) -> Rig:
+    """``rig`` (its camera: ``K``, ``dist``, ``size``) with the common rectification of views whose
+    centres (camera frame of L, mm) are collinear: ``R_rect``, ``K_rect``, ``rect_size``,
+    ``mirrored``, ``alpha``, the ``camera_centres_mm`` (relative to L) and ``view_rotations`` (R_i,
+    the identity where not given), and ``baselines_mm`` (R1, R2, ...: each view's distance from L
+    along the rectified x-axis; :func:`mbrig.calibrate.pipeline.rig_with_stage` puts the stage fit's
+    measured ones in their place)."""
 
     C = np.asarray(camera_centres_mm, dtype=np.float64).reshape(-1, 3)
     if len(C) < 2:
@@ -78,8 +49,7 @@ def compute_rectification(
     far = int(np.argmax(np.linalg.norm(C, axis=1)))
     if np.linalg.norm(C[far]) <= 0:
         raise CalibrationError("all camera centres coincide: the capture plan has no baseline")
-    K = np.asarray(K, np.float64)
-    dist = np.asarray(dist, np.float64).reshape(-1)
+    K, dist, size = rig.K_array, rig.dist_array, tuple(rig.size)
     rect_size = tuple(rect_size or size)
     T = -C[far] * 1e-3
     R1, _R2, P1, _P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
@@ -95,29 +65,20 @@ def compute_rectification(
     rots = tuple(np.asarray(R, np.float64) for R in view_rotations) if view_rotations is not None else tuple(np.eye(3) for _ in C)
     if len(rots) != len(C):
         raise ValueError("one view rotation per camera centre")
-    baselines = tuple(float(abs(x)) for x in x_in_rect)
-    return Rectification(K, dist, tuple(size), R_rect, K_rect, rect_size, rots, baselines, mirrored)
+    return rig.with_(camera_centres_mm=C.tolist(), view_rotations=[R.tolist() for R in rots],
+                     baselines_mm=[float(abs(x)) for x in x_in_rect[1:]], R_rect=R_rect.tolist(), K_rect=K_rect.tolist(),
+                     rect_size=tuple(int(v) for v in rect_size), mirrored=mirrored, alpha=float(alpha))
 
 
-def rectification_from_rig(rig: Rig, rig_path: str | os.PathLike[str] | None = None, session: str | os.PathLike[str] | None = None) -> Rectification:
-    """The rectification stored in a rig.json (needs ``mbrig calibrate stage`` to have run).
+def require_rectification(rig: Rig, rig_path: str | os.PathLike[str] | None = None, session: str | os.PathLike[str] | None = None) -> Rig:
+    """``rig`` itself when it holds a rectification and a stage calibration (``mbrig calibrate
+    stage`` has run), else a :class:`CalibrationError` saying what to run.
 
     ``rig_path`` and ``session`` (where known) go into the error message's command.
     """
     if not rig.has_rectification or not rig.has_stage:
         raise CalibrationError(_no_stage_message(rig_path, session))
-    rots = tuple(np.asarray(R, np.float64) for R in (rig.view_rotations or [np.eye(3)] * len(rig.camera_centres_mm)))
-    return Rectification(
-        rig.K_array,
-        rig.dist_array,
-        tuple(rig.size),
-        np.asarray(rig.R_rect, np.float64),
-        np.asarray(rig.K_rect, np.float64),
-        tuple(rig.rect_size),
-        rots,
-        tuple([0.0] + [float(b) for b in rig.baselines_mm]),
-        bool(rig.mirrored),
-    )
+    return rig
 
 
 def _no_stage_message(rig_path: str | os.PathLike[str] | None, session: str | os.PathLike[str] | None) -> str:
@@ -139,48 +100,50 @@ def _no_stage_message(rig_path: str | os.PathLike[str] | None, session: str | os
     return f"{name} has no stage calibration / rectification; run `mbrig calibrate stage {s}{rig_opt}` first"
 
 
-def view_maps(rect: Rectification, i: int, fixed_point: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def view_maps(rig: Rig, i: int, fixed_point: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Remap tables for view i (``cv2.remap(img, m1, m2, INTER_LINEAR)``), mirroring included.
 
     ``fixed_point`` gives CV_16SC2 tables (faster remap, 1/32 px interpolation steps).
     """
 
-    m1, m2 = cv2.initUndistortRectifyMap(rect.K, rect.dist, rect.view_rotation_rect(i), rect.K_rect_unmirrored, rect.rect_size, cv2.CV_32FC1)
-    if rect.mirrored:
+    m1, m2 = cv2.initUndistortRectifyMap(rig.K_array, rig.dist_array, rig.view_rotation_rect(i), rig.K_rect_unmirrored,
+                                         tuple(rig.rect_size), cv2.CV_32FC1)
+    if rig.mirrored:
         m1, m2 = np.ascontiguousarray(m1[:, ::-1]), np.ascontiguousarray(m2[:, ::-1])
     if fixed_point:
         m1, m2 = cv2.convertMaps(m1, m2, cv2.CV_16SC2)
     return m1, m2
 
 
-def float_maps(rect: Rectification, i: int) -> tuple[np.ndarray, np.ndarray]:
+def float_maps(rig: Rig, i: int) -> tuple[np.ndarray, np.ndarray]:
     """Float (CV_32FC1) remap tables of view i, for nearest-neighbour depth remapping."""
-    return view_maps(rect, i, fixed_point=False)
+    return view_maps(rig, i, fixed_point=False)
 
 
-def depth_factor_map(rect: Rectification, i: int = 0) -> np.ndarray:
+def depth_factor_map(rig: Rig, i: int = 0) -> np.ndarray:
     """Per rectified pixel, the factor turning original z-depth into rectified z-depth, (h, w) float32.
 
     A rectified pixel's ray d = K_rect^-1 [u, v, 1]; in the original camera it is R^T d, so
     Z_rect = Z_orig / (R^T d)_z with R = R_rect @ R_i.T.
     """
-    w, h = rect.rect_size
+    w, h = rig.rect_size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    if rect.mirrored:
+    if rig.mirrored:
         u = (w - 1) - u
-    Kinv = np.linalg.inv(rect.K_rect_unmirrored)
+    Kinv = np.linalg.inv(rig.K_rect_unmirrored)
     d = np.stack([u, v, np.ones_like(u)], axis=-1) @ Kinv.T
-    R = rect.view_rotation_rect(i)
+    R = rig.view_rotation_rect(i)
     z_orig = d @ R[:, 2]  # (R^T d)_z
     return (1.0 / z_orig).astype(np.float32)
 
 
-def rectify_points(rect: Rectification, i: int, pts_px: np.ndarray) -> np.ndarray:
+def rectify_points(rig: Rig, i: int, pts_px: np.ndarray) -> np.ndarray:
     """Pixel points of original view i to rectified (written-image) pixels, (N, 2)."""
 
     pts = np.asarray(pts_px, np.float64).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    out = cv2.undistortPoints(pts, rect.K, rect.dist, None, rect.view_rotation_rect(i), rect.K_rect_unmirrored, crit).reshape(-1, 2)
-    if rect.mirrored:
-        out[:, 0] = rect.rect_size[0] - 1 - out[:, 0]
+    out = cv2.undistortPoints(pts, rig.K_array, rig.dist_array, None, rig.view_rotation_rect(i), rig.K_rect_unmirrored,
+                              crit).reshape(-1, 2)
+    if rig.mirrored:
+        out[:, 0] = rig.rect_size[0] - 1 - out[:, 0]
     return out

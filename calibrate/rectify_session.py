@@ -20,7 +20,7 @@ import os
 import threading
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -29,12 +29,12 @@ from tqdm import tqdm
 
 from mbrig.calibrate.detect import Detection, detect_images
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.calibrate.rectify import Rectification, depth_factor_map, float_maps, rectify_points, view_maps
+from mbrig.calibrate.rectify import depth_factor_map, float_maps, rectify_points, view_maps
 from mbrig.calibrate.stage_axis import read_stage_captures, rotations_at
 from mbrig.fileio import refuse_links_out, remove_stale_temps, sha256_file
 from mbrig.formats.board import BoardSpec
 from mbrig.formats.rectified import VIEW_NAMES, RectifiedSet, encode_depth_mm, png_decodes, png_problem
-from mbrig.formats.rigfile import RIG_FILE
+from mbrig.formats.rigfile import RIG_FILE, Rig
 from mbrig.formats.session import SessionFolder
 
 __all__ = ["SceneJob", "scene_jobs", "check_inputs", "Rectifier", "rectify_session", "dy_stats", "check_board_views", "check_stage_captures", "check_scene_features", "epipolar_picture"]
@@ -79,10 +79,10 @@ def scene_jobs(session: str | os.PathLike[str], n_views: int = 3) -> list[SceneJ
 class Rectifier:
     """Remap tables for every view, built once; thread-safe to use."""
 
-    def __init__(self, rect: Rectification, names: Sequence[str] = VIEW_NAMES) -> None:
-        self.rect = rect
-        self.names = tuple(names[: len(rect.view_rotations)])
-        self.maps = [view_maps(rect, i) for i in range(len(self.names))]
+    def __init__(self, rig: Rig, names: Sequence[str] = VIEW_NAMES) -> None:
+        self.rig = rig
+        self.names = tuple(names[: rig.n_views])
+        self.maps = [view_maps(rig, i) for i in range(len(self.names))]
         self._depth: tuple[tuple[np.ndarray, np.ndarray], np.ndarray] | None = None
         self._lock = threading.Lock()
 
@@ -90,7 +90,7 @@ class Rectifier:
         """Float remap tables of L and the depth factor map, built once (thread-safe)."""
         with self._lock:
             if self._depth is None:
-                self._depth = (float_maps(self.rect, 0), depth_factor_map(self.rect, 0))
+                self._depth = (float_maps(self.rig, 0), depth_factor_map(self.rig, 0))
             return self._depth
 
     def remap(self, i: int, image: np.ndarray) -> np.ndarray:
@@ -108,7 +108,7 @@ class Rectifier:
     def run_scene(self, job: SceneJob, out: RectifiedSet, check_size: bool = True) -> None:
         """Rectify one scene into ``out`` (its views, and depth.png where there is ground truth)."""
 
-        w, h = self.rect.size
+        w, h = self.rig.size
         images = []
         for path in job.views:
             img = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
@@ -192,7 +192,7 @@ def check_inputs(jobs: Sequence[SceneJob], size: tuple[int, int]) -> None:
 
 def rectify_session(
     session: str | os.PathLike[str],
-    rect: Rectification,
+    rig: Rig,
     rig_path: str | os.PathLike[str] | None = None,
     workers: int | None = None,
     progress: bool = False,
@@ -205,15 +205,15 @@ def rectify_session(
     output is removed or replaced."""
     session = Path(session)
     out = RectifiedSet(session)
-    jobs = scene_jobs(session, len(rect.view_rotations))
-    names = VIEW_NAMES[: len(rect.view_rotations)]
+    jobs = scene_jobs(session, rig.n_views)
+    names = VIEW_NAMES[: rig.n_views]
     refuse_links_out(session, [out.path, out.stamp_path, *(p for j in jobs for p in
                                                            [out.scene_dir(j.name), *_outputs(j, out, names)])],
                      "session")
-    check_inputs(jobs, tuple(rect.size))
-    rectifier = Rectifier(rect)  # the remap tables: allocated before anything changes
+    check_inputs(jobs, tuple(rig.size))
+    rectifier = Rectifier(rig)  # the remap tables: allocated before anything changes
     remove_stale_temps(out.path, "rectified set")  # what a killed run left mid-write
-    stamp = {"rig_sha256": sha256_file(rig_path) if rig_path and Path(rig_path).is_file() else None, "rect_size": list(rect.rect_size), "mirrored": rect.mirrored}
+    stamp = {"rig_sha256": sha256_file(rig_path) if rig_path and Path(rig_path).is_file() else None, "rect_size": list(rig.rect_size), "mirrored": rig.mirrored}
     previous = out.read_stamp()
     redo_all = force or previous is None or previous.get("rig_sha256") != stamp["rig_sha256"]
     if previous is not None and redo_all and not force:
@@ -223,7 +223,7 @@ def rectify_session(
             out.view_path(j.name, VIEW_NAMES[0]).unlink(missing_ok=True)
     out.write_stamp(stamp)
     workers = max(1, min(workers or (os.cpu_count() or 1), len(jobs) or 1))
-    todo = _scenes_to_do(jobs, out, rectifier.names, tuple(rect.rect_size), workers)
+    todo = _scenes_to_do(jobs, out, rectifier.names, tuple(rig.rect_size), workers)
     workers = max(1, min(workers, len(todo) or 1))
     bar = None
     if progress:
@@ -267,33 +267,33 @@ def dy_stats(dy: np.ndarray) -> dict:
     }
 
 
-def check_board_views(rect: Rectification, views: Sequence[tuple[int, Detection]], ref: int = 0) -> dict:
+def check_board_views(rig: Rig, views: Sequence[tuple[int, Detection]], ref: int = 0) -> dict:
     """dy of the same board corners seen from several views: (view index, Detection) pairs.
 
     Corners are rectified with each view's rotation; dy = y_view - y_ref per common id.
     """
-    return dy_stats(_board_dys(rect, views, ref))
+    return dy_stats(_board_dys(rig, views, ref))
 
 
-def _board_dys(rect: Rectification, views: Sequence[tuple[int, Detection]], ref: int = 0) -> np.ndarray:
+def _board_dys(rig: Rig, views: Sequence[tuple[int, Detection]], ref: int = 0) -> np.ndarray:
     """The raw dy (px) behind :func:`check_board_views`, one per corner id shared with the reference."""
     by_view = {i: d for i, d in views}
     if ref not in by_view:
         raise CalibrationError("the reference view has no detection")
-    r_ref = rectify_points(rect, ref, by_view[ref].corners_px)
+    r_ref = rectify_points(rig, ref, by_view[ref].corners_px)
     ref_ids = {int(k): n for n, k in enumerate(by_view[ref].ids)}
     dys = []
     for i, d in views:
         if i == ref:
             continue
-        r = rectify_points(rect, i, d.corners_px)
+        r = rectify_points(rig, i, d.corners_px)
         for n, k in enumerate(d.ids):
             if int(k) in ref_ids:
                 dys.append(r[n, 1] - r_ref[ref_ids[int(k)], 1])
     return np.array(dys)
 
 
-def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, rig, board: BoardSpec, workers: int | None = None) -> dict:
+def check_stage_captures(session: str | os.PathLike[str], rig: Rig, board: BoardSpec, workers: int | None = None) -> dict:
     """dy over the session's stage captures: each view rectified as a view at its stage position."""
 
     views = read_stage_captures(session)
@@ -312,7 +312,7 @@ def check_stage_captures(session: str | os.PathLike[str], rect: Rectification, r
             rots = rotations_at(table["positions_mm"], np.array(table["dev_urad"]), np.array(table["sigma_urad"]), pos)
         else:
             rots = [np.eye(3)] * len(pos)
-        sub = replace(rect, view_rotations=tuple(rots))
+        sub = rig.with_(view_rotations=[np.asarray(R, np.float64).tolist() for R in rots])
         dys = _board_dys(sub, [(0, results[ref_k])] + [(n + 1, results[k]) for n, k in enumerate(others)])
         per[f"{cap:04d}"] = dy_stats(dys)
         dys_all += dys.tolist()

@@ -1,6 +1,6 @@
 """Opening the real rig for capture (Zaber stage + OpenCV webcam): :class:`OpenedRig` holds the
 devices and what session.json records about them. The virtual rig opens into the same
-:class:`OpenedRig` (:func:`mbrig.sim.rig.open_sim_rig`).
+:class:`OpenedRig` (:func:`mbrig.sim.virtual_rig.open_sim_rig`).
 
 The capture session only sees the ``Stage`` and ``Camera`` interfaces; this module is where a
 command line turns into devices, and where the facts about the rig that go into

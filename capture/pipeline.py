@@ -2,7 +2,7 @@
 
 Each call takes an opened rig (:class:`~mbrig.capture.opened_rig.OpenedRig`: the caller opens the
 real rig with :func:`~mbrig.capture.opened_rig.open_real_rig` or the virtual one with
-``mbrig.sim.rig.open_sim_rig``), a session folder (locked by the caller) and a plan, records
+``mbrig.sim.virtual_rig.open_sim_rig``), a session folder (locked by the caller) and a plan, records
 the capture in session.json and captures what is left of the session's total. A
 :class:`~mbrig.capture.engine.CaptureRun` says whether the run resumes the session, the command
 line to record, and what an interruption's message ends with:

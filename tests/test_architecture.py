@@ -196,3 +196,39 @@ def test_wide_signatures_only_become_fewer():
     wide = _wide_signatures()
     assert len(wide) <= MAX_WIDE_SIGNATURES, (f"{len(wide)} functions take over 8 parameters (at most "
                                               f"{MAX_WIDE_SIGNATURES}): group some into a config\n" + "\n".join(wide))
+
+
+#: The classes besides the formats ``Rig`` whose fields hold camera or rig figures, and why each is not a second
+#: geometry type. Camera intrinsics and the rectification (K, dist, K_rect, R_rect, view rotations) are held by
+#: ``mbrig.formats.rigfile.Rig`` alone.
+GEOMETRY_VIEWS = {
+    ("train/geometry.py", "RigGeometry"): "the depth view of a Rig at one width (fx, width, baselines): RigInfo.geometry()",
+    ("calibrate/intrinsics.py", "IntrinsicsResult"): "a fit (poses, residuals); its camera is a Rig (.camera)",
+    ("sim/scene/model.py", "CameraModel"): "the scene file's virtual camera, the truth calibration recovers (.to_rig())",
+    ("train/evaluate.py", "EvalConfig"): "the --focal-px / --baselines-mm overrides of a geometry read from the rig",
+    ("train/virtual_sets.py", "LayeredPlanes"): "what a synthetic set is made with; it writes its rig.json through save_rig",
+}
+GEOMETRY_FIELDS = {"K", "K_rect", "R_rect", "dist", "rect_size", "view_rotations", "baselines_mm", "fx", "fx_px", "focal_px"}
+CAMERA_FIELDS = {"K", "K_rect", "R_rect", "dist", "view_rotations"}
+
+
+def _classes_with_fields(names: set[str]) -> dict[tuple[str, str], set[str]]:
+    found = {}
+    for path in _product_files():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef):
+                fields = {b.target.id for b in node.body if isinstance(b, ast.AnnAssign) and isinstance(b.target, ast.Name)}
+                if fields & names:
+                    found[(path.relative_to(ROOT).as_posix(), node.name)] = fields & names
+    return found
+
+
+def test_one_rig_geometry_type():
+    """The formats Rig is the one type that carries the camera, the rectification and the baselines; the other
+    classes with such figures are the views and specs listed in GEOMETRY_VIEWS, and only the Rig holds K or R_rect."""
+    found = _classes_with_fields(GEOMETRY_FIELDS)
+    rig = ("mbrig/formats/rigfile.py", "Rig")
+    assert rig in found and CAMERA_FIELDS | {"rect_size", "baselines_mm"} <= found.pop(rig)
+    assert set(found) == set(GEOMETRY_VIEWS), "a new class holds rig geometry: make it a view of the formats Rig"
+    with_camera = {k: v & CAMERA_FIELDS for k, v in found.items() if v & CAMERA_FIELDS}
+    assert with_camera == {("calibrate/intrinsics.py", "IntrinsicsResult"): {"K", "dist"}}

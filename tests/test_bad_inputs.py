@@ -41,10 +41,10 @@ def _refused(capsys, argv: list[str], root: Path, *needles: str) -> str:
 
 
 def _rig_dict() -> dict:
-    rect = compute_rectification(np.array(K), np.zeros(5), (160, 120), CENTRES)
+    rect = compute_rectification(Rig.from_camera(np.array(K), np.zeros(5), (160, 120)), CENTRES)
     rig = Rig(size=(160, 120), K=K, dist=[0.0] * 5, stage_axis=[1.0, 0.0, 0.0], stage_scale=1.0,
               positions_mm=[0.0, 2.0, 10.0], camera_centres_mm=CENTRES, baselines_mm=[2.0, 10.0],
-              view_rotations=[np.eye(3).tolist()] * 3, R_rect=rect.R_rect.tolist(), K_rect=rect.K_rect.tolist(),
+              view_rotations=[np.eye(3).tolist()] * 3, R_rect=rect.R_rect, K_rect=rect.K_rect,
               rect_size=tuple(rect.rect_size), mirrored=rect.mirrored, alpha=0.0)
     return rig.to_dict()
 

@@ -14,19 +14,20 @@ import math
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec
+from mbrig.calibrate.board_views import default_camera, project_board, random_board_poses
 from mbrig.calibrate.coverage import COVERAGE_DEFINITION, board_rectangle, coverage_progress, view_coverage
 from mbrig.calibrate.quality import assess, ros_coverage
-from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses
 from mbrig.capture.calib_capture import Coverage, board_sample
+from mbrig.formats.board import BoardSpec
+from mbrig.formats.rigfile import Rig
 
 BOARD = BoardSpec()
 SIZE = (640, 480)
-PINHOLE = TrueCamera(np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), np.zeros(5), SIZE)
+PINHOLE = Rig.from_camera(np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), np.zeros(5), SIZE)
 
 
 def _views(n: int = 12, seed: int = 3) -> list:
-    cam = TrueCamera.default(SIZE)
+    cam = default_camera(SIZE)
     rng = np.random.default_rng(seed)
     out = []
     for k, (r, t) in enumerate(random_board_poses(BOARD, cam, n, rng, fill=0.8)):
@@ -140,14 +141,14 @@ def test_report_verdict_uses_the_shared_figures():
 @pytest.mark.timeout(60)
 def test_resume_recomputes_samples_of_an_older_definition(tmp_path):
     """Frames kept by an older mbrig (outline-based samples, no definition tag) are re-measured."""
-    from mbrig.calibrate.detect import Detection, detect_board
     from mbrig.calibrate.board_views import render_board
+    from mbrig.calibrate.detect import Detection, detect_board
     from mbrig.capture.calib_capture import IntrinsicsCapture, KeepRule
-    from mbrig.formats.session import SessionFolder
     from mbrig.fileio import atomic_write_image, atomic_write_json
+    from mbrig.formats.session import SessionFolder
 
     folder = SessionFolder(tmp_path / "S")
-    cam = TrueCamera.default(SIZE)
+    cam = default_camera(SIZE)
     r, t = random_board_poses(BOARD, cam, 1, np.random.default_rng(2), fill=0.7)[0]
     image = render_board(BOARD, cam, r, t)
     det = detect_board(image, BOARD)

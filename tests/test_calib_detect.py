@@ -5,11 +5,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec, load_board_spec, save_board_spec
-from mbrig.calibrate.detect import Detection, DetectionFailure, ImageReadError, detect_board, detect_images, expand_images, is_non_collinear, read_gray
+from mbrig.calibrate.board_views import default_camera, noise_texture, project_board, random_board_poses, render_board
+from mbrig.calibrate.detect import (
+    Detection,
+    DetectionFailure,
+    ImageReadError,
+    detect_board,
+    detect_images,
+    expand_images,
+    is_non_collinear,
+    read_gray,
+)
 from mbrig.calibrate.errors import CalibrationError
+from mbrig.formats.board import BoardSpec, load_board_spec, save_board_spec
 from mbrig.formats.errors import BoardSpecError
-from mbrig.calibrate.board_views import TrueCamera, noise_texture, project_board, random_board_poses, render_board
 
 REAL = "charuco-photos-pycamset-cam3"
 REAL_BOARD = BoardSpec(20, 20, 4.0, 3.2, "DICT_4X4_1000", legacy=False)
@@ -59,7 +68,7 @@ def test_wrong_dictionary_and_boardless_and_blurry(real_photos):
     import cv2
 
     board = BoardSpec()
-    cam = TrueCamera.default((640, 480))
+    cam = default_camera((640, 480))
     (rv, tv), = random_board_poses(board, cam, 1, rng)
     img = render_board(board, cam, rv, tv)
     assert isinstance(detect_board(img, board), Detection)
@@ -99,7 +108,7 @@ def test_collinear_and_too_few_corners():
     line = np.array([[0, 0, 0], [0.02, 0, 0], [0.04, 0, 0], [0.06, 0, 0]], float)
     assert not is_non_collinear(line)
     assert is_non_collinear(board.chessboard_corners_m())
-    cam = TrueCamera.default((320, 240))
+    cam = default_camera((320, 240))
     (rv, tv), = random_board_poses(board, cam, 1, np.random.default_rng(1))
     det = project_board(board, cam, rv, tv)
     assert det.n_corners > 6

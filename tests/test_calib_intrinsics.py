@@ -7,27 +7,27 @@ import json
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec
+from mbrig.calibrate.board_views import default_camera, project_board, random_board_poses, render_board
 from mbrig.calibrate.detect import Detection
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections, calibrate_intrinsics
 from mbrig.calibrate.quality import assess, corner_coverage, cross_validate, intrinsics_covariance, ros_coverage
-from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, render_board
 from mbrig.fileio import atomic_write_image
+from mbrig.formats.board import BoardSpec
 
 #: several seconds or more in all: left out of `make test-fast`
 pytestmark = pytest.mark.slow
 
 BOARD = BoardSpec()
-CAM = TrueCamera.default((640, 480))
+CAM = default_camera((640, 480))
 
 
 def _check_accuracy(result, cam):
-    K, Kt = result.K, cam.K
+    K, Kt = result.K, cam.K_array
     assert abs(K[0, 0] / Kt[0, 0] - 1) < 0.003, f"fx {K[0, 0]:.2f} vs {Kt[0, 0]:.2f}"
     assert abs(K[1, 1] / Kt[1, 1] - 1) < 0.003, f"fy {K[1, 1]:.2f} vs {Kt[1, 1]:.2f}"
     assert abs(K[0, 2] - Kt[0, 2]) < 1.5 and abs(K[1, 2] - Kt[1, 2]) < 1.5
-    assert abs(result.dist[0] - cam.dist[0]) < 0.01
+    assert abs(result.dist[0] - cam.dist_array[0]) < 0.01
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_own_covariance_matches_opencv_std(result40):
     theirs = result40.std_intrinsics[: len(names)]
     np.testing.assert_allclose(ours, theirs, rtol=0.05)
     # and the truth lies within 4 sigma for fx, fy, cx, cy
-    err = np.array([result40.K[0, 0] - CAM.K[0, 0], result40.K[1, 1] - CAM.K[1, 1], result40.K[0, 2] - CAM.K[0, 2], result40.K[1, 2] - CAM.K[1, 2]])
+    err = np.array([result40.K[0, 0] - CAM.K_array[0, 0], result40.K[1, 1] - CAM.K_array[1, 1], result40.K[0, 2] - CAM.K_array[0, 2], result40.K[1, 2] - CAM.K_array[1, 2]])
     assert np.all(np.abs(err) < 4 * ours[:4])
 
 
@@ -108,7 +108,7 @@ def test_too_few_views_and_mixed_sizes(forty_views):
 def test_rational_model_runs(forty_views):
     result = calibrate_detections(forty_views[:20], model="rational")
     assert len(result.dist) >= 8
-    assert abs(result.K[0, 0] / CAM.K[0, 0] - 1) < 0.01
+    assert abs(result.K[0, 0] / CAM.K_array[0, 0] - 1) < 0.01
 
 
 def test_coverage_names_gaps_and_ros_figures(forty_views):

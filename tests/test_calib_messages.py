@@ -8,11 +8,11 @@ import pytest
 
 from mbrig.calibrate.detect import expand_images
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.formats.errors import RigFileError
 from mbrig.calibrate.pipeline import find_board, run_check, run_rectify
-from mbrig.calibrate.rectify import rectification_from_rig
-from mbrig.formats.rigfile import Rig, load_rig, save_rig
+from mbrig.calibrate.rectify import require_rectification
 from mbrig.calibrate.stage_axis import read_stage_captures
+from mbrig.formats.errors import RigFileError
+from mbrig.formats.rigfile import Rig, load_rig, save_rig
 from mbrig.tools.cli import main
 
 K = [[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]]
@@ -35,16 +35,16 @@ def test_rig_without_stage_names_the_session_and_the_rig(tmp_path):
     rig = _intrinsics_only(S)
     (S / "calib" / "stage").mkdir(parents=True)
     with pytest.raises((CalibrationError, RigFileError)) as e:
-        rectification_from_rig(rig, rig_path=S / "rig.json", session=S)
+        require_rectification(rig, rig_path=S / "rig.json", session=S)
     assert f"`mbrig calibrate stage {S}`" in _message(e)
     other = tmp_path / "other" / "cam.json"
     other.parent.mkdir()
     save_rig(rig, other)
     with pytest.raises((CalibrationError, RigFileError)) as e:
-        rectification_from_rig(rig, rig_path=other, session=S)
+        require_rectification(rig, rig_path=other, session=S)
     assert f"`mbrig calibrate stage {S} --rig {other}`" in _message(e)
     with pytest.raises((CalibrationError, RigFileError)) as e:  # only the rig file known: the session is its folder
-        rectification_from_rig(rig, rig_path=S / "rig.json")
+        require_rectification(rig, rig_path=S / "rig.json")
     assert f"mbrig calibrate stage {S}" in _message(e)
 
 
@@ -92,7 +92,7 @@ def test_missing_captures_and_files_name_the_folder(tmp_path):
 def test_messages_stay_one_line_for_an_unknown_session():
     rig = Rig(size=(640, 480), K=K, dist=list(np.zeros(5)))
     with pytest.raises((CalibrationError, RigFileError)) as e:
-        rectification_from_rig(rig)
+        require_rectification(rig)
     assert "mbrig calibrate stage" in _message(e)
 
 

@@ -8,19 +8,19 @@ import shutil
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec, save_board_spec
+from mbrig.calibrate.board_views import StageTruth, SyntheticSession, default_camera, write_synthetic_session
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.formats.errors import RigFileError, SessionFormatError
 from mbrig.calibrate.pipeline import run_check, run_intrinsics, run_rectify, run_stage
+from mbrig.formats.board import BoardSpec, save_board_spec
+from mbrig.formats.errors import RigFileError, SessionFormatError
 from mbrig.formats.rigfile import load_rig, read_opencv_yaml, save_rig
-from mbrig.calibrate.board_views import StageTruth, SyntheticSession, TrueCamera, write_synthetic_session
 from mbrig.tools.cli import main
 
 #: several seconds or more in all: left out of `make test-fast`
 pytestmark = pytest.mark.slow
 
 BOARD = BoardSpec()
-CAM = TrueCamera.default((640, 480))
+CAM = default_camera((640, 480))
 AXIS = np.array([0.9990, 0.012, 0.043]) / np.linalg.norm([0.9990, 0.012, 0.043])
 SCALE = 1.002
 
@@ -43,7 +43,7 @@ def calibrated(tmp_path_factory):
 
 def test_intrinsics_outputs(calibrated):
     S, intr = calibrated["path"], calibrated["intr"]
-    assert abs(intr.K[0, 0] / CAM.K[0, 0] - 1) < 0.003 and abs(intr.K[0, 2] - CAM.K[0, 2]) < 1.5
+    assert abs(intr.K[0, 0] / CAM.K_array[0, 0] - 1) < 0.003 and abs(intr.K[0, 2] - CAM.K_array[0, 2]) < 1.5
     for name in ("rig.json", "camera.yaml", "camera_info.yaml", "report.json", "report.png"):
         assert (S / name).is_file(), name
     K, dist, size = read_opencv_yaml(S / "camera.yaml")

@@ -12,17 +12,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mbrig.formats.board import DEFAULT_BOARD, BoardSpec
 from mbrig.calibrate.detect import Detection, DetectionFailure, board_size_hint, detect_board, min_marker_px
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_intrinsics
 from mbrig.capture.calib_capture import IntrinsicsCapture, KeepRule
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.errors import CaptureError
+from mbrig.fileio import atomic_write_image
+from mbrig.formats.board import DEFAULT_BOARD, BoardSpec
 from mbrig.formats.session import SessionFolder
 from mbrig.sim.scene import presets, render
 from mbrig.sim.virtual_camera import VirtualCamera
-from mbrig.fileio import atomic_write_image
 
 
 def _lens_at(lens, w: int, h: int):

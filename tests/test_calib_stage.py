@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec
+from mbrig.calibrate.board_views import default_camera, project_board, random_board_poses, stage_pose
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views, rotations_at
-from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, stage_pose
+from mbrig.formats.board import BoardSpec
 
 BOARD = BoardSpec()
-CAM = TrueCamera.default((1280, 720))
+CAM = default_camera((1280, 720))
 AXIS = np.array([0.9992, 0.021, -0.034]) / np.linalg.norm([0.9992, 0.021, -0.034])
 SCALE = 1.0015  # the stage travels 0.15 % more than commanded
 
@@ -59,7 +59,7 @@ def test_stage_roll_is_measured_after_the_translation_fit():
     rng = np.random.default_rng(8)
     rot = np.array([0.0, 0.0, 80e-6])  # roll 0.8 mrad at 10 mm
     views, dets = _stage_views(rng, 3, np.arange(0, 11, 2.0), 0.05, rot_per_mm=rot)
-    res = calibrate_stage_views(views, dets, CAM.K, CAM.dist)
+    res = calibrate_stage_views(views, dets, CAM.K_array, CAM.dist_array)
     k = int(np.argmax(res.positions_mm))
     est, sig = res.rotation_dev_urad[k], res.rotation_sigma_urad[k]
     assert abs(est[2] - 800) < 5 * sig[2] + 20, (est, sig)
@@ -80,13 +80,13 @@ def test_joint_mode_separates_pitch_and_yaw_from_the_axis():
             rr, tt = stage_pose(r, t, p, AXIS, SCALE, rot * p)
             dets.append(project_board(BOARD, CAM, rr, tt, 0.05, rng))
             views.append(StageView(c, f"c{c}/p{p:g}", float(p), float(p)))
-    res = calibrate_stage_views(views, dets, CAM.K, CAM.dist, rotations="joint")
+    res = calibrate_stage_views(views, dets, CAM.K_array, CAM.dist_array, rotations="joint")
     k = int(np.argmax(res.positions_mm))
     est, sig = res.rotation_dev_urad[k], res.rotation_sigma_urad[k]
     assert np.all(np.abs(est[:2] - rot[:2] * 1e7) < 5 * sig[:2] + 20), (est, sig)
     assert float(np.arccos(np.clip(res.axis_cam @ AXIS, -1, 1)) * 1e3) < 2.0
     with pytest.raises(ValueError):
-        calibrate_stage_views(views, dets, CAM.K, CAM.dist, rotations="sometimes")
+        calibrate_stage_views(views, dets, CAM.K_array, CAM.dist_array, rotations="sometimes")
 
 
 def test_rotations_at_ignores_insignificant_ones():
@@ -104,4 +104,4 @@ def test_one_position_is_an_error():
     rng = np.random.default_rng(1)
     views, dets = _stage_views(rng, 1, [5.0], 0.1)
     with pytest.raises(CalibrationError, match=">= 2 stage positions"):
-        calibrate_stage_views(views, dets, CAM.K, CAM.dist)
+        calibrate_stage_views(views, dets, CAM.K_array, CAM.dist_array)

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.formats.board import DEFAULT_BOARD
 from mbrig.calibrate.detect import Detection, detect_board
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views
+from mbrig.formats.board import DEFAULT_BOARD
 
 presets = pytest.importorskip("mbrig.sim.scene.presets")
 render = pytest.importorskip("mbrig.sim.scene.render")

@@ -13,11 +13,11 @@ import pytest
 sim_presets = pytest.importorskip("mbrig.sim.scene.presets")
 sim_render = pytest.importorskip("mbrig.sim.scene.render")
 
-from mbrig.formats.board import BoardSpec  # noqa: E402
 from mbrig.calibrate.detect import Detection, detect_board  # noqa: E402
 from mbrig.calibrate.rectify import compute_rectification  # noqa: E402
 from mbrig.calibrate.rectify_session import check_board_views  # noqa: E402
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views  # noqa: E402
+from mbrig.formats.board import BoardSpec  # noqa: E402
 
 BOARD = BoardSpec()
 PLAN = [0.0, 2.0, 10.0]
@@ -48,7 +48,7 @@ def test_stage_fit_and_rectification_on_the_virtual_rig():
     base, _ = res.baselines_mm(PLAN)
     np.testing.assert_allclose(base[1:], [2.0, 10.0], rtol=0.01)
     assert res.rms_px < 0.2
-    rect = compute_rectification(cam.K, cam.dist, (cam.width, cam.height), res.camera_centres_mm(PLAN), res.view_rotations(PLAN))
+    rect = compute_rectification(cam.to_rig(), res.camera_centres_mm(PLAN), res.view_rotations(PLAN))
     held_out = sim_presets.make_scene("charuco", seed=205, board=BOARD)
     stats = check_board_views(rect, [(i, _detect(held_out, p)) for i, p in enumerate(PLAN)])
     assert stats["n"] > 50 and stats["dy_rms_px"] <= 0.15, stats

@@ -13,8 +13,8 @@ from mbrig.capture.pipeline import INTRINSICS_POSITIONS_MM, capture_intrinsics, 
 from mbrig.capture.plan import CapturePlan
 from mbrig.formats.board import DEFAULT_BOARD
 from mbrig.formats.session import SessionFolder
-from mbrig.sim.rig import SimRigConfig, open_sim_rig
 from mbrig.sim.scene.model import Realism
+from mbrig.sim.virtual_rig import SimRigConfig, open_sim_rig
 
 SETTINGS = CameraSettings(width=320, height=240, fourcc="YUYV")
 

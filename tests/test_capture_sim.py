@@ -16,10 +16,10 @@ from mbrig.capture.plan import CapturePlan, ViewEvent
 from mbrig.capture.session_run import open_scene_session, run_scenes
 from mbrig.fileio import sha256_file
 from mbrig.formats.session import SessionFolder
-from mbrig.sim.rig import SimRigConfig, open_sim_rig, rebuild_sim_scene
 from mbrig.sim.scene.model import CameraModel, Realism
 from mbrig.sim.scene.render import render
 from mbrig.sim.scene.scene_json import scene_from_dict
+from mbrig.sim.virtual_rig import SimRigConfig, open_sim_rig, rebuild_sim_scene
 
 W, H = 320, 240
 CFG = SimRigConfig(width=W, height=H, time_scale=20.0, seed=11, realism=Realism.clean(supersampling=1))

@@ -14,11 +14,11 @@ import torch
 
 from mbrig.train.checkpoint import inference_state_dict, read_checkpoint, save_checkpoint
 from mbrig.train.config import ModelConfig
+from mbrig.train.config_for_data import config_for_data, rig_meta_for_checkpoint
 from mbrig.train.data import RigInfo, read_rig_info
 from mbrig.train.errors import DatasetError
 from mbrig.train.evaluate import session_geometry
 from mbrig.train.geometry import RigGeometry, geometry_from_rig_dict, parse_rig
-from mbrig.train.rig_heads import config_for_data, rig_meta_for_checkpoint
 from mbrig.train.train_config import DataConfig, TrainConfig
 
 torch.set_num_threads(1)
@@ -57,6 +57,8 @@ def test_one_rig_json_gives_the_same_geometry_everywhere(calibrated_folder, tmp_
     info = read_rig_info(calibrated_folder)  # training (config_for_data, the trainer)
     assert info.source == "rig.json" and info.baselines_mm == base and info.focal_px == fx
     assert info.rect_size == (640, 480)
+    # training's view holds the calibration's own Rig figures (one type: mbrig.formats.rigfile.Rig)
+    assert (info.rig.K_rect, info.rig.rect_size, info.rig.baselines_mm) == (written.K_rect, written.rect_size, written.baselines_mm)
     _same(info.geometry(), fx, width, base)
     _same(session_geometry(calibrated_folder), fx, width, base)  # evaluation
     _same(geometry_from_rig_dict(raw), fx, width, base)  # prediction's rig dicts
@@ -70,7 +72,7 @@ def test_one_rig_json_gives_the_same_geometry_everywhere(calibrated_folder, tmp_
     # The trainer's checkpoint entry, saved and read back as prediction and evaluation read it.
     meta = rig_meta_for_checkpoint(info, cfg)
     assert meta["focal_px_train"] == pytest.approx(fx * 128 / width)
-    assert parse_rig(meta) == parse_rig(info.to_dict()) == RigInfo(base, info.K_rect, (640, 480), "rig.json")
+    assert parse_rig(meta) == parse_rig(info.to_dict()) == RigInfo.of(base, info.K_rect, (640, 480), "rig.json")
     torch.manual_seed(0)
     model = build_model(cfg.model)
     run = tmp_path / "run"

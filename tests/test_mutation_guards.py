@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from mbrig.formats.rigfile import Rig
 from mbrig.calibrate.rectify import compute_rectification, rectify_points
 from mbrig.capture.errors import StageFault
 from mbrig.capture.zaber import ZaberStage
@@ -48,7 +49,7 @@ def test_rectify_points_agree_with_a_projection_through_the_stored_k_rect(sign):
     dist = np.array([-0.12, 0.05, 0.001, -0.0007, 0.0])
     size = (640, 480)
     centres = np.array([[0.0, 0.0, 0.0], [2.0, 0.03, 0.01], [10.0, 0.15, 0.05]]) * sign
-    rect = compute_rectification(K, dist, size, centres)
+    rect = compute_rectification(Rig.from_camera(K, dist, size), centres)
     assert rect.mirrored == (sign < 0)
     T = -centres[2] * 1e-3
     R1, _, P1, *_ = cv2.stereoRectify(K, dist, K, dist, size, np.eye(3), T.reshape(3, 1),
@@ -60,9 +61,9 @@ def test_rectify_points_agree_with_a_projection_through_the_stored_k_rect(sign):
         Xi = X - c * 1e-3
         raw, _ = cv2.projectPoints(Xi, np.zeros(3), np.zeros(3), K, dist)
         got = rectify_points(rect, i, raw.reshape(-1, 2))
-        Xr = Xi @ np.asarray(rect.R_rect).T
+        Xr = Xi @ rect.R_rect_array.T
         x, y = Xr[:, 0] / Xr[:, 2], Xr[:, 1] / Xr[:, 2]
-        Kr = np.asarray(rect.K_rect)
+        Kr = rect.K_rect_array
         xs = -x if rect.mirrored else x  # the mirrored image's x axis points the other way
         stored = np.column_stack([Kr[0, 0] * xs + Kr[0, 2], Kr[1, 1] * y + Kr[1, 2]])
         assert np.abs(got - stored).max() < 1e-6, (i, np.abs(got - stored).max())

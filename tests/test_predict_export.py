@@ -155,20 +155,20 @@ def test_predict_rectifies_with_rig_json(run_dir, images, tmp_path, capsys):
     K = np.array([[F_PX, 0, 127.5], [0, F_PX, 63.5], [0, 0, 1.0]])
     dist = np.array([-0.05, 0.01, 0, 0, 0])
     centres = [[0, 0, 0], [2.0, 0, 0], [10.0, 0, 0]]
-    rect = compute_rectification(K, dist, (W, H), centres, alpha=0.0)
+    rect = compute_rectification(Rig.from_camera(K, dist, (W, H)), centres, alpha=0.0)
     rig = Rig(size=(W, H), K=K.tolist(), dist=dist.tolist(), stage_axis=[1, 0, 0], stage_scale=1.0,
               positions_mm=[0, 2, 10], camera_centres_mm=centres, baselines_mm=[2.0, 10.0],
-              view_rotations=[np.eye(3).tolist()] * 3, R_rect=rect.R_rect.tolist(), K_rect=rect.K_rect.tolist(),
+              view_rotations=[np.eye(3).tolist()] * 3, R_rect=rect.R_rect, K_rect=rect.K_rect,
               rect_size=rect.rect_size, mirrored=rect.mirrored)
     rig_path = save_rig(rig, tmp_path / "rig.json")
     out = tmp_path / "rect"
     assert main(["predict", str(run_dir), str(images / "img0.png"), "--calib", str(rig_path), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert f"f = {rect.K_rect[0, 0]:.1f} px" in printed
+    assert f"f = {rect.K_rect_array[0, 0]:.1f} px" in printed
     depth = np.load(out / "img0_depth.npy")
     disp = np.load(out / "img0_disp.npy")
     assert depth.shape == (rect.rect_size[1], rect.rect_size[0])
-    np.testing.assert_allclose(depth, rect.K_rect[0, 0] * 0.010 / (disp.astype(np.float64) * rect.rect_size[0]), rtol=1e-5)
+    np.testing.assert_allclose(depth, rect.K_rect_array[0, 0] * 0.010 / (disp.astype(np.float64) * rect.rect_size[0]), rtol=1e-5)
     # an image of another resolution than calibrated: one clear line
     assert main(["predict", str(run_dir), str(images / "img1.png"), "--calib", str(rig_path), "--out", str(out)]) != 0
     err = capsys.readouterr().err

@@ -5,16 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mbrig.formats.board import BoardSpec
+from mbrig.calibrate.board_views import default_camera, project_board, random_board_poses, stage_pose
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.intrinsics import calibrate_detections
 from mbrig.calibrate.rectify import compute_rectification, depth_factor_map, float_maps, rectify_points, view_maps
 from mbrig.calibrate.rectify_session import Rectifier, check_board_views
 from mbrig.calibrate.stage_axis import StageView, calibrate_stage_views
-from mbrig.calibrate.board_views import TrueCamera, project_board, random_board_poses, stage_pose
+from mbrig.formats.board import BoardSpec
 
 BOARD = BoardSpec()
-CAM = TrueCamera.default((640, 480))
+CAM = default_camera((640, 480))
 PLAN = [0.0, 2.0, 10.0]
 
 
@@ -39,7 +39,7 @@ def _centres(axis):
 @pytest.mark.parametrize("direction", [+1, -1])
 def test_exact_calibration_gives_zero_dy_and_positive_disparity(direction):
     axis = direction * np.array([0.995, 0.06, 0.08])
-    rect = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
+    rect = compute_rectification(CAM, _centres(axis))
     assert rect.mirrored == (direction < 0)
     rng = np.random.default_rng(2)
     for views in _views(axis, rng, n=3):
@@ -55,7 +55,7 @@ def test_exact_calibration_gives_zero_dy_and_positive_disparity(direction):
         d1, d2 = xL - x1, xL - x2
         assert np.all(d1 > 0) and np.all(d2 > 0)  # x_R = x_L - disp, disp > 0
         np.testing.assert_allclose(d2 / d1, 5.0, rtol=1e-4)  # disparity proportional to baseline
-    assert rect.baselines_mm[1] == pytest.approx(2.0) and rect.baselines_mm[2] == pytest.approx(10.0)
+    assert rect.baselines_mm[0] == pytest.approx(2.0) and rect.baselines_mm[1] == pytest.approx(10.0)
 
 
 def test_view_rotation_compensation():
@@ -66,15 +66,15 @@ def test_view_rotation_compensation():
     Rs = [cv2.Rodrigues(d)[0] for d in devs]
     rng = np.random.default_rng(3)
     views = _views(axis, rng, rot_dev=devs)[0]
-    plain = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
-    comp = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis), view_rotations=Rs)
+    plain = compute_rectification(CAM, _centres(axis))
+    comp = compute_rectification(CAM, _centres(axis), view_rotations=Rs)
     assert check_board_views(plain, views)["dy_rms_px"] > 0.5
     assert check_board_views(comp, views)["dy_rms_px"] < 1e-3
 
 
 def test_maps_agree_with_points_and_mirror():
     axis = np.array([-1.0, 0.02, 0.0])
-    rect = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
+    rect = compute_rectification(CAM, _centres(axis))
     assert rect.mirrored
     m1, m2 = float_maps(rect, 1)
     # a rectified pixel's source, pushed through rectify_points, lands back on that pixel
@@ -100,7 +100,7 @@ def test_held_out_views_after_noisy_calibration():
             sdets.append(project_board(BOARD, CAM, rr, tt, 0.2, rng))
             sviews.append(StageView(c, "", p, p))
     stage = calibrate_stage_views(sviews, sdets, intr.K, intr.dist)
-    rect = compute_rectification(intr.K, intr.dist, CAM.size, stage.camera_centres_mm(PLAN), stage.view_rotations(PLAN))
+    rect = compute_rectification(intr.camera, stage.camera_centres_mm(PLAN), stage.view_rotations(PLAN))
     dys = []
     for views in _views(axis, np.random.default_rng(99), n=6):  # held out: new poses, no noise
         s = check_board_views(rect, views)
@@ -115,7 +115,7 @@ def test_depth_factor_and_remap_keep_the_plane():
     from mbrig.calibrate.board_views import TexturedPlane, noise_texture, render_texture
 
     axis = np.array([0.99, 0.05, 0.1])
-    rect = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
+    rect = compute_rectification(CAM, _centres(axis))
     import cv2
 
     R = cv2.Rodrigues(np.array([0.2, -0.3, 0.0]))[0]
@@ -129,7 +129,7 @@ def test_depth_factor_and_remap_keep_the_plane():
     Z = mm[v, u] / 1000.0
     d = np.stack([u, v, np.ones_like(u)], axis=1).astype(float) @ np.linalg.inv(rect.K_rect_unmirrored).T
     X_rect = d * Z[:, None]
-    X_L = X_rect @ rect.R_rect  # R_rect^T X
+    X_L = X_rect @ rect.R_rect_array  # R_rect^T X
     n = R[:, 2]
     dist_to_plane = X_L @ n - n @ t
     # nearest-neighbour sampling moves a pixel by up to half a pixel on a slanted plane
@@ -140,9 +140,9 @@ def test_depth_factor_and_remap_keep_the_plane():
 
 def test_degenerate_plans_are_errors():
     with pytest.raises(CalibrationError, match="coincide"):
-        compute_rectification(CAM.K, CAM.dist, CAM.size, [[0, 0, 0], [0, 0, 0]])
+        compute_rectification(CAM, [[0, 0, 0], [0, 0, 0]])
     with pytest.raises(CalibrationError, match="at least two"):
-        compute_rectification(CAM.K, CAM.dist, CAM.size, [[0, 0, 0]])
+        compute_rectification(CAM, [[0, 0, 0]])
 
 
 @pytest.mark.parametrize("direction", [+1, -1])
@@ -154,14 +154,14 @@ def test_rectified_images_shift_left_by_the_disparity(direction):
 
     axis = direction * np.array([0.998, 0.04, 0.05])
     axis /= np.linalg.norm(axis)
-    rect = compute_rectification(CAM.K, CAM.dist, CAM.size, _centres(axis))
+    rect = compute_rectification(CAM, _centres(axis))
     assert rect.mirrored == (direction < 0)
     Z = 0.8
     tex = noise_texture(np.random.default_rng(4), (900, 700))
     ppm = 900 / 1.2
     # the plane is fronto-parallel in the rectified frame: normal = R_rect^T e_z in the L frame
-    R_plane = rect.R_rect.T
-    centre_L = rect.R_rect.T @ np.array([0.0, 0.0, Z])
+    R_plane = rect.R_rect_array.T
+    centre_L = rect.R_rect_array.T @ np.array([0.0, 0.0, Z])
     t = centre_L - R_plane @ np.array([0.6, 700 / ppm / 2, 0.0])
     rv = cv2.Rodrigues(R_plane)[0].ravel()
     rectifier = Rectifier(rect)
@@ -170,7 +170,7 @@ def test_rectified_images_shift_left_by_the_disparity(direction):
         rr, tt = stage_pose(rv, t, p, axis, 1.0)
         img, _ = render_texture(TexturedPlane(tex, ppm, (0.0, 0.0)), CAM, rr, tt)
         views.append(cv2.cvtColor(rectifier.remap(i, img), cv2.COLOR_BGR2GRAY).astype(np.float32)[120:360, 160:480])
-    fx = rect.K_rect[0, 0]
+    fx = rect.K_rect_array[0, 0]
     for i in (1, 2):
         warp = np.eye(2, 3, dtype=np.float32)
         crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 200, 1e-6)

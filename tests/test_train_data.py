@@ -92,9 +92,9 @@ def test_rig_info_read_defensively(tmp_path):
 
 
 def test_sessions_with_other_baselines_are_not_mixed():
-    a = D.RigInfo((2.0, 10.0), None, None, "rig.json")
-    b = D.RigInfo((2.01, 10.02), None, None, "rig.json")
-    c = D.RigInfo((100.0, 540.0), None, None, "rig.json")
+    a = D.RigInfo.of((2.0, 10.0), None, None, "rig.json")
+    b = D.RigInfo.of((2.01, 10.02), None, None, "rig.json")
+    c = D.RigInfo.of((100.0, 540.0), None, None, "rig.json")
     assert D.combine_rig_info([a, b]).baselines_mm == (2.0, 10.0)
     with pytest.raises(DatasetError, match="disagree"):
         D.combine_rig_info([a, c])
@@ -103,9 +103,9 @@ def test_sessions_with_other_baselines_are_not_mixed():
 def test_sessions_with_another_focal_length_are_not_mixed():
     """The network's disparity is a fraction of the width: fx / w must agree, not fx itself."""
     K = lambda f, cx: ((f, 0.0, cx), (0.0, f, 60.0), (0.0, 0.0, 1.0))  # noqa: E731
-    a = D.RigInfo((2.0, 10.0), K(200.0, 80.0), (160, 120), "A/rig.json")
-    half = D.RigInfo((2.0, 10.0), K(100.0, 40.0), (80, 60), "B/rig.json")  # the same camera at half size
-    other = D.RigInfo((2.0, 10.0), K(260.0, 80.0), (160, 120), "C/rig.json")
+    a = D.RigInfo.of((2.0, 10.0), K(200.0, 80.0), (160, 120), "A/rig.json")
+    half = D.RigInfo.of((2.0, 10.0), K(100.0, 40.0), (80, 60), "B/rig.json")  # the same camera at half size
+    other = D.RigInfo.of((2.0, 10.0), K(260.0, 80.0), (160, 120), "C/rig.json")
     assert D.combine_rig_info([a, half]).K_rect == a.K_rect
     with pytest.raises(DatasetError, match=r"fx/width 1.2500 \(A/rig.json\) vs 1.6250 \(C/rig.json\)"):
         D.combine_rig_info([a, half, other])

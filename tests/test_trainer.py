@@ -212,7 +212,7 @@ def test_resume_refuses_other_data_and_runs_are_not_overwritten(reference, layer
 
 
 def test_baseline_ratio_comes_from_the_rig(tmp_path, layered_set6, capsys):
-    from mbrig.train.rig_heads import config_for_data
+    from mbrig.train.config_for_data import config_for_data
 
     rig = tmp_path / "rig"
     rig.mkdir()
@@ -230,7 +230,7 @@ def test_baseline_ratio_comes_from_the_rig(tmp_path, layered_set6, capsys):
 
 def test_heads_sized_to_the_rig_with_near_m(tmp_path, capsys):
     """--near-m sizes the heads to twice the disparity of the nearest point; --max-disp sets them."""
-    from mbrig.train.rig_heads import config_for_data
+    from mbrig.train.config_for_data import config_for_data
 
     rig = tmp_path / "rig"
     rig.mkdir()

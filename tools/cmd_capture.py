@@ -25,8 +25,8 @@ from mbrig.errors import MbrigError, UsageError
 from mbrig.formats.board import DEFAULT_BOARD, load_board_spec
 from mbrig.formats.session import SessionFolder
 from mbrig.interrupt import note_interrupt
-from mbrig.sim.rig import SimRigConfig, open_sim_rig
 from mbrig.sim.scene.model import Realism
+from mbrig.sim.virtual_rig import SimRigConfig, open_sim_rig
 from mbrig.tools import args as args_mod
 
 if TYPE_CHECKING:
@@ -185,7 +185,7 @@ def _sim_message(exc: MbrigError, faults: str) -> MbrigError:
     return exc
 
 
-def _rig_defaults(args: argparse.Namespace, folder: "SessionFolder") -> None:
+def _rig_defaults(args: argparse.Namespace, folder: SessionFolder) -> None:
     """``--rig``, ``--preset`` and ``--seed`` not given: what the session's session.json records
     (a session captured on the virtual rig goes on on it), else the real rig, small-objects, 0."""
     rig: dict[str, Any] = {}
@@ -222,7 +222,7 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, old)
 
 
-def _board(args: argparse.Namespace) -> "BoardSpec":
+def _board(args: argparse.Namespace) -> BoardSpec:
     """``--board``, else the board the session's earlier captures recorded (session.json), else on
     the virtual rig its own board (the real rig's intrinsics need the printed board's spec)."""
 
@@ -237,7 +237,7 @@ def _board(args: argparse.Namespace) -> "BoardSpec":
 
 
 @contextlib.contextmanager
-def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator["OpenedRig"]:
+def _open_rig(args: argparse.Namespace, board: Any = None) -> Iterator[OpenedRig]:
     settings = args_mod.camera_settings(args, sim=args.rig == "sim")
     rig_cfg = args_mod.rig_config(args)  # read once: soft limits (both rigs) and microstep (real rig)
     approach_mm = args_mod.approach_mm(args)  # the same one-sided approach on both rigs
@@ -312,16 +312,16 @@ def _real_message(exc: MbrigError) -> MbrigError:
     return exc
 
 
-def _plan(args: argparse.Namespace, positions: str, count: int | None) -> "CapturePlan":
+def _plan(args: argparse.Namespace, positions: str, count: int | None) -> CapturePlan:
     return CapturePlan(positions_mm=parse_positions(positions), serpentine=getattr(args, "serpentine", False),
                        settle_s=args.settle_ms / 1000.0, flush_frames=args.flush, average_frames=args.average,
                        count=count, pause_s=getattr(args, "pause", 0.0))
 
 
-def _scene_progress(args: argparse.Namespace, bars: list[Any]) -> Callable[["SceneResult"], None]:
+def _scene_progress(args: argparse.Namespace, bars: list[Any]) -> Callable[[SceneResult], None]:
     """After each scene of ``--count N``: the bar on a terminal, else one line per scene (a log
     shows progress too); nothing with --no-progress."""
-    def after(r: "SceneResult") -> None:
+    def after(r: SceneResult) -> None:
         if bars and not bars[0].disable:
             bars[0].update(1)
         elif not args.no_progress:
@@ -331,7 +331,7 @@ def _scene_progress(args: argparse.Namespace, bars: list[Any]) -> Callable[["Sce
     return after
 
 
-def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
+def _run_scenes(args: argparse.Namespace, folder: SessionFolder) -> int:
     plan = _plan(args, args.positions, args.count)
     bars: list[Any] = []
 
@@ -360,7 +360,7 @@ def _run_scenes(args: argparse.Namespace, folder: "SessionFolder") -> int:
     return 0
 
 
-def _lab_mode(engine: "CaptureEngine", first: int, rig: "OpenedRig") -> "list[SceneResult]":
+def _lab_mode(engine: CaptureEngine, first: int, rig: OpenedRig) -> list[SceneResult]:
     """Enter captures the next scene, r redoes the last one, q (or end of input) quits."""
 
     results: list[SceneResult] = []
@@ -372,7 +372,7 @@ def _lab_mode(engine: "CaptureEngine", first: int, rig: "OpenedRig") -> "list[Sc
         ) from None
 
 
-def _lab_loop(engine: "CaptureEngine", first: int, rig: "OpenedRig", results: "list[SceneResult]") -> "list[SceneResult]":
+def _lab_loop(engine: CaptureEngine, first: int, rig: OpenedRig, results: list[SceneResult]) -> list[SceneResult]:
     scene = first
     while True:
         prompt = f"scene {scene:04d}: arrange the objects, then Enter to capture (r: redo last, q: quit)> "
@@ -400,7 +400,7 @@ def _lab_loop(engine: "CaptureEngine", first: int, rig: "OpenedRig", results: "l
         scene += 1
 
 
-def _run_calib(args: argparse.Namespace, folder: "SessionFolder", mode: str) -> int:
+def _run_calib(args: argparse.Namespace, folder: SessionFolder, mode: str) -> int:
     total = ("--count", args.count) if mode == "intrinsics" else ("--poses", args.poses)
     if total[1] < 1:  # the session's total; 0 would "capture" nothing and exit 0
         raise UsageError(f"{total[0]} must be >= 1, got {total[1]}")
@@ -413,8 +413,8 @@ def _run_calib(args: argparse.Namespace, folder: "SessionFolder", mode: str) -> 
         return _run_stage(args, folder, rig, board, plan)
 
 
-def _run_intrinsics(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
-                    plan: "CapturePlan") -> int:
+def _run_intrinsics(args: argparse.Namespace, folder: SessionFolder, rig: OpenedRig, board: BoardSpec,
+                    plan: CapturePlan) -> int:
     out = capture_intrinsics(rig, folder, board, plan, total=args.count, min_corners=args.min_corners, run=_run(args),
                              on_frame=lambda text, c: print(text, file=sys.stderr))
     if out.nothing_left:  # --count is the session's total
@@ -425,8 +425,8 @@ def _run_intrinsics(args: argparse.Namespace, folder: "SessionFolder", rig: "Ope
     return 0
 
 
-def _run_stage(args: argparse.Namespace, folder: "SessionFolder", rig: "OpenedRig", board: "BoardSpec",
-               plan: "CapturePlan") -> int:
+def _run_stage(args: argparse.Namespace, folder: SessionFolder, rig: OpenedRig, board: BoardSpec,
+               plan: CapturePlan) -> int:
     def between(i: int) -> None:
         if rig.before_calib is None:
             print(f"pose {i:04d}: move the board to a new pose, then Enter", end="", file=sys.stderr, flush=True)

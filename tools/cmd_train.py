@@ -19,7 +19,7 @@ from mbrig.tools.recipe_flags import add_switches
 from mbrig.train import data as D
 from mbrig.train.config import ENCODERS, MODEL_KINDS, PAIRS
 from mbrig.train.recipe import RECIPES, recipe_by_name
-from mbrig.train.rig_heads import config_for_data
+from mbrig.train.config_for_data import config_for_data
 from mbrig.train.run_folder import existing_run_files
 from mbrig.train.train_config import TrainConfig
 from mbrig.train.run_options import TrainOptions

@@ -42,7 +42,7 @@ from mbrig.formats.board import DEFAULT_BOARD, save_board_spec
 from mbrig.formats.rigfile import RIG_FILE
 from mbrig.formats.run import SPLIT_FILE
 from mbrig.formats.session import SessionFolder
-from mbrig.sim.rig import SimRigConfig, open_sim_rig
+from mbrig.sim.virtual_rig import SimRigConfig, open_sim_rig
 from mbrig.tools.demo_report import write_report
 from mbrig.tools.depth_experiment import (
     MODELS_ALL,

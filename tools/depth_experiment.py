@@ -32,7 +32,7 @@ from mbrig.train import eval_report
 from mbrig.train.config import ModelConfig
 from mbrig.train.evaluate import METRIC_HEADERS
 from mbrig.train.predict import load_model
-from mbrig.train.rig_heads import config_for_data
+from mbrig.train.config_for_data import config_for_data
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
 from mbrig.train.run_options import TrainOptions
 from mbrig.train.trainer import train

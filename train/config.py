@@ -160,7 +160,7 @@ class ModelConfig(DictConfig):
     max_disp_wide: the wide-pair heads' range (decoders 2 and 3, and single with pair wide).
     wide_disp_at_1m: ``fx_px * B_wide / width_px`` (B in m): the wide pair's disparity (fraction of
         width) of a point 1 m away; the supervised kind's target is ``wide_disp_at_1m / depth_m``.
-        Set from the rig by :func:`mbrig.train.rig_heads.config_for_data` for that kind; 0 = unset.
+        Set from the rig by :func:`mbrig.train.config_for_data.config_for_data` for that kind; 0 = unset.
     """
 
     CONFIG_NAME: ClassVar[str] = "model config"

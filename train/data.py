@@ -190,7 +190,7 @@ def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigIn
             if abs(other.ratio - ratios[0].ratio) > tolerance * max(other.ratio, ratios[0].ratio):  # type: ignore[operator]
                 raise DatasetError(f"sets disagree on the baseline ratio ({ratios[0].ratio:g} vs {other.ratio:g}, "
                                    f"{ratios[0].source}); train sets of one ratio together")
-        return infos[0] if infos else RigInfo(None, None, None, "none")
+        return infos[0] if infos else RigInfo.of()
     ref = known[0]
     for other in known[1:]:
         for a, b in zip(ref.baselines_mm, other.baselines_mm):
@@ -206,7 +206,7 @@ def combine_rig_info(infos: Sequence[RigInfo], tolerance: float = 0.02) -> RigIn
                 f"sessions disagree on the rectified focal length: fx/width {f0:.4f} ({scaled[0][0].source}) vs "
                 f"{f:.4f} ({other.source}); train sessions of one rig configuration together")
     first_k = next((i for i in infos if i.focal_px is not None), ref)
-    return RigInfo(ref.baselines_mm, first_k.K_rect, first_k.rect_size, ref.source, first_k.fx_px)
+    return RigInfo.of(ref.baselines_mm, first_k.K_rect, first_k.rect_size, ref.source, first_k.fx_px)
 
 
 # ----------------------------------------------------------------------------------- splits

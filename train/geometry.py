@@ -153,23 +153,53 @@ class RigGeometry:
 
 @dataclass(frozen=True)
 class RigInfo:
-    """What the rig tells training, evaluation and prediction (from :func:`parse_rig`).
+    """Training's view of a :class:`~mbrig.formats.rigfile.Rig` (from :func:`rig_info_from_rig`):
+    ``rig``, the parts of the rig that training, evaluation and prediction read, and where its
+    baselines came from.
 
-    baselines_mm: (small, wide) = (R1, R2) baselines in mm, or None when unknown;
-    K_rect: 3x3 rectified intrinsics (px, at ``rect_size``) or None; rect_size: (w, h) px or None;
-    source: where the baselines came from ("rig.json", "session.json plan", "none");
-    fx_px: the focal length (px, at ``rect_size``) when only that is known (a checkpoint's
-    ``focal_px`` without ``K_rect``); ignored when ``K_rect`` is given.
-    ratio: the baseline ratio (wide / small) where the baselines in mm are unknown (an imported
-    set's steps, :mod:`mbrig.formats.import_record`); ignored when ``baselines_mm`` is given.
+    ``rig`` holds ``baselines_mm`` (R1, R2) in mm (checked: R1 small, R2 wide) or None when
+    unknown, ``K_rect`` (3x3 px at ``rect_size``) or None, ``rect_size`` (w, h) px or None, and
+    ``focal_px`` (px at ``rect_size``) where only that is known (a checkpoint's ``focal_px``
+    without ``K_rect``; ignored when ``K_rect`` is given). ``source``: where the baselines came
+    from ("rig.json", "session.json plan", "none", an imported set's steps). ``ratio``: the
+    baseline ratio (wide / small) where the baselines in mm are unknown (an imported set's steps,
+    :mod:`mbrig.formats.import_record`); ignored when the baselines are known.
     """
 
-    baselines_mm: tuple[float, float] | None
-    K_rect: tuple[tuple[float, float, float], ...] | None
-    rect_size: tuple[int, int] | None
-    source: str
-    fx_px: float | None = None
+    rig: Rig
+    source: str = "none"
     ratio: float | None = None
+
+    @classmethod
+    def of(cls, baselines_mm: Sequence[float] | None = None, K_rect: Any = None, rect_size: Sequence[int] | None = None,
+           source: str = "none", fx_px: float | None = None, ratio: float | None = None) -> RigInfo:
+        """The view of a rig holding just these parts (``K_rect`` 3x3 px, ``rect_size`` (w, h) px)."""
+        K = None if K_rect is None else np.asarray(K_rect, dtype=np.float64).reshape(3, 3).tolist()
+        rig = Rig(baselines_mm=None if baselines_mm is None else [float(b) for b in baselines_mm], K_rect=K,
+                  rect_size=None if rect_size is None else (int(rect_size[0]), int(rect_size[1])),
+                  focal_px=None if fx_px is None or K is not None else float(fx_px))
+        return cls(rig, source, ratio)
+
+    @property
+    def baselines_mm(self) -> tuple[float, float] | None:
+        """(small, wide) = (R1, R2) baselines in mm, or None."""
+        b = self.rig.baselines_mm
+        return None if b is None else (float(b[0]), float(b[1]))
+
+    @property
+    def K_rect(self) -> tuple[tuple[float, float, float], ...] | None:
+        """The rectified intrinsics (3x3 px, at ``rect_size``) as nested tuples, or None."""
+        K = self.rig.K_rect
+        return None if K is None else tuple(tuple(float(x) for x in row) for row in K)
+
+    @property
+    def rect_size(self) -> tuple[int, int] | None:
+        return self.rig.rect_size
+
+    @property
+    def fx_px(self) -> float | None:
+        """The focal length known without ``K_rect`` (a checkpoint's ``focal_px``), or None."""
+        return self.rig.focal_px
 
     @property
     def baseline_ratio(self) -> float | None:
@@ -181,7 +211,7 @@ class RigInfo:
     @property
     def focal_px(self) -> float | None:
         """fx of K_rect at ``rect_size`` (else ``fx_px``), or None."""
-        return float(self.K_rect[0][0]) if self.K_rect is not None else self.fx_px
+        return float(self.rig.K_rect[0][0]) if self.rig.K_rect is not None else self.fx_px
 
     def geometry(self, source: str = RIG_FILE, width_hint: int | None = None) -> RigGeometry | None:
         """The :class:`RigGeometry` (focal length at ``rect_size``'s width, else at ``width_hint``),
@@ -305,7 +335,7 @@ def rig_info_from_rig(rig: Rig, session: Mapping[str, Any] | None = None, source
                 log.warning("%s has no measured baselines_mm: using the commanded positions of session.json, "
                             "%g and %g mm (run `mbrig calibrate stage` for measured ones)", source, *baselines)
     fx = float(rig.focal_px) if K is None and rig.focal_px is not None else None
-    return RigInfo(baselines, K, size, origin, fx)
+    return RigInfo.of(baselines, K, size, origin, fx)
 
 
 def parse_rig(rig: Mapping[str, Any] | None, session: Mapping[str, Any] | None = None,

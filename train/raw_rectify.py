@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from mbrig.calibrate.errors import CalibrationError
-from mbrig.calibrate.rectify import rectification_from_rig, view_maps
+from mbrig.calibrate.rectify import require_rectification, view_maps
 from mbrig.formats.errors import RigFileError
 from mbrig.formats.rigfile import RIG_FILE, Rig, load_rig, rig_from_dict
 from mbrig.formats.session import SessionFolder
@@ -70,10 +70,10 @@ class RawImageRectifier:
         src = Path(self.source)
         session = src.parent if src.name == RIG_FILE and SessionFolder(src.parent).exists() else None
         try:
-            rect = rectification_from_rig(rig, rig_path=src if src.is_file() else None, session=session)
+            require_rectification(rig, rig_path=src if src.is_file() else None, session=session)
         except CalibrationError as exc:
             raise DatasetError(str(exc)) from None
-        m1, m2 = view_maps(rect, 0, fixed_point=True)
+        m1, m2 = view_maps(rig, 0, fixed_point=True)
         return m1, m2, False  # view_maps mirrors already
 
     def _own_maps(self, rig: Rig) -> tuple[np.ndarray, np.ndarray, bool]:

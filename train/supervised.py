@@ -6,7 +6,7 @@ images seen, but trained on the renderer's exact depth instead of the photometri
 
 Target: the wide pair's disparity as a fraction of width, ``t = wide_disp_at_1m / Z`` with
 ``wide_disp_at_1m = fx_px * B_wide / width_px`` (:attr:`mbrig.train.config.ModelConfig.wide_disp_at_1m`,
-set from the rig by :func:`mbrig.train.rig_heads.config_for_data`) and Z the depth in m
+set from the rig by :func:`mbrig.train.config_for_data.config_for_data`) and Z the depth in m
 (``batch["depth"]``, 0 = invalid). Loss, summed over the scales like the photometric ones, each
 scale's left disparity upsampled bilinearly to the depth map's resolution first (so every scale
 is compared with the same exact target)::

@@ -49,11 +49,11 @@ from mbrig.formats.session import SessionFolder
 from mbrig.imagesize import ImageSize
 from mbrig.train import data as D
 from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
+from mbrig.train.config_for_data import rig_meta_for_checkpoint
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
 from mbrig.train.fast_train import training_loss
 from mbrig.train.losses import compute_loss
-from mbrig.train.rig_heads import rig_meta_for_checkpoint
 from mbrig.train.run_folder import (
     RUN_FILES,
     check_last_is_the_runs,

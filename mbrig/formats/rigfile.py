@@ -80,6 +80,13 @@ class Rig:
     focal_px: float | None = None
     version: int = RIG_VERSION
 
+    @classmethod
+    def from_camera(cls, K: Any, dist: Any, size: tuple[int, int], model: str = "standard") -> Rig:
+        """A rig of a camera alone: ``K`` (3, 3) px, ``dist`` (OpenCV order), ``size`` (w, h) px; no stage, no
+        rectification yet (:func:`mbrig.calibrate.rectify.compute_rectification` adds one)."""
+        return cls(size=(int(size[0]), int(size[1])), K=np.asarray(K, dtype=np.float64).reshape(3, 3).tolist(),
+                   dist=np.asarray(dist, dtype=np.float64).reshape(-1).tolist(), model=model)
+
     @property
     def K_array(self) -> np.ndarray:
         return np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -89,6 +96,43 @@ class Rig:
         return np.asarray(self.dist, dtype=np.float64).reshape(-1)
 
     @property
+    def R_rect_array(self) -> np.ndarray:
+        """``R_rect`` (3, 3) float64: camera frame of L to the rectified frame."""
+        return np.asarray(self.R_rect, dtype=np.float64).reshape(3, 3)
+
+    @property
+    def K_rect_array(self) -> np.ndarray:
+        """``K_rect`` (3, 3) float64, px at ``rect_size``, of the written (possibly mirrored) images."""
+        return np.asarray(self.K_rect, dtype=np.float64).reshape(3, 3)
+
+    @property
+    def K_rect_unmirrored(self) -> np.ndarray:
+        """``K_rect`` (3, 3) before the left-right flip (what OpenCV's maps take): the same unless ``mirrored``."""
+        K = self.K_rect_array
+        if self.mirrored:
+            K[0, 2] = self.rect_size[0] - 1 - K[0, 2]
+        return K
+
+    @property
+    def n_views(self) -> int:
+        """The views of the capture plan (L first): one per ``view_rotations``, else per camera centre, else per
+        baseline plus L."""
+        for views in (self.view_rotations, self.camera_centres_mm):
+            if views:
+                return len(views)
+        return len(self.baselines_mm) + 1 if self.baselines_mm else 0
+
+    def view_rotation(self, i: int) -> np.ndarray:
+        """R_i (3, 3) float64: camera i relative to L (X_i = R_i (X_L - C_i)); the identity where the rig has none."""
+        if not self.view_rotations:
+            return np.eye(3)
+        return np.asarray(self.view_rotations[i], dtype=np.float64).reshape(3, 3)
+
+    def view_rotation_rect(self, i: int) -> np.ndarray:
+        """The rotation OpenCV's rectification maps take for view i: ``R_rect @ R_i.T`` (3, 3)."""
+        return self.R_rect_array @ self.view_rotation(i).T
+
+    @property
     def has_stage(self) -> bool:
         return self.stage_axis is not None and self.baselines_mm is not None
 
@@ -96,7 +140,7 @@ class Rig:
     def has_rectification(self) -> bool:
         return self.R_rect is not None and self.K_rect is not None and self.rect_size is not None
 
-    def with_(self, **changes: Any) -> "Rig":
+    def with_(self, **changes: Any) -> Rig:
         return replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:

@@ -37,6 +37,7 @@ import numpy as np
 
 from mbrig.errors import UsageError
 from mbrig.formats.board import BoardSpec
+from mbrig.formats.rigfile import Rig
 
 __all__ = [
     "SceneError",
@@ -111,7 +112,7 @@ class CameraModel:
                 raise SceneError(f"camera {name} must be finite")
 
     @classmethod
-    def from_hfov(cls, width: int = 1280, height: int = 720, hfov_deg: float = 60.0, **dist: float) -> "CameraModel":
+    def from_hfov(cls, width: int = 1280, height: int = 720, hfov_deg: float = 60.0, **dist: float) -> CameraModel:
         """Square pixels, principal point at the centre, focal length from the horizontal FOV;
         no distortion unless given (``k1=..., k2=...``)."""
         dist = {"k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0, **dist}
@@ -130,6 +131,11 @@ class CameraModel:
         """OpenCV distortion vector (k1, k2, p1, p2, k3), float64."""
         return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
 
+    def to_rig(self) -> Rig:
+        """This camera as a :class:`~mbrig.formats.rigfile.Rig` of the camera alone (``K``, ``dist``, ``size``): the
+        truth that `mbrig calibrate intrinsics` recovers from the virtual camera's board views."""
+        return Rig.from_camera(self.K, self.dist, (int(self.width), int(self.height)))
+
     @property
     def has_distortion(self) -> bool:
         return any(v != 0.0 for v in (self.k1, self.k2, self.p1, self.p2, self.k3))
@@ -138,7 +144,7 @@ class CameraModel:
     def hfov_deg(self) -> float:
         return math.degrees(2.0 * math.atan((self.width / 2.0) / self.fx))
 
-    def scaled(self, width: int, height: int) -> "CameraModel":
+    def scaled(self, width: int, height: int) -> CameraModel:
         """The same lens at another resolution (intrinsics scaled, pixel-centre convention)."""
         sx, sy = width / self.width, height / self.height
         return replace(
@@ -151,7 +157,7 @@ class CameraModel:
             cy=(self.cy + 0.5) * sy - 0.5,
         )
 
-    def undistorted(self) -> "CameraModel":
+    def undistorted(self) -> CameraModel:
         return replace(self, k1=0.0, k2=0.0, p1=0.0, p2=0.0, k3=0.0)
 
 
@@ -376,7 +382,7 @@ class Realism:
             raise SceneError("realism noise levels must be >= 0")
 
     @classmethod
-    def clean(cls, supersampling: int = 2) -> "Realism":
+    def clean(cls, supersampling: int = 2) -> Realism:
         """No noise, vignetting or JPEG: for geometry checks."""
         return cls(supersampling=supersampling, noise=False, vignetting=0.0, jpeg_quality=None)
 
@@ -402,18 +408,18 @@ class Scene:
             raise SceneError(f"backdrop_depth_m must be positive and finite, got {self.backdrop_depth_m}")
 
     # --- variants -------------------------------------------------------------------------
-    def with_ideal_mount(self) -> "Scene":
+    def with_ideal_mount(self) -> Scene:
         """No mount rotation and no lens distortion: triplets come out rectified."""
         return replace(self, mount=replace(self.mount, rotation_rvec=(0.0, 0.0, 0.0)), camera=self.camera.undistorted())
 
-    def with_resolution(self, width: int, height: int) -> "Scene":
+    def with_resolution(self, width: int, height: int) -> Scene:
         """The same scene seen at another resolution (intrinsics scaled)."""
         return replace(self, camera=self.camera.scaled(width, height))
 
-    def with_realism(self, **changes: Any) -> "Scene":
+    def with_realism(self, **changes: Any) -> Scene:
         return replace(self, realism=replace(self.realism, **changes))
 
-    def with_objects(self, objects: tuple[SceneObject, ...] | list[SceneObject]) -> "Scene":
+    def with_objects(self, objects: tuple[SceneObject, ...] | list[SceneObject]) -> Scene:
         return replace(self, objects=tuple(objects))
 
     # --- geometry ------------------------------------------------------------------------

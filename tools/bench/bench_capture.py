@@ -33,7 +33,7 @@ from mbrig.capture.plan import CapturePlan
 from mbrig.capture.session_run import open_scene_session
 from mbrig.errors import UsageError
 from mbrig.formats.session import SessionFolder
-from mbrig.sim.rig import SimRigConfig, open_sim_rig
+from mbrig.sim.virtual_rig import SimRigConfig, open_sim_rig
 from mbrig.sim.zaber.motion import move_time_s
 
 __all__ = ["HELP", "DESCRIPTION", "EPILOG", "register", "run"]

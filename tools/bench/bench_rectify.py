@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mbrig.calibrate.board_views import TrueCamera, noise_texture
+from mbrig.calibrate.board_views import default_camera, noise_texture
 from mbrig.calibrate.rectify import compute_rectification
 from mbrig.calibrate.rectify_session import Rectifier, rectify_session, scene_jobs
 from mbrig.errors import UsageError
@@ -40,7 +40,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 
 def _make_session(root: Path, n: int, size: tuple[int, int]):
-    cam = TrueCamera.default(size)
+    cam = default_camera(size)
     rng = np.random.default_rng(0)
     base = noise_texture(rng, (size[0] + 64, size[1]))
     for s in range(n):
@@ -51,7 +51,7 @@ def _make_session(root: Path, n: int, size: tuple[int, int]):
             cv2.imwrite(str(d / f"pos{k}.png"), img)
     axis = np.array([0.999, 0.02, 0.03])
     centres = [p * axis for p in (0.0, 2.0, 10.0)]
-    return compute_rectification(cam.K, cam.dist, size, centres)
+    return compute_rectification(cam, centres)
 
 
 def _bare_loop(jobs, maps, out_root: Path) -> None:

@@ -19,7 +19,7 @@ from mbrig.train.config import LossConfig
 torch.set_num_threads(1)
 from mbrig.train.config import ModelConfig
 from mbrig.train.recipe import Recipe
-from mbrig.train.rig_heads import config_for_data
+from mbrig.train.config_for_data import config_for_data
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig
 from mbrig.train.run_options import TrainOptions
 from mbrig.train.trainer import train

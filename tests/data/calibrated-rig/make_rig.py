@@ -4,12 +4,12 @@ from pathlib import Path
 import numpy as np
 from mbrig.formats.board import BoardSpec, save_board_spec
 from mbrig.calibrate.pipeline import run_intrinsics, run_rectify, run_stage
-from mbrig.calibrate.board_views import StageTruth, SyntheticSession, TrueCamera, write_synthetic_session
+from mbrig.calibrate.board_views import StageTruth, SyntheticSession, default_camera, write_synthetic_session
 from mbrig.formats.session import SessionFolder
 
 t0 = time.time()
 BOARD = BoardSpec()
-CAM = TrueCamera.default((640, 480))
+CAM = default_camera((640, 480))
 AXIS = np.array([0.9990, 0.012, 0.043]) / np.linalg.norm([0.9990, 0.012, 0.043])
 folder = Path(sys.argv[1])
 if folder.exists():
