@@ -7,8 +7,9 @@ import shutil
 
 import numpy as np
 import pytest
+from synthetic_session import StageTruth, SyntheticSession, write_synthetic_session
 
-from mbrig.calibrate.board_views import StageTruth, SyntheticSession, default_camera, write_synthetic_session
+from mbrig.calibrate.board_views import default_camera
 from mbrig.calibrate.errors import CalibrationError
 from mbrig.calibrate.pipeline import run_check, run_intrinsics, run_rectify, run_stage
 from mbrig.formats.board import BoardSpec, save_board_spec

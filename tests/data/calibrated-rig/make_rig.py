@@ -4,7 +4,10 @@ from pathlib import Path
 import numpy as np
 from mbrig.formats.board import BoardSpec, save_board_spec
 from mbrig.calibrate.pipeline import run_intrinsics, run_rectify, run_stage
-from mbrig.calibrate.board_views import StageTruth, SyntheticSession, default_camera, write_synthetic_session
+from mbrig.calibrate.board_views import default_camera
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # tests/: the synthetic session
+from synthetic_session import StageTruth, SyntheticSession, write_synthetic_session  # noqa: E402
 from mbrig.formats.session import SessionFolder
 
 t0 = time.time()
