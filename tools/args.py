@@ -15,21 +15,16 @@ import argparse
 import logging
 import math
 import sys
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from tqdm import tqdm
 
 from mbrig.capture.camera import CameraSettings
 from mbrig.capture.opencv_camera import default_fourcc
 from mbrig.capture.rig_toml import RigToml, load_rig_toml, parse_soft_limits
-from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
+from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile, profile_by_name
 from mbrig.errors import UsageError
 from mbrig.imagesize import ImageSize
-
-if TYPE_CHECKING:
-    from mbrig.capture.camera import CameraSettings
-    from mbrig.capture.rig_toml import RigToml
-    from mbrig.capture.zaber_profile import StageProfile
 
 __all__ = [
     "add_port",
@@ -129,20 +124,20 @@ def add_workers(p: Any, help: str = "threads (default: all cores)") -> None:
     p.add_argument("--workers", type=int, default=None, help=help)
 
 
-def rig_config(args: argparse.Namespace) -> "RigToml":
+def rig_config(args: argparse.Namespace) -> RigToml:
     """The ``--rig-config`` file's settings (empty without the flag)."""
 
     path = getattr(args, "rig_config", None)
     return load_rig_toml(path) if path else RigToml()
 
 
-def soft_limits(args: argparse.Namespace, cfg: "RigToml") -> tuple[float, float] | None:
+def soft_limits(args: argparse.Namespace, cfg: RigToml) -> tuple[float, float] | None:
     """``--soft-limits``, else the rig config's, else none."""
 
     return parse_soft_limits(getattr(args, "soft_limits", None)) or cfg.soft_limits_mm
 
 
-def microstep_mm(args: argparse.Namespace, cfg: "RigToml") -> float | None:
+def microstep_mm(args: argparse.Namespace, cfg: RigToml) -> float | None:
     """``--microstep-mm``, else the rig config's, else None (the profile's); it must be > 0."""
     value = args.microstep_mm if args.microstep_mm is not None else cfg.microstep_mm
     if value is not None and not value > 0:
@@ -150,7 +145,7 @@ def microstep_mm(args: argparse.Namespace, cfg: "RigToml") -> float | None:
     return value
 
 
-def stage_profile(args: argparse.Namespace, cfg: "RigToml") -> "StageProfile | None":
+def stage_profile(args: argparse.Namespace, cfg: RigToml) -> StageProfile | None:
     """The profile named by ``--profile`` and/or ``--microstep-mm`` (or the rig config's microstep);
     None: the driver picks it from the device ID (and refuses an unknown one)."""
 
@@ -161,7 +156,8 @@ def stage_profile(args: argparse.Namespace, cfg: "RigToml") -> "StageProfile | N
     except KeyError as exc:
         raise UsageError(f"--profile: {exc.args[0]}") from None
     if ustep is not None:
-        profile = (profile or A_LSQ600D).with_microstep(ustep)
+        source = "--microstep-mm" if getattr(args, "microstep_mm", None) is not None else f"rig config {cfg.source}"
+        profile = (profile or A_LSQ600D).with_microstep(ustep, source=source)
     return profile
 
 
@@ -173,7 +169,7 @@ def approach_mm(args: argparse.Namespace) -> float | None:
     return value
 
 
-def camera_settings(args: argparse.Namespace, *, sim: bool) -> "CameraSettings":
+def camera_settings(args: argparse.Namespace, *, sim: bool) -> CameraSettings:
     """The options of :func:`add_camera_options` as settings; the default size is 640x480 on
     the virtual rig (``sim``) and 1280x720 on the real one."""
 

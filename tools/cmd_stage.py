@@ -7,22 +7,16 @@ import re
 import signal
 import sys
 import threading
-from typing import TYPE_CHECKING
 
 from mbrig.capture import zaber_flags as zf
 from mbrig.capture.zaber import ZaberStage
 from mbrig.capture.zaber_config import LinkConfig, ZaberConfig
 from mbrig.capture.zaber_motion import fmt_mm
 from mbrig.capture.zaber_nvstate import restore_on_port
-from mbrig.capture.zaber_profile import A_LSQ600D, profile_by_name
+from mbrig.capture.zaber_profile import A_LSQ600D, StageProfile
 from mbrig.errors import UsageError
 from mbrig.sim.zaber.simulator import FaultConfig, SimDeviceConfig, ZaberSimulator
 from mbrig.tools import args as args_mod
-
-if TYPE_CHECKING:
-    from mbrig.capture.zaber import ZaberStage
-    from mbrig.capture.zaber_profile import StageProfile
-    from mbrig.sim.zaber.simulator import ZaberSimulator
 
 __all__ = ["DESCRIPTION", "EPILOG", "register", "run"]
 
@@ -64,10 +58,7 @@ def _add_port_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-unhomed", action="store_true", help="allow moves before homing (careful)")
     args_mod.add_stage_config(p, rig_config_help="rig config (TOML/JSON) with [stage] microstep_mm and "
                                                  "soft_limits_mm; the flags above override it")
-    p.add_argument("--profile", help="stage profile (A-LSQ600D): use it even if the device ID does not match")
-    p.add_argument("--approach-mm", type=float, default=None,
-                   help="one-sided approach: overshoot by this much, then come back down (default: the profile's; "
-                        "0: straight to the target)")
+    args_mod.add_stage_profile(p)
     p.add_argument("--reply-timeout", type=float, default=0.5, help="seconds to wait for a reply (default 0.5)")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="the simulator's time scale, to shorten move timeouts (default 1)")
@@ -159,26 +150,17 @@ def _restore_settings(args: argparse.Namespace) -> int:
     return 0
 
 
-def _profile(args: argparse.Namespace) -> "StageProfile | None":
-    """The profile named by --profile and/or --microstep-mm (None: from the device ID)."""
+def _profile(args: argparse.Namespace) -> StageProfile | None:
+    """The profile named by --profile and/or --microstep-mm (None: from the device ID), after the
+    checks of the stage flags."""
 
     for flag, value in (("--reply-timeout", args.reply_timeout), ("--time-scale", args.time_scale)):
         args_mod.require_positive(flag, value)
-    if args.approach_mm is not None and not 0 <= args.approach_mm <= 50:
-        raise UsageError(f"--approach-mm {args.approach_mm:g}: give 0..50 mm (0: straight to the target)")
-    cfg = args_mod.rig_config(args)
-    microstep_mm = args_mod.microstep_mm(args, cfg)
-    try:
-        profile = profile_by_name(args.profile) if args.profile else None
-    except KeyError as exc:
-        raise UsageError(f"--profile: {exc.args[0]}") from exc
-    if microstep_mm is not None:
-        source = "--microstep-mm" if args.microstep_mm is not None else f"rig config {cfg.source}"
-        profile = (profile or A_LSQ600D).with_microstep(microstep_mm, source=source)
-    return profile
+    args_mod.approach_mm(args)
+    return args_mod.stage_profile(args, args_mod.rig_config(args))
 
 
-def _act(stage: "ZaberStage", args: argparse.Namespace) -> None:
+def _act(stage: ZaberStage, args: argparse.Namespace) -> None:
     action = args.stage_action
     if action == "info":
         _info(stage, args)
@@ -210,7 +192,7 @@ def _act(stage: "ZaberStage", args: argparse.Namespace) -> None:
             print("no warning flags")
 
 
-def _info(stage: "ZaberStage", args: argparse.Namespace) -> None:
+def _info(stage: ZaberStage, args: argparse.Namespace) -> None:
     ident, lim = stage.identity, stage.limits
     print(f"port        {args.port}")
     print(f"device      {ident.name}: device id {ident.device_id} (`{ident.extra.get('id_setting', '?')}`)   "
@@ -291,7 +273,7 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _read_faults(sim: "ZaberSimulator", persistent: bool) -> None:
+def _read_faults(sim: ZaberSimulator, persistent: bool) -> None:
     """Arm the faults named on stdin while the simulator runs (until end of input)."""
     for line in sys.stdin:
         for name in line.replace(",", " ").split():
