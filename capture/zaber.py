@@ -71,7 +71,7 @@ class ZaberStage:
 
     def __init__(self, url: str, config: ZaberConfig = ZaberConfig(), *, time_scale: float = 1.0) -> None:
         if not time_scale > 0:
-            raise UsageError("reply_timeout_s and time_scale must be > 0, retries >= 0")
+            raise UsageError(f"time_scale {time_scale!r} must be > 0")
         self.url = url
         self.config = config
         self.profile_explicit = config.profile is not None

@@ -27,13 +27,24 @@ __all__ = ["LinkConfig", "ZaberConfig"]
 class LinkConfig:
     """The serial line to one Zaber device: its address on the daisy chain (1-99), the seconds
     to wait for each reply, the resends of an idempotent query after a reply timeout, the baud
-    rate. Checked by the :class:`ZaberConfig` that holds it (``mbrig stage restore-settings``
-    opens a bare line with one)."""
+    rate. Checked here, so a line opened from Python (:class:`~mbrig.capture.zaber_link.ZaberLink`,
+    ``restore_on_port``) is checked as the stage's is."""
 
     device: int = 1
     reply_timeout_s: float = 0.5
     retries: int = 2
     baudrate: int = 115200
+
+    def __post_init__(self) -> None:
+        if isinstance(self.device, bool) or not isinstance(self.device, int) or not 1 <= self.device <= 99:
+            raise UsageError(f"stage device address {self.device!r} must be 1-99")
+        if not (isinstance(self.reply_timeout_s, (int, float)) and math.isfinite(self.reply_timeout_s)
+                and self.reply_timeout_s > 0):
+            raise UsageError(f"stage reply timeout {self.reply_timeout_s!r} s must be a finite number > 0")
+        if isinstance(self.retries, bool) or not isinstance(self.retries, int) or self.retries < 0:
+            raise UsageError(f"stage retries {self.retries!r} must be a whole number >= 0")
+        if isinstance(self.baudrate, bool) or not isinstance(self.baudrate, int) or self.baudrate <= 0:
+            raise UsageError(f"stage baud rate {self.baudrate!r} must be a whole number > 0")
 
 
 @dataclass(frozen=True)
@@ -61,12 +72,8 @@ class ZaberConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
 
     def __post_init__(self) -> None:
-        if not 1 <= self.link.device <= 99:
-            raise UsageError(f"stage device address {self.link.device} must be 1-99")
         if not 1 <= self.axis <= 9:
             raise UsageError(f"stage axis {self.axis} must be 1-9")
-        if not self.link.reply_timeout_s > 0 or self.link.retries < 0:
-            raise UsageError("reply_timeout_s and time_scale must be > 0, retries >= 0")
         if self.approach_mm is not None and not (math.isfinite(self.approach_mm) and 0 <= self.approach_mm <= 50):
             raise UsageError(f"approach overshoot {self.approach_mm!r} mm must be 0..50 mm")
         if self.soft_limits_mm is not None:

@@ -355,3 +355,21 @@ def test_faults_armed_at_start_fire_once():
             assert abs(sim.true_position_mm() - 50.0) <= USTEP
     with pytest.raises(ValueError):
         FaultConfig(armed=("meteor",))
+
+
+@pytest.mark.parametrize("field, value, says", [
+    ("device", 0, "device address 0 must be 1-99"), ("device", 100, "must be 1-99"), ("device", 1.5, "must be 1-99"),
+    ("reply_timeout_s", 0.0, "reply timeout 0.0 s"), ("reply_timeout_s", float("nan"), "reply timeout nan s"),
+    ("reply_timeout_s", "0.5", "reply timeout '0.5' s"), ("retries", -1, "retries -1"), ("retries", 1.0, "retries 1.0"),
+    ("baudrate", 0, "baud rate 0"),
+])
+def test_a_bad_line_setting_is_refused_from_python_too(field, value, says):
+    """LinkConfig checks itself, so a ZaberLink or restore_on_port (which take one) called from Python refuses what
+    the CLI refuses."""
+    from mbrig.errors import UsageError
+
+    with pytest.raises(UsageError, match=says.replace(".", r"\.").replace("(", r"\(")):
+        LinkConfig(**{field: value})
+    assert LinkConfig(device=99, reply_timeout_s=2, retries=0).device == 99  # the edges are allowed
+    with pytest.raises(UsageError, match="time_scale 0"):
+        ZaberStage("/nonexistent/port", ZaberConfig(), time_scale=0)
