@@ -364,3 +364,4 @@ def test_the_sweep_covers_more_than_the_issue_s_164_cases():
 
     names = [c[0] for c in FIRST] + [c[0] for c in CASES]
     assert len(set(names)) == len(names) and len(names) >= 164
+

@@ -243,6 +243,22 @@ def test_focal_length_is_taken_at_the_evaluation_resolution(layered, tmp_path):
     assert one.metrics["abs_rel"] == pytest.approx(want["abs_rel"], rel=1e-6)
 
 
+def test_focal_length_and_baselines_given_replace_the_rigs(layered):
+    """EvalConfig's fx_px / baselines_mm (``mbrig eval --focal-px --baselines-mm``) are what converts the disparity:
+    z = fx * B_wide / (d * W), by hand for a constant disparity 0.05 (the rig's: 0.9 W and 10 mm, z = 0.18 m)."""
+    ranges = (DepthRange(0.05, 2.0),)
+    model = [_constant(0.05, "multi", "wide", "m")]
+    s0 = select_scenes([layered], split="all")[:1]
+    gt = cv2.imread(str(s0[0].depth), cv2.IMREAD_UNCHANGED).astype(np.float64) / 1000.0
+    m = (gt >= 0.05) & (gt <= 2.0)
+    for cfg, z in ((EvalConfig(ranges=ranges, figure_scenes=0), 0.18),
+                   (EvalConfig(ranges=ranges, figure_scenes=0, fx_px=0.45 * W), 0.09),
+                   (EvalConfig(ranges=ranges, figure_scenes=0, baselines_mm=(4.0, 20.0)), 0.36),
+                   (EvalConfig(ranges=ranges, figure_scenes=0, fx_px=0.45 * W, baselines_mm=(4.0, 20.0)), 0.18)):
+        row = evaluate_models(model, s0, cfg).rows[0]
+        assert row.metrics["abs_rel"] == pytest.approx(compute_depth_errors(gt[m], np.full(m.sum(), z))["abs_rel"], rel=1e-6)
+
+
 def test_runs_of_one_name_are_labelled_by_path(tmp_path):
     from mbrig.train.eval_report import evaluate_runs
 

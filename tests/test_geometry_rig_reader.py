@@ -129,3 +129,16 @@ def test_rig_reader_rules(tmp_path, caplog):
     (s / "rig.json").write_text(json.dumps({"K_rect": K}))
     with pytest.raises(DatasetError, match="session.json: unreadable"):
         read_rig_info(s)
+
+
+def test_focal_length_and_baseline_overrides_replace_the_rigs(calibrated_folder):
+    """`mbrig eval --focal-px F --baselines-mm S,W`: each override replaces the rig's figure and leaves the other."""
+    g = session_geometry(calibrated_folder)
+    both = session_geometry(calibrated_folder, fx_px=500.0, baselines_mm=(3.0, 12.0))
+    assert (both.fx_px, both.width_px, both.baselines_mm) == (500.0, g.width_px, (3.0, 12.0))
+    only_b = session_geometry(calibrated_folder, baselines_mm=(3.0, 12.0))
+    assert (only_b.fx_px, only_b.baselines_mm) == (g.fx_px, (3.0, 12.0))
+    only_f = session_geometry(calibrated_folder, fx_px=500.0)
+    assert (only_f.fx_px, only_f.baselines_mm) == (500.0, g.baselines_mm)
+    info = read_rig_info(calibrated_folder)
+    assert info.with_overrides().rig == info.rig and info.with_overrides(fx_px=500.0).K_rect is None

@@ -20,7 +20,7 @@ import io
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -179,11 +179,7 @@ def session_geometry(session: str | Path, width_hint: int | None = None,
     ``fx_px`` / ``baselines_mm`` override what the files say (``--focal-px``, ``--baselines-mm``).
     """
     session = Path(session)
-    info = read_rig_info(session)
-    if fx_px is not None:
-        info = replace(info, K_rect=None, fx_px=float(fx_px))
-    if baselines_mm is not None:
-        info = replace(info, baselines_mm=(float(baselines_mm[0]), float(baselines_mm[1])))
+    info = read_rig_info(session).with_overrides(fx_px, baselines_mm)
     if info.focal_px is None or (info.rect_size is None and width_hint is None):
         raise DatasetError(f"{session}/{RIG_FILE}: no K_rect (rectified focal length); run `mbrig calibrate` or pass --focal-px")
     geometry = info.geometry(f"{session}/{RIG_FILE}", width_hint)

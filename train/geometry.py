@@ -213,6 +213,16 @@ class RigInfo:
         """fx of K_rect at ``rect_size`` (else ``fx_px``), or None."""
         return float(self.rig.K_rect[0][0]) if self.rig.K_rect is not None else self.fx_px
 
+    def with_overrides(self, fx_px: float | None = None, baselines_mm: Sequence[float] | None = None) -> RigInfo:
+        """This view with the focal length (px at ``rect_size``; ``K_rect`` dropped) and/or the (small, wide)
+        baselines in mm given in place of the rig's (``--focal-px``, ``--baselines-mm``)."""
+        rig = self.rig
+        if fx_px is not None:
+            rig = replace(rig, K_rect=None, focal_px=float(fx_px))
+        if baselines_mm is not None:
+            rig = replace(rig, baselines_mm=[float(baselines_mm[0]), float(baselines_mm[1])])
+        return replace(self, rig=rig)
+
     def geometry(self, source: str = RIG_FILE, width_hint: int | None = None) -> RigGeometry | None:
         """The :class:`RigGeometry` (focal length at ``rect_size``'s width, else at ``width_hint``),
         or None when the focal length, the width or the baselines are unknown."""
