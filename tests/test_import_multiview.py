@@ -110,6 +110,12 @@ def test_a_short_training_and_eval_run_on_the_imported_set_in_disparity(venus, t
     assert "| Range | Method | Abs Rel |" in out and " px | run (multi, resnet18) |" in out
     assert "in disparity: the ground truth is disparity" in out and "f = " not in out
     assert "in disparity: px of L toward R2, no f*B" in (tmp_path / "E" / "eval.md").read_text()
+    for flags, named in ((["--focal-px", "500"], "--focal-px"), (["--baselines-mm", "2,10"], "--baselines-mm"),
+                         (["--baselines-mm", "2,10", "--focal-px", "500"], "--focal-px")):  # no f*B here: refused, not ignored
+        assert main(["eval", str(run), "--data", str(venus), "--out", str(tmp_path / "E2"), "--no-progress", *flags]) != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"mbrig: error: {named}: the ground truth is disparity"), err
+    assert not (tmp_path / "E2").exists()
 
 
 def test_a_disparity_set_evaluates_with_the_same_metrics_and_no_f_b(venus, tmp_path):

@@ -70,6 +70,7 @@ FIELD_FLAGS: dict[str, str] = {
     "batch_size": "--batch",
     "checkpoint_every_steps": "--checkpoint-every",
     "log_every_steps": "--log-every",
+    "fx_px": "--focal-px",
 }
 
 

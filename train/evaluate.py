@@ -317,7 +317,7 @@ def evaluate_models(models: Sequence[LoadedModel], scenes: Sequence[SceneRef], c
         it = progress(it)
     far_end = max(r.max_m for r in ranges)
     counts = np.zeros(2, np.int64)  # valid ground-truth pixels, those beyond every range
-    scorer = _disparity_scorer(scenes, ranges)
+    scorer = _disparity_scorer(scenes, ranges, config)
     for i, scene in it:
         if scorer is not None:
             image, gt, ratio = scorer.inputs(scene)
@@ -350,12 +350,18 @@ def evaluate_models(models: Sequence[LoadedModel], scenes: Sequence[SceneRef], c
                       _scene_rows(rec, models, references, median_scaling))
 
 
-def _disparity_scorer(scenes: Sequence[SceneRef], ranges: Sequence[DepthRange]) -> DisparityScorer | None:
-    """A scorer when the scenes' ground truth is disparity (ranges then in px), else None."""
+def _disparity_scorer(scenes: Sequence[SceneRef], ranges: Sequence[DepthRange], config: EvalConfig) -> DisparityScorer | None:
+    """A scorer when the scenes' ground truth is disparity (ranges then in px), else None. A focal
+    length or baselines given for a disparity set would do nothing there (no f * B is used), so they
+    are refused rather than ignored."""
     disparity = ground_truth_kind(scenes) == DISPARITY
     if any((r.unit == UNIT) != disparity for r in ranges):
         want = "disparity ranges in px (--ranges is read as px there)" if disparity else "depth ranges in m"
         raise DatasetError(f"the ground truth is {'disparity' if disparity else 'depth'}: give {want}", field="ranges")
+    given = [name for name in ("fx_px", "baselines_mm") if getattr(config, name) is not None]
+    if disparity and given:
+        raise DatasetError("the ground truth is disparity, scored with no focal length or baseline in mm: a focal "
+                           "length or baselines given would change nothing; leave them out", field=given[0])
     return DisparityScorer() if disparity else None
 
 
