@@ -81,6 +81,14 @@ def require_rectification(rig: Rig, rig_path: str | os.PathLike[str] | None = No
     return rig
 
 
+def _rectified(rig: Rig) -> Rig:
+    """``rig`` when it holds a camera and a rectification (what the maps need), else a CalibrationError."""
+    if not rig.has_rectification or rig.K is None or rig.dist is None:
+        raise CalibrationError("the rig has no camera or no rectification (R_rect, K_rect, rect_size): build it with "
+                               "compute_rectification or read a rig.json that `mbrig calibrate stage` wrote")
+    return rig
+
+
 def _no_stage_message(rig_path: str | os.PathLike[str] | None, session: str | os.PathLike[str] | None) -> str:
     """What to run when a rig file lacks the stage calibration, with the real paths."""
     name = os.fspath(rig_path) if rig_path is not None else "the rig file"
@@ -106,6 +114,7 @@ def view_maps(rig: Rig, i: int, fixed_point: bool = True) -> tuple[np.ndarray, n
     ``fixed_point`` gives CV_16SC2 tables (faster remap, 1/32 px interpolation steps).
     """
 
+    rig = _rectified(rig)
     m1, m2 = cv2.initUndistortRectifyMap(rig.K_array, rig.dist_array, rig.view_rotation_rect(i), rig.K_rect_unmirrored,
                                          tuple(rig.rect_size), cv2.CV_32FC1)
     if rig.mirrored:
@@ -126,7 +135,7 @@ def depth_factor_map(rig: Rig, i: int = 0) -> np.ndarray:
     A rectified pixel's ray d = K_rect^-1 [u, v, 1]; in the original camera it is R^T d, so
     Z_rect = Z_orig / (R^T d)_z with R = R_rect @ R_i.T.
     """
-    w, h = rig.rect_size
+    w, h = _rectified(rig).rect_size
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     if rig.mirrored:
         u = (w - 1) - u
@@ -140,6 +149,7 @@ def depth_factor_map(rig: Rig, i: int = 0) -> np.ndarray:
 def rectify_points(rig: Rig, i: int, pts_px: np.ndarray) -> np.ndarray:
     """Pixel points of original view i to rectified (written-image) pixels, (N, 2)."""
 
+    rig = _rectified(rig)
     pts = np.asarray(pts_px, np.float64).reshape(-1, 1, 2)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
     out = cv2.undistortPoints(pts, rig.K_array, rig.dist_array, None, rig.view_rotation_rect(i), rig.K_rect_unmirrored,

@@ -180,3 +180,10 @@ def test_rectified_images_shift_left_by_the_disparity(direction):
         expected = fx * PLAN[i] * 1e-3 / Z
         assert disp == pytest.approx(expected, abs=0.02), (i, disp, expected)
         assert abs(dy) < 0.02
+
+
+def test_maps_of_a_rig_without_rectification_are_one_clear_error():
+    with pytest.raises(CalibrationError, match="no camera or no rectification"):
+        view_maps(CAM, 0)  # a camera alone
+    with pytest.raises(CalibrationError, match="no camera or no rectification"):
+        rectify_points(CAM, 0, np.zeros((1, 2)))
