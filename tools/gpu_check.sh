@@ -45,7 +45,9 @@ part() {  # part NAME TIMEOUT_S COMMAND...
 if [ "$DRY" -eq 1 ]; then
   echo "cpu dry run: the parts run on the CPU at toy sizes (no GPU figures)" | tee -a "$OUT/status.txt"
   DEV=cpu NGPU=2 SIZE=128x128 DDP_WH="(128, 128)"
-  TRAIN=(--batch 2 --steps 1 --workers 0 --scenes 2 --source-size 128x256 --threads 2)
+  # ResNet-18 here, VGG on the GPU: the same script path, a quarter of the CPU time (VGG with --amp took
+  # 76 s alone and over this part's 200 s beside a benchmark's two training workers)
+  TRAIN=(--encoder resnet18 --batch 2 --steps 1 --workers 0 --scenes 2 --source-size 128x256 --threads 2)
   INFER=(--size 128x128 --train-size 128x128 --iters 1 --warmup 0 --threads 2)
   DDP=(--workers 0 --threads 1)
 else
@@ -55,7 +57,7 @@ else
     exit 2
   fi
   DEV=cuda SIZE=256x512 DDP_WH="(512, 256)"
-  TRAIN=(--batch 8 --steps 20 --workers 8)
+  TRAIN=(--encoder vgg --batch 8 --steps 20 --workers 8)
   INFER=(--iters 50 --warmup 5)
   DDP=(--workers 2)
 fi
@@ -82,7 +84,7 @@ PYEOF
 cat "$OUT/device.txt"
 
 part cuda_tests 120 "$PY" -m pytest -q -p no:cacheprovider -m cuda tests/test_cuda.py
-part bench_train 200 "$PY" -m mbrig bench train --device "$DEV" --models multi --encoder vgg --sizes "$SIZE" \
+part bench_train 200 "$PY" -m mbrig bench train --device "$DEV" --models multi --sizes "$SIZE" \
   "${TRAIN[@]}" --amp --channels-last
 part bench_infer 100 "$PY" -m mbrig bench infer --device "$DEV" --backends eager,channels_last,fast,torchscript \
   "${INFER[@]}"
