@@ -15,7 +15,7 @@ from mbrig.calibrate.rectify import compute_rectification
 from mbrig.fileio import sha256_file
 from mbrig.formats.board import BoardSpec, load_board_spec
 from mbrig.formats.errors import BoardSpecError, RigFileError, SessionFormatError
-from mbrig.formats.rigfile import Rig, load_rig, rig_from_dict, save_rig
+from mbrig.formats.rigfile import Rig, load_rig, rig_from_dict
 from mbrig.formats.session import SessionFolder
 from mbrig.tools.cli import main
 

@@ -1,5 +1,5 @@
 """Produce tests/data/calibrated-rig/{rig.json,session.json} by a real mbrig calibration of a rendered session."""
-import json, shutil, sys, time
+import shutil, sys, time
 from pathlib import Path
 import numpy as np
 from mbrig.formats.board import BoardSpec, save_board_spec
