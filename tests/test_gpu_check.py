@@ -66,3 +66,38 @@ def test_without_a_gpu_the_check_says_so_and_exits_2(tmp_path):
 def test_usage_without_an_out_dir():
     done = _run([], timeout=30)
     assert done.returncode != 0 and "usage: bash tools/gpu_check.sh [--cpu-dry-run] OUTDIR" in done.stderr
+
+
+PART = SCRIPT.parent / "gpu_check_part.sh"
+
+
+def _part(tmp_path: Path, command: str) -> tuple[subprocess.CompletedProcess[str], Path]:
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    script = f'OUT="{out}"; FAILED=0; source "{PART}"; part demo 20 bash -c \'{command}\'; echo "FAILED=$FAILED"'
+    return subprocess.run(["bash", "-c", script], capture_output=True, text=True, timeout=60), out
+
+
+def test_a_part_that_fails_says_so_with_its_last_lines(tmp_path):
+    done, out = _part(tmp_path, "echo first; echo the real reason; exit 3")
+    status = (out / "status.txt").read_text()
+    assert status.startswith("demo rc=3 seconds=") and "second try" not in status
+    assert "FAILED=1" in done.stdout and "the real reason" in done.stdout  # in CI's log, not only in demo.txt
+
+
+def test_a_port_clash_gets_one_more_try_and_says_so(tmp_path):
+    tries = tmp_path / "tries"
+    # fails with torchrun's port-clash message on the first try only
+    cmd = (f'echo x >> {tries}; [ $(wc -l < {tries}) -ge 2 ] && {{ echo ok; exit 0; }}; '
+           'echo "errno: 98 - Address already in use"; exit 1')
+    done, out = _part(tmp_path, cmd)
+    status = (out / "status.txt").read_text()
+    assert status.startswith("demo rc=0 ") and "second try: the first hit a port clash" in status, status
+    assert "FAILED=0" in done.stdout
+    assert "Address already in use" in (out / "demo.first-try.txt").read_text()
+    assert (out / "demo.txt").read_text().strip() == "ok"
+
+
+def test_a_part_that_clashes_twice_fails(tmp_path):
+    done, out = _part(tmp_path, 'echo "Address already in use"; exit 1')
+    assert "demo rc=1 " in (out / "status.txt").read_text() and "FAILED=1" in done.stdout

@@ -33,14 +33,8 @@ rm -f "$OUT/summary.txt"
 SITE_DIR="$(mktemp -d "${TMPDIR:-/tmp}/mbrig-gpu-check.XXXXXX")"
 trap 'rm -rf "$SITE_DIR"' EXIT
 
-part() {  # part NAME TIMEOUT_S COMMAND...
-  local name="$1" limit="$2"; shift 2
-  local t0=$(date +%s)
-  timeout "$limit" "$@" > "$OUT/$name.txt" 2>&1
-  local rc=$?
-  echo "$name rc=$rc seconds=$(( $(date +%s) - t0 ))" | tee -a "$OUT/status.txt"
-  [ "$rc" -eq 0 ] || FAILED=1
-}
+# part NAME TIMEOUT_S COMMAND...: runs one part into $OUT/NAME.txt, its status into $OUT/status.txt
+source tools/gpu_check_part.sh
 
 if [ "$DRY" -eq 1 ]; then
   echo "cpu dry run: the parts run on the CPU at toy sizes (no GPU figures)" | tee -a "$OUT/status.txt"
