@@ -1,4 +1,4 @@
-"""The CUDA path (AMP, channels-last, the fast training step and the fast inference graph on a GPU).
+"""The CUDA path (AMP, channels-last training steps and the fast inference graph on a GPU).
 
 Marked ``cuda``: skipped on a machine without a CUDA device; ``bash tools/gpu_check.sh OUT`` runs
 them (with the GPU benchmarks) whenever a GPU is available.
@@ -13,7 +13,7 @@ import torch
 
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.fast_inference import fast_inference_net
-from mbrig.train.fast_train import training_loss
+from mbrig.train.losses import training_loss
 from mbrig.train.models import build_model
 
 pytestmark = pytest.mark.cuda
@@ -25,8 +25,7 @@ def _batch(b: int, h: int, w: int, device: torch.device, channels_last: bool = F
     return {k: torch.rand(b, 3, h, w, generator=g).to(device).contiguous(memory_format=fmt) for k in ("L", "R1", "R2")}
 
 
-@pytest.mark.parametrize("graph", ["fast", "plain"])
-def test_amp_channels_last_train_step_on_cuda(graph):
+def test_amp_channels_last_train_step_on_cuda():
     device = torch.device("cuda")
     torch.manual_seed(0)
     cfg = ModelConfig(kind="multi", encoder="vgg")
@@ -36,7 +35,7 @@ def test_amp_channels_last_train_step_on_cuda(graph):
     batch = _batch(2, 128, 256, device, channels_last=True)
     before = [p.detach().clone() for p in model.parameters()]
     for _ in range(2):
-        loss, logs = training_loss(graph, model, cfg, LossConfig(), batch, amp=True)
+        loss, logs = training_loss(model, cfg, LossConfig(), batch, amp=True)
         assert loss.dtype == torch.float32 and torch.isfinite(loss)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
@@ -46,26 +45,6 @@ def test_amp_channels_last_train_step_on_cuda(graph):
     assert all(torch.isfinite(p).all() for p in model.parameters())
     assert any(not torch.equal(a, p.detach()) for a, p in zip(before, model.parameters()))
     assert set(logs) >= {"loss", "ap_small", "distill"}
-
-
-def test_fast_step_matches_plain_on_cuda():
-    device = torch.device("cuda")
-    torch.backends.cudnn.allow_tf32 = False
-    torch.backends.cuda.matmul.allow_tf32 = False
-    torch.manual_seed(0)
-    cfg = ModelConfig(kind="multi", encoder="resnet18")
-    model = build_model(cfg).double().to(device).train()
-    batch = {k: v.double() for k, v in _batch(2, 64, 128, device).items()}
-    grads, losses = [], []
-    for graph in ("plain", "fast"):
-        model.zero_grad(set_to_none=True)
-        loss, _ = training_loss(graph, model, cfg, LossConfig(), batch)
-        loss.backward()
-        losses.append(float(loss.detach()))
-        grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
-    assert losses[1] == pytest.approx(losses[0], rel=1e-4)
-    worst = max(float((grads[1][n] - grads[0][n]).norm() / grads[0][n].norm().clamp_min(1e-30)) for n in grads[0])
-    assert worst <= 1e-4, worst
 
 
 @pytest.mark.parametrize("encoder", ["vgg", "resnet18"])

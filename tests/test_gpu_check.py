@@ -48,7 +48,7 @@ def test_cpu_dry_run_runs_every_part_of_the_gpu_check(tmp_path):
     assert all(v.startswith("rc=0 ") for v in parts.values()), status
     summary = (out / "summary.txt").read_text()
     assert "stale" not in summary
-    assert summary.count("SUMMARY train: multi 128x128 fast") == 1 and "speed-up" in summary
+    assert summary.count("SUMMARY train: multi 128x128 ") == 1 and " img/s on cpu" in summary
     assert "SUMMARY infer: vgg 128x128 eager" in summary and "; resnet18 128x128 eager" in summary
     assert "skipped" in (out / "cuda_tests.txt").read_text()  # the CUDA tests ran and skipped: no GPU
     assert "step 2/2" in (out / "ddp_nccl.txt").read_text()

@@ -1,9 +1,10 @@
 """The training loss on one fixed batch is what it was before the refactors of the codebase (the
-benchmark's arithmetic must not move): multi, single(small) and single(wide), the plain and the fast
-step, the paper and the fast recipe, loss and the sum of the gradient norms.
+benchmark's arithmetic must not move): multi, single(small) and single(wide), the paper and the fast
+recipe, loss and the sum of the gradient norms.
 
 The expected values were computed with the code of commit 8eff965 (the last commit before the
-multi-seed benchmark and the house-keeping refactors): a float64 network on a seeded random batch
+multi-seed benchmark and the house-keeping refactors; its plain training step, the one that stayed
+when the second, "fast" implementation was removed): a float64 network on a seeded random batch
 (the loss itself is float32), 1 thread. A change of the loss, the networks, the warps, the SSIM or
 the recipes changes them; float rounding between machines stays far inside the tolerance.
 """
@@ -14,23 +15,17 @@ import pytest
 import torch
 
 from mbrig.train.config import LossConfig, ModelConfig
-from mbrig.train.fast_train import training_loss
+from mbrig.train.losses import training_loss
 from mbrig.train.models import build_model
 from mbrig.train.recipe import Recipe
 
 EXPECTED: dict[str, tuple[float, float]] = {
-    "multi-wide-plain-paper": (5.563208103179932, 76.00073711488797),
-    "multi-wide-plain-fast": (7.903583526611328, 80.0874625270842),
-    "multi-wide-fast-paper": (5.563207626342773, 76.00075583160944),
-    "multi-wide-fast-fast": (7.903584003448486, 80.08746579783305),
-    "single-small-plain-paper": (2.7770683765411377, 31.356971882340115),
-    "single-small-plain-fast": (3.7740113735198975, 37.10811635062372),
-    "single-small-fast-paper": (2.777068614959717, 31.356971262281743),
-    "single-small-fast-fast": (3.7740116119384766, 37.10811769335903),
-    "single-wide-plain-paper": (3.663788318634033, 44.71520153793887),
-    "single-wide-plain-fast": (4.398473262786865, 44.86061776731014),
-    "single-wide-fast-paper": (3.663788318634033, 44.715194198684834),
-    "single-wide-fast-fast": (4.398473262786865, 44.86061848133544),
+    "multi-wide-paper": (5.563208103179932, 76.00073711488797),
+    "multi-wide-fast": (7.903583526611328, 80.0874625270842),
+    "single-small-paper": (2.7770683765411377, 31.356971882340115),
+    "single-small-fast": (3.7740113735198975, 37.10811635062372),
+    "single-wide-paper": (3.663788318634033, 44.71520153793887),
+    "single-wide-fast": (4.398473262786865, 44.86061776731014),
 }
 
 
@@ -41,13 +36,13 @@ def _batch(b: int, h: int, w: int, seed: int = 0) -> dict[str, torch.Tensor]:
             "R2": (base.roll(-3, 3) + 0.05 * torch.rand(b, 3, h, w, generator=g)).clamp(0, 1)}
 
 
-#: four of the cases, one per model and step and recipe at least once (each case builds a float64 ResNet-18)
-CASES = ("multi-wide-plain-paper", "multi-wide-fast-fast", "single-small-fast-paper", "single-wide-plain-fast")
+#: four of the cases, each model and each recipe at least once (each case builds a float64 ResNet-18)
+CASES = ("multi-wide-paper", "multi-wide-fast", "single-small-paper", "single-wide-fast")
 
 
 @pytest.mark.parametrize("case", CASES)
 def test_the_loss_and_gradients_on_a_fixed_batch_are_unchanged(case):
-    kind, pair, graph, recipe_name = case.split("-")
+    kind, pair, recipe_name = case.split("-")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -56,7 +51,7 @@ def test_the_loss_and_gradients_on_a_fixed_batch_are_unchanged(case):
         model = build_model(cfg).double().train()
         batch = {k: v.double() for k, v in _batch(2, 64, 128).items()}
         recipe = Recipe.fast() if recipe_name == "fast" else Recipe()
-        loss, _ = training_loss(graph, model, cfg, LossConfig(), batch, recipe=recipe)
+        loss, _ = training_loss(model, cfg, LossConfig(), batch, recipe=recipe)
         loss.backward()
     finally:
         torch.set_num_threads(threads)

@@ -16,7 +16,6 @@ from mbrig.tools.bench import bench_depth, depth_plan
 from mbrig.tools.bench.depth_verdict import MONODEPTH2, compute_verdict, load_table, summary_words, verdict_markdown
 from mbrig.tools.depth_experiment import MODELS_ALL, MONODEPTH2_WIDE, ModelSpec, TrainBudget, _train_config
 from mbrig.train.config import LossConfig, ModelConfig
-from mbrig.train.fast_train import supports, training_loss
 from mbrig.train.losses import appearance_loss, automasked_appearance_loss, compute_loss
 from mbrig.train.models import build_model
 from mbrig.train.predict import LoadedModel
@@ -51,7 +50,7 @@ def _views(w: int = 64, h: int = 32) -> dict[str, torch.Tensor]:
     return {"L": left, "R1": base[..., 9:9 + w].clone(), "R2": r2}
 
 
-def test_automask_lowers_the_single_loss_where_the_views_agree_and_takes_the_plain_path():
+def test_automask_lowers_the_single_loss_where_the_views_agree():
     torch.manual_seed(0)
     cfg = ModelConfig(kind="single", pair="wide", encoder="resnet18", max_disp_small=0.05, max_disp_wide=0.2)
     net = build_model(cfg)
@@ -61,12 +60,6 @@ def test_automask_lowers_the_single_loss_where_the_views_agree_and_takes_the_pla
     masked, logs = compute_loss(cfg, LossConfig(), out, batch, recipe=Recipe.monodepth2())
     assert float(masked.detach()) < float(plain.detach())
     assert set(logs) == {"loss", "ap_left", "ap_right", "smooth", "lr"}
-    # the fast step does not compute automask: the recipe takes the plain loss, to the bit
-    assert not supports(LossConfig(), Recipe.monodepth2()) and supports(LossConfig(), Recipe(full_res_loss=True))
-    with torch.no_grad():
-        fast, _ = training_loss("fast", net, cfg, LossConfig(), batch, recipe=Recipe.monodepth2())
-        ref, _ = training_loss("plain", net, cfg, LossConfig(), batch, recipe=Recipe.monodepth2())
-    assert float(fast) == pytest.approx(float(ref), rel=1e-5)
     # multi ignores automask (as single ignores min_pairs): its loss is the full-resolution one
     mcfg = ModelConfig(kind="multi", encoder="resnet18", max_disp_small=0.05, max_disp_wide=0.2)
     mnet = build_model(mcfg)

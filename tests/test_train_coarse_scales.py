@@ -10,8 +10,7 @@ import torch.nn.functional as F
 
 from mbrig.tools.recipe_flags import recipe_with_switches
 from mbrig.train.config import ConfigError, LossConfig, ModelConfig
-from mbrig.train.fast_train import supports, training_loss
-from mbrig.train.losses import appearance_loss, compute_loss
+from mbrig.train.losses import appearance_loss, compute_loss, training_loss
 from mbrig.train.models import build_model
 from mbrig.train.recipe import Recipe
 from mbrig.train.warp import reconstruct_left, reconstruct_right
@@ -91,16 +90,17 @@ def test_coarse_terms_fall_towards_a_far_off_true_disparity() -> None:
     assert all(a > b for a, b in zip(added, added[1:])), added
 
 
-def test_gradient_reaches_the_coarsest_head_and_the_fast_graph_computes_the_same_loss() -> None:
+def test_gradient_reaches_the_coarsest_head_and_the_training_step_computes_that_loss() -> None:
     torch.manual_seed(0)
     cfg = ModelConfig(kind="multi", encoder="resnet18", max_disp_small=0.02, max_disp_wide=0.1)
     model = build_model(cfg)
     batch = _views()
     rec = Recipe(coarse_scales=2)
-    assert supports(LossConfig(), rec)  # the fast loss computes the extra levels (gradients: test_train_fast_step.py)
-    fast, _ = training_loss("fast", model, cfg, LossConfig(), batch, recipe=rec)
+    step, _ = training_loss(model, cfg, LossConfig(), batch, recipe=rec)
+    paper_step, _ = training_loss(model, cfg, LossConfig(), batch, recipe=Recipe())
     plain, _ = compute_loss(cfg, LossConfig(), model(batch["L"]), batch, rec)
-    assert float(fast.detach()) == pytest.approx(float(plain.detach()), rel=1e-5)
+    assert float(step.detach()) == pytest.approx(float(plain.detach()), rel=1e-6)
+    assert float(step.detach()) > float(paper_step.detach())  # the extra levels' terms are in the step's loss
     out = model(batch["L"])
     out["d_s"][3].retain_grad()
     paper, _ = compute_loss(cfg, LossConfig(), out, batch, Recipe())

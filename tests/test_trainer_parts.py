@@ -26,6 +26,7 @@ from mbrig.train.trainer import prepare_run, train_epoch, validate
 pytestmark = pytest.mark.slow
 
 torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
 INFO = DistInfo(0, 1, 0, torch.device("cpu"))
 
 
@@ -185,6 +186,24 @@ def test_one_config_reader_for_every_part():
                        ({"model": {"kind": 1}}, "model config key 'kind' must be a string")]:
         with pytest.raises(ConfigError, match=match):
             TrainConfig.from_dict(bad)
+
+
+def test_a_retired_key_of_an_older_mbrig_loads_and_an_unknown_one_does_not():
+    # "graph" (which implementation of the training step ran) was written by every run before 2026-12-25;
+    # the committed benchmark configs in docs/bench still hold it
+    cfg = _cfg(seed=3)
+    old = json.loads((ROOT / "docs" / "bench" / "small-objects-cpu-10k-fast-multi" / "train_config.json").read_text())
+    assert old["graph"] == "fast"
+    loaded = TrainConfig.from_dict(old).to_dict()
+    assert "graph" not in loaded and set(old) - set(loaded) == {"graph"}
+    for key, value in old.items():  # every setting it wrote is kept (newer recipe switches take their defaults)
+        if key != "graph":
+            assert loaded[key] == value if not isinstance(value, dict) else value.items() <= loaded[key].items(), key
+    assert TrainConfig.from_dict({**cfg.to_dict(), "graph": "plain"}) == cfg
+    with pytest.raises(ConfigError, match="unknown key.*'graphs'"):
+        TrainConfig.from_dict({**cfg.to_dict(), "graphs": "plain"})
+    with pytest.raises(ConfigError, match="unknown key.*'graph'"):  # retired in the training config only
+        OptimConfig.from_dict({"graph": "fast"})
 
 
 def test_cli_flags_map_onto_fields_and_the_dataclasses_hold_the_defaults(capsys):

@@ -181,9 +181,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     add_switches(switches, lambda group, sw: _config_flag(group, sw.flag, _recipe_switch(sw.field), sw.help,
                                                           type=sw.type, metavar=sw.metavar,
                                                           default_text="the recipe's"))
-    flag = functools.partial(_config_flag, parser)
-    flag("--graph", "graph", "training step: fast (batched losses, sub-pixel upconvs) or plain (the baseline)",
-         choices=("fast", "plain"))
     parser.add_argument("--max-steps", type=int, default=None, help="stop (with a checkpoint) after this many steps in all")
     parser.add_argument("--allow-data-change", action="store_true", help="resume even if the data fingerprint differs")
     args_mod.add_progress(parser)

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The GPU check of issue 13, one prepared script (about 8 minutes of GPU time on one H100):
 #   bash tools/gpu_check.sh OUTDIR
-# 1. the CUDA tests (pytest -m cuda: AMP + channels-last train steps, fast step = plain step,
-#    fast inference = plain inference on CUDA);
-# 2. mbrig bench train: multi VGG 256x512, AMP, channels-last, fast and plain steps (goal >= 100 images/s);
+# 1. the CUDA tests (pytest -m cuda: AMP + channels-last train steps, fast inference = plain
+#    inference on CUDA);
+# 2. mbrig bench train: multi VGG 256x512, AMP, channels-last (goal >= 100 images/s);
 # 3. mbrig bench infer on CUDA, batch 1 (goal >= 200 fps);
 # 4. a 2-process NCCL DDP training step when the machine has 2 GPUs (else skipped).
 # Each part writes OUTDIR/<part>.txt and its exit status to OUTDIR/status.txt; a failed part does
@@ -40,9 +40,10 @@ if [ "$DRY" -eq 1 ]; then
   echo "cpu dry run: the parts run on the CPU at toy sizes (no GPU figures)" | tee -a "$OUT/status.txt"
   DEV=cpu NGPU=2 SIZE=128x128 DDP_WH="(128, 128)"
   # ResNet-18 here, VGG on the GPU: the same script path, a quarter of the CPU time (VGG with --amp took
-  # 76 s alone and over this part's 200 s beside a benchmark's two training workers)
-  TRAIN=(--encoder resnet18 --batch 2 --steps 1 --workers 0 --scenes 2 --source-size 128x256 --threads 2)
-  INFER=(--size 128x128 --train-size 128x128 --iters 1 --warmup 0 --threads 2)
+  # 76 s alone and over this part's 200 s beside a benchmark's two training workers). One torch thread:
+  # with other work on the cores, 2 threads waited on each other (a 15 s step at load 4.9 on 2 cores)
+  TRAIN=(--encoder resnet18 --batch 2 --steps 1 --workers 0 --scenes 2 --source-size 128x256 --threads 1)
+  INFER=(--size 128x128 --train-size 128x128 --iters 1 --warmup 0 --threads 1)
   DDP=(--workers 0 --threads 1)
 else
   NGPU=$("$PY" -c "import torch; print(torch.cuda.device_count())" 2>/dev/null || echo 0)

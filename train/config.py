@@ -18,6 +18,7 @@ baseline ratio default 5.4 was for 10 cm / 54 cm; this rig's 2 mm / 10 mm gives 
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar, TypeVar
 
@@ -36,6 +37,8 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
 ]
+
+log = logging.getLogger(__name__)
 
 _C = TypeVar("_C")
 
@@ -100,6 +103,10 @@ def config_from_dict(cls: type[_C], data: Any) -> _C:
     what = getattr(cls, "CONFIG_NAME", cls.__name__)
     if not isinstance(data, dict):
         raise ConfigError(f"{what} must be a dict of settings, got {type(data).__name__}")
+    retired = getattr(cls, "RETIRED_KEYS", {})
+    for name in sorted(set(data) & set(retired)):
+        log.debug("%s: key %r of an older mbrig ignored: %s", what, name, retired[name])
+    data = {k: v for k, v in data.items() if k not in retired}
     known = {f.name: f for f in fields(cls) if f.init}
     unknown = sorted(set(data) - set(known))
     if unknown:
@@ -132,6 +139,9 @@ class DictConfig:
     and writer (:func:`config_to_dict`, :func:`config_from_dict`). CONFIG_NAME names it in errors."""
 
     CONFIG_NAME: ClassVar[str] = "config"
+    #: keys that older versions wrote and that no longer change anything: {key: why}; the reader
+    #: drops them (a log line at debug level) so that old checkpoints and run folders still load
+    RETIRED_KEYS: ClassVar[dict[str, str]] = {}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of the settings (:func:`config_to_dict`)."""

@@ -33,7 +33,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from mbrig.train.config import LossConfig, ModelConfig
 from mbrig.train.recipe import Recipe, presmooth, upsample_disp
@@ -51,6 +51,7 @@ __all__ = [
     "distill_loss",
     "lr_consistency_loss",
     "compute_loss",
+    "training_loss",
     "mean_of_losses",
     "MULTI_LOG_KEYS",
     "SINGLE_LOG_KEYS",
@@ -262,6 +263,18 @@ def compute_loss(
     total = ap_l + ap_r + loss_cfg.smooth_weight * smooth + loss_cfg.lr_weight * lr
     logs = _logs({"loss": total, "ap_left": ap_l, "ap_right": ap_r, "smooth": smooth, "lr": lr})
     return total, logs
+
+
+def training_loss(net: nn.Module, model_cfg: ModelConfig, loss_cfg: LossConfig, batch: Mapping[str, Tensor],
+                  amp: bool = False, recipe: Recipe | None = None) -> tuple[Tensor, dict[str, float]]:
+    """The forward pass of one training step (under autocast when ``amp``) and its loss (float32,
+    :func:`compute_loss`) on ``batch``: "L", "R1", "R2" (B,3,H,W) in [0, 1] ("depth" for the
+    supervised oracle). ``net``: the model (or its DDP wrapper), called on ``batch["L"]``.
+    Returns (scalar loss, {term: float})."""
+    left = batch["L"]
+    with torch.autocast(left.device.type, enabled=amp):
+        outputs = net(left)
+    return compute_loss(model_cfg, loss_cfg, outputs, batch, recipe=recipe)
 
 
 def mean_of_losses(losses: Sequence[tuple[Tensor, dict[str, float]]]) -> tuple[Tensor, dict[str, float]]:

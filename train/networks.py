@@ -22,8 +22,6 @@ uses He (fan-out) initialisation with BatchNorm at (1, 0) as usual for it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -215,18 +213,14 @@ class DisparityDecoder(nn.Module):
         self.depth = depth
         _init_xavier(self)
 
-    def forward(self, feats: list[Tensor], upsample: Callable[[Tensor, nn.Module], Tensor] | None = None) -> list[Tensor]:
-        """``upsample(x, upconv)``: how each level's upconv is computed (default: nearest x2, then
-        the conv + ELU; :mod:`mbrig.train.fast_train` passes the exact sub-pixel form)."""
+    def forward(self, feats: list[Tensor]) -> list[Tensor]:
+        """The disparities at the four output levels, finest first, from the encoder's features."""
         if len(feats) != self.depth:
             raise ValueError(f"decoder expects {self.depth} encoder features, got {len(feats)}")
         x = feats[-1]
         disps: dict[int, Tensor] = {}
         for level, upconv, iconv in zip(self.levels, self.upconvs, self.iconvs):
-            if upsample is None:
-                x = upconv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
-            else:
-                x = upsample(x, upconv)
+            x = upconv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
             parts = [x]
             if level >= 1:
                 parts.append(feats[level - 1])

@@ -136,12 +136,14 @@ class TrainConfig(DictConfig):
     amp: mixed precision (CUDA only; ignored with a warning on CPU); channels_last: memory format;
     checkpoint_every_steps: also checkpoint every N steps inside an epoch (0: at epoch ends only);
     log_every_steps: CSV/TensorBoard row every N steps; threads: torch CPU threads (0: torch's choice);
-    graph: the training step, "fast" (:mod:`mbrig.train.fast_train`, the same function with less
-    work) or "plain" (the modules as written, the baseline); recipe: :class:`mbrig.train.recipe.Recipe`
-    switches (default: the paper's recipe; ``--recipe fast``).
+    recipe: :class:`mbrig.train.recipe.Recipe` switches (default: the paper's recipe; ``--recipe fast``).
     """
 
     CONFIG_NAME: ClassVar[str] = "training config"
+    RETIRED_KEYS: ClassVar[dict[str, str]] = {
+        "graph": "which implementation of the training step ran (fast or plain, the same loss and gradients to "
+                 "float rounding); there is one since 2026-12-25 (docs/training.md, 'The training step')",
+    }
 
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -155,11 +157,8 @@ class TrainConfig(DictConfig):
     checkpoint_every_steps: int = 0
     log_every_steps: int = 10
     threads: int = 0
-    graph: str = "fast"  # the training step: "fast" (mbrig.train.fast_train) or "plain" (the baseline)
 
     def __post_init__(self) -> None:
-        if self.graph not in ("fast", "plain"):
-            raise TrainError(f"graph must be 'fast' or 'plain', got {self.graph!r}")
         if self.checkpoint_every_steps < 0:
             raise TrainError(f"checkpoint_every_steps must be >= 0 (0: at epoch ends only), got "
                              f"{self.checkpoint_every_steps}", field="checkpoint_every_steps")

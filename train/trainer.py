@@ -52,8 +52,7 @@ from mbrig.train.checkpoint import read_checkpoint, save_checkpoint
 from mbrig.train.config_for_data import rig_meta_for_checkpoint
 from mbrig.train.distributed import DistInfo, all_reduce_mean, barrier, distributed_context
 from mbrig.train.errors import CheckpointError, DatasetError, TrainError, TrainingDiverged
-from mbrig.train.fast_train import training_loss
-from mbrig.train.losses import compute_loss
+from mbrig.train.losses import compute_loss, training_loss
 from mbrig.train.run_folder import (
     RUN_FILES,
     check_last_is_the_runs,
@@ -215,7 +214,7 @@ def train_step(net: torch.nn.Module, state: TrainState, batch: dict[str, Any], c
 
     device = info.device
     # NaN disparities warp to NaN pixels (mbrig.train.warp), so they give a NaN loss below
-    loss, logs = training_loss(cfg.graph, net, cfg.model, cfg.loss, batch, state.amp, recipe=cfg.recipe)
+    loss, logs = training_loss(net, cfg.model, cfg.loss, batch, state.amp, recipe=cfg.recipe)
     reduced = all_reduce_mean(torch.stack([loss.detach().float(),
                                            torch.tensor(float(stop_requested), device=device)]), info)
     mean_loss = float(reduced[0])

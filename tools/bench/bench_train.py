@@ -8,13 +8,11 @@ the first (warm-up): images/s (forward, loss, backward, Adam step and waiting fo
 share of that time spent waiting for the DataLoader (target <= 10 %). It also times decoding and
 resizing alone in this process (what one batch costs without workers), as a share of the step.
 
-Each case runs with the fast training step (``--graph fast``, the default of ``mbrig train``, see
-:mod:`mbrig.train.fast_train`) and the plain one (today's path, the baseline). Then, on a random
-batch of the same shape in this process (:mod:`mbrig.tools.bench.train_split`): the FLOPs of one
-step of each (forward + backward, 2 per multiply-add), both steps timed in turns (A B A B) beside
-the dense 3x3 convolutions of ``mbrig bench infer`` (the conv limit, measured in the same run),
-the fraction of that limit each step reaches, the speed-up (plain / fast step time, medians) and
-the split of each step over encoder, decoders, warps, SSIM, the other loss terms and the optimiser.
+Then, on a random batch of the same shape in this process (:mod:`mbrig.tools.bench.train_split`):
+the FLOPs of one step (forward + backward, 2 per multiply-add), the step timed in turns (A B A B)
+beside the dense 3x3 convolutions of ``mbrig bench infer`` (the conv limit, measured in the same
+run), the fraction of that limit the step reaches, and the split of the step over encoder,
+decoders, warps, SSIM, the other loss terms and the optimiser.
 
 All cases run in the same process on the same data, so their ratios compare directly. CPU by
 default on a machine without CUDA; CUDA when present (``--device``). The default run is short (a
@@ -58,7 +56,7 @@ examples:
   mbrig bench train --steps 10 --batch 8 --workers 2  # the paper's batch, longer
   mbrig bench train --source virtual --device cuda --amp --channels-last
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4   # the issue-13 case
-  mbrig bench train --graph plain --no-split          # today's step only, no analysis
+  mbrig bench train --no-split                        # the trainer's figures only, no analysis
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4 --recipe fast   # the fast recipe's loss
   mbrig bench train --models multi --encoder resnet18 --sizes 128x256 --batch 4 --coarse-scales 2   # plus a switch
 """
@@ -89,8 +87,6 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--amp", action="store_true", help="mixed precision (CUDA)")
     parser.add_argument("--channels-last", action="store_true", help="channels_last memory format")
     parser.add_argument("--keep", metavar="DIR", help="keep the set and runs in DIR (default: a temporary folder)")
-    parser.add_argument("--graph", choices=("both", "fast", "plain"), default="both",
-                        help="training step(s) to run: both (default: fast and plain, and the speed-up), fast, plain")
     parser.add_argument("--recipe", choices=("paper", "fast"), default="paper",
                         help="the training recipe whose loss the steps compute (default paper; see mbrig train --recipe)")
     add_switches(parser.add_argument_group(
@@ -138,10 +134,6 @@ def _decode_seconds(scenes, height: int, width: int, n: int) -> float:
     return times[len(times) // 2]
 
 
-def _speedup_text(speedup: float | None, graph: str) -> str:
-    return f" (speed-up {speedup:.2f}x over plain, interleaved)" if speedup is not None and graph == "fast" else ""
-
-
 def run(args: argparse.Namespace) -> int:
     models = [m.strip() for m in args.models.split(",") if m.strip()]
     if not models or any(m not in ("multi", "single") for m in models):
@@ -153,7 +145,6 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     device = pick_device(args.device)
     batch = args.batch or (8 if device.type == "cuda" else 2)
-    graphs = ("fast", "plain") if args.graph == "both" else (args.graph,)
     switches = given_switches(args)
     recipe = recipe_with_switches(args.recipe, switches)
     recipe_text = " ".join(filter(None, (args.recipe, switches_text(switches))))
@@ -174,41 +165,38 @@ def run(args: argparse.Namespace) -> int:
         print(f"device: {device}, torch threads {torch.get_num_threads()}, batch {batch}, workers {args.workers}, "
               f"encoder {args.encoder}, recipe {recipe_text}, {args.steps} timed steps after 1 warm-up; {_load()}")
         results = []
-        speedups: dict[tuple[str, int, int], float | None] = {}
         for h, w in sizes:
             decode_s = _decode_seconds(scenes, h, w, 5)
             for kind in models:
-                for graph in graphs:
-                    cfg = TrainConfig(model=ModelConfig(kind=kind, encoder=args.encoder),
-                                      data=DataConfig(height=h, width=w, workers=args.workers, val_fraction=0.0,
-                                                      test_fraction=0.0),
-                                      optim=OptimConfig(epochs=1000, batch_size=batch), device=str(device),
-                                      amp=args.amp, channels_last=args.channels_last, log_every_steps=1000,
-                                      graph=graph, recipe=recipe)
-                    out = root / f"run_{kind}_{h}x{w}_{graph}"
-                    if out.exists():
-                        shutil.rmtree(out)
-                    s = train(cfg, [session], out, TrainOptions(max_steps=args.steps + 1, progress=False))
-                    step_s = batch / s.images_per_s if s.images_per_s > 0 else float("nan")
-                    serial_share = batch * decode_s / step_s if step_s > 0 else float("nan")
-                    results.append((kind, h, w, s.images_per_s, s.data_share, step_s, serial_share, graph))
-                    print(f"  {kind:6s} {h}x{w} {graph:5s}: {s.images_per_s:7.2f} images/s, step {step_s:6.2f} s, "
-                          f"data wait {100 * s.data_share:5.1f} % of step time (target <= "
-                          f"{100 * DATA_SHARE_TARGET:.0f} %), decode+resize alone {1000 * decode_s:.0f} ms/image = "
-                          f"{100 * serial_share:.1f} % of a step without workers")
-                    if not args.keep:
-                        shutil.rmtree(out, ignore_errors=True)
+                cfg = TrainConfig(model=ModelConfig(kind=kind, encoder=args.encoder),
+                                  data=DataConfig(height=h, width=w, workers=args.workers, val_fraction=0.0,
+                                                  test_fraction=0.0),
+                                  optim=OptimConfig(epochs=1000, batch_size=batch), device=str(device),
+                                  amp=args.amp, channels_last=args.channels_last, log_every_steps=1000,
+                                  recipe=recipe)
+                out = root / f"run_{kind}_{h}x{w}"
+                if out.exists():
+                    shutil.rmtree(out)
+                s = train(cfg, [session], out, TrainOptions(max_steps=args.steps + 1, progress=False))
+                step_s = batch / s.images_per_s if s.images_per_s > 0 else float("nan")
+                serial_share = batch * decode_s / step_s if step_s > 0 else float("nan")
+                results.append((kind, h, w, s.images_per_s, s.data_share))
+                print(f"  {kind:6s} {h}x{w}: {s.images_per_s:7.2f} images/s, step {step_s:6.2f} s, "
+                      f"data wait {100 * s.data_share:5.1f} % of step time (target <= "
+                      f"{100 * DATA_SHARE_TARGET:.0f} %), decode+resize alone {1000 * decode_s:.0f} ms/image = "
+                      f"{100 * serial_share:.1f} % of a step without workers")
+                if not args.keep:
+                    shutil.rmtree(out, ignore_errors=True)
                 if not args.no_split:
                     case = StepCase(kind, args.encoder, (h, w), batch, args.amp, args.channels_last, recipe)
-                    speedups[(kind, h, w)] = analyse_step(case, device, graphs, args.steps)
+                    analyse_step(case, device, args.steps)
     if len(models) == 2:
         for h, w in sizes:
-            r = {k: ips for k, hh, ww, ips, *_, g in results if (hh, ww) == (h, w) and g == graphs[0]}
-            print(f"  single / multi throughput at {h}x{w} ({graphs[0]}): {r['single'] / r['multi']:.2f}x")
+            r = {k: ips for k, hh, ww, ips, _ in results if (hh, ww) == (h, w)}
+            print(f"  single / multi throughput at {h}x{w}: {r['single'] / r['multi']:.2f}x")
     print(f"  {_load()} (other processes on this machine slow every case)")
     worst = max(r[4] for r in results)
-    figures = ", ".join(f"{k} {h}x{w} {g} {ips:.2f} img/s" + _speedup_text(speedups.get((k, h, w)), g)
-                        for k, h, w, ips, *_, g in results)
+    figures = ", ".join(f"{k} {h}x{w} {ips:.2f} img/s" for k, h, w, ips, _ in results)
     verdict = "meets" if worst <= DATA_SHARE_TARGET else "misses"
     print(f"SUMMARY train: {figures} on {device} (batch {batch}); data wait at most {100 * worst:.1f} % of step time "
           f"({verdict} the <= {100 * DATA_SHARE_TARGET:.0f} % target)")

@@ -1,4 +1,4 @@
-"""Where a training step's time goes, its FLOPs, and plain-vs-fast step timing (for ``mbrig bench train``).
+"""Where a training step's time goes, its FLOPs, and its time against the conv limit (for ``mbrig bench train``).
 
 :func:`step_flops` counts a step's FLOPs (forward + backward, convolutions and matrix products, 2 per
 multiply-add) with ``torch.utils.flop_counter``. :func:`time_split` runs one step in sections cut at
@@ -6,12 +6,11 @@ the encoder/decoder and decoder/loss boundaries (the boundary tensors become lea
 passes run section by section), each timed with synchronisation: encoder, decoders, loss (forward +
 backward each) and the optimiser; the loss is split further into warps and SSIM (the same calls
 timed alone on the same shapes) and the other terms (the rest). :func:`time_steps` times whole
-steps of several variants in turns (A B A B), so load from other processes falls on all alike.
+steps in turns with the conv probe (A B A B), so load from other processes falls on both alike.
 """
 
 from __future__ import annotations
 
-import copy
 import logging
 import time
 from collections.abc import Callable, Mapping
@@ -23,11 +22,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from mbrig.tools.bench.bench_infer import conv3x3_probe
 from mbrig.train.config import LossConfig, ModelConfig
-from mbrig.train.fast_train import decoder_forward, fast_compute_loss, supports, training_loss
-from mbrig.train.losses import compute_loss
+from mbrig.train.losses import compute_loss, training_loss
 from mbrig.train.models import build_model
 from mbrig.train.recipe import Recipe, upsample_disp
-from mbrig.train.ssim import ssim_dissimilarity, ssim_dissimilarity_fused
+from mbrig.train.ssim import ssim_dissimilarity
 from mbrig.train.warp import sample_horizontal
 
 __all__ = ["StepCase", "analyse_step", "SECTIONS", "step_flops", "time_split", "time_steps", "make_step"]
@@ -42,14 +40,14 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def make_step(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
+def make_step(model: nn.Module, opt: torch.optim.Optimizer, cfg: ModelConfig, loss_cfg: LossConfig,
               batch: Mapping[str, Tensor], amp: bool = False, recipe: Recipe | None = None) -> Callable[[], float]:
-    """One optimiser step of ``graph`` on ``batch`` (with ``recipe``'s loss) as a function (returns the loss)."""
+    """One optimiser step on ``batch`` (with ``recipe``'s loss) as a function (returns the loss)."""
 
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
     def step() -> float:
-        loss, logs = training_loss(graph, model, cfg, loss_cfg, batch, amp, recipe=recipe)
+        loss, logs = training_loss(model, cfg, loss_cfg, batch, amp, recipe=recipe)
         opt.zero_grad(set_to_none=True)
         scaler.scale(loss).backward()
         scaler.step(opt)
@@ -66,16 +64,13 @@ def step_flops(step: Callable[[], float]) -> float:
     return fc.get_total_flops() / 1e9
 
 
-def _decoders(model: nn.Module, graph: str) -> Callable[[list[Tensor]], dict[str, list[Tensor]]]:
-    def run(dec: nn.Module, feats: list[Tensor]) -> list[Tensor]:
-        return decoder_forward(dec, feats) if graph == "fast" else dec(feats)
-
+def _decoders(model: nn.Module) -> Callable[[list[Tensor]], dict[str, list[Tensor]]]:
     def decode(feats: list[Tensor]) -> dict[str, list[Tensor]]:
         if hasattr(model, "decoder_wide"):
-            wide = run(model.decoder_wide, feats)
-            return {"d_s": run(model.decoder_small, feats), "d_l": [d[:, 0:1] for d in wide],
-                    "d_r": [d[:, 1:2] for d in wide], "d_m": run(model.decoder_multi, feats)}
-        disps = run(model.decoder, feats)
+            wide = model.decoder_wide(feats)
+            return {"d_s": model.decoder_small(feats), "d_l": [d[:, 0:1] for d in wide],
+                    "d_r": [d[:, 1:2] for d in wide], "d_m": model.decoder_multi(feats)}
+        disps = model.decoder(feats)
         return {"d_l": [d[:, 0:1] for d in disps], "d_r": [d[:, 1:2] for d in disps]}
     return decode
 
@@ -84,12 +79,11 @@ def _leaves(tensors: list[Tensor]) -> list[Tensor]:
     return [t.detach().requires_grad_(True) for t in tensors]
 
 
-def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor], graph: str,
+def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor],
                      device: torch.device, recipe: Recipe | None = None) -> tuple[float, float]:
     """Seconds of the loss's warps and SSIM (forward + backward) run alone on the step's shapes
     (every scale at full resolution with the recipe's ``full_res_loss``)."""
 
-    ssim = ssim_dissimilarity_fused if graph == "fast" else ssim_dissimilarity
     rec = recipe if recipe is not None else Recipe()
     n_warps = (5 if rec.min_pairs else 4) if "d_s" in out else 2
     full = out["d_l"][0].shape
@@ -108,19 +102,18 @@ def _warp_ssim_alone(out: Mapping[str, list[Tensor]], batch: Mapping[str, Tensor
         t1 = time.perf_counter()
         est = img.clone().requires_grad_(True)
         for _ in range(n_warps):
-            ssim(est, img).sum().backward()
-        ssim(disp, disp.detach() * 1.01).sum().backward()  # the distillation / left-right pair
+            ssim_dissimilarity(est, img).sum().backward()
+        ssim_dissimilarity(disp, disp.detach() * 1.01).sum().backward()  # the distillation / left-right pair
         _sync(device)
         t_warp, t_ssim = t_warp + t1 - t0, t_ssim + time.perf_counter() - t1
     return t_warp, t_ssim
 
 
-def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: ModelConfig, loss_cfg: LossConfig,
+def time_split(model: nn.Module, opt: torch.optim.Optimizer, cfg: ModelConfig, loss_cfg: LossConfig,
                batch: Mapping[str, Tensor], device: torch.device, recipe: Recipe | None = None) -> dict[str, float]:
-    """Seconds per section (:data:`SECTIONS`) of one training step of ``graph`` on ``batch``."""
+    """Seconds per section (:data:`SECTIONS`) of one training step on ``batch``."""
 
-    loss_fn = fast_compute_loss if graph == "fast" and supports(loss_cfg, recipe) else compute_loss
-    decode = _decoders(model, graph)
+    decode = _decoders(model)
     opt.zero_grad(set_to_none=True)
     marks = [time.perf_counter()]
 
@@ -138,7 +131,7 @@ def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: Mo
     flat_in = _leaves(flat)
     it = iter(flat_in)
     out_in = {k: [next(it) for _ in out[k]] for k in keys}
-    loss, _ = loss_fn(cfg, loss_cfg, out_in, batch, recipe)
+    loss, _ = compute_loss(cfg, loss_cfg, out_in, batch, recipe)
     loss.backward()
     mark()
     torch.autograd.backward(flat, [t.grad for t in flat_in])
@@ -150,7 +143,7 @@ def time_split(model: nn.Module, opt: torch.optim.Optimizer, graph: str, cfg: Mo
     enc = (marks[1] - marks[0]) + (marks[5] - marks[4])
     dec = (marks[2] - marks[1]) + (marks[4] - marks[3])
     loss_s = marks[3] - marks[2]
-    warp_s, ssim_s = _warp_ssim_alone(out, batch, graph, device, recipe)
+    warp_s, ssim_s = _warp_ssim_alone(out, batch, device, recipe)
     return {"encoder": enc, "decoders": dec, "warps": warp_s, "ssim": ssim_s,
             "other loss": max(loss_s - warp_s - ssim_s, 0.0), "optimiser": marks[6] - marks[5]}
 
@@ -181,17 +174,13 @@ def _no_grad(fn: Callable[[], object]) -> object:
         return fn()
 
 
-def _models(kind: str, encoder: str, graphs: tuple[str, ...], device: torch.device, channels_last: bool
-            ) -> dict[str, tuple[nn.Module, torch.optim.Optimizer]]:
+def _model(kind: str, encoder: str, device: torch.device, channels_last: bool
+           ) -> tuple[nn.Module, torch.optim.Optimizer]:
     torch.manual_seed(0)
-    base = build_model(ModelConfig(kind=kind, encoder=encoder)).to(device).train()
+    model = build_model(ModelConfig(kind=kind, encoder=encoder)).to(device).train()
     if channels_last:
-        base = base.to(memory_format=torch.channels_last)
-    out = {}
-    for g in graphs:
-        m = copy.deepcopy(base)
-        out[g] = (m, torch.optim.Adam(m.parameters(), lr=1e-4))
-    return out
+        model = model.to(memory_format=torch.channels_last)
+    return model, torch.optim.Adam(model.parameters(), lr=1e-4)
 
 
 @dataclass(frozen=True)
@@ -208,9 +197,10 @@ class StepCase:
     recipe: Recipe | None = None
 
 
-def analyse_step(case: StepCase, device: torch.device, graphs: tuple[str, ...], steps: int) -> float | None:
-    """Print FLOPs, step times (in turns, beside the conv limit), the fraction of the limit and the
-    time split of each graph's step on a random (B,3,H,W) batch; return plain/fast (or None)."""
+def analyse_step(case: StepCase, device: torch.device, steps: int) -> float:
+    """Print the FLOPs, the step time (in turns with the conv probe), the fraction of the conv limit
+    and the time split of the training step on a random (B,3,H,W) batch; return the median step
+    time (s)."""
     kind, encoder, hw, batch_size = case.kind, case.encoder, case.hw, case.batch_size
     amp, channels_last, recipe = case.amp, case.channels_last, case.recipe
     loss_cfg = LossConfig()
@@ -219,30 +209,21 @@ def analyse_step(case: StepCase, device: torch.device, graphs: tuple[str, ...], 
     fmt = torch.channels_last if channels_last else torch.contiguous_format
     batch = {k: torch.rand(batch_size, 3, *hw, generator=g).to(device).contiguous(memory_format=fmt)
              for k in ("L", "R1", "R2")}
-    models = _models(kind, encoder, graphs, device, channels_last)
-    fns = {gr: make_step(m, o, gr, cfg, loss_cfg, batch, amp and device.type == "cuda", recipe)
-           for gr, (m, o) in models.items()}
-    flops = {gr: step_flops(fn) for gr, fn in fns.items()}
+    model, opt = _model(kind, encoder, device, channels_last)
+    fn = make_step(model, opt, cfg, loss_cfg, batch, amp and device.type == "cuda", recipe)
+    flops = step_flops(fn)
     probe, probe_gflop = _probe_limit(device)
-    times = time_steps({**fns, **probe}, max(steps, 2), device)
+    times = time_steps({"step": fn, **probe}, max(steps, 2), device)
     limit = max(probe_gflop[k] / min(times[k]) for k in probe)
-    med = {gr: sorted(times[gr])[len(times[gr]) // 2] for gr in fns}
-    label = f"{kind} {hw[0]}x{hw[1]}"
-    print(f"  {label} step analysis (random batch of {batch_size}, in turns with the conv probe; conv limit "
-          f"{limit:.1f} GFLOP/s measured now):")
-    for gr in fns:
-        print(f"    {gr:5s}: {flops[gr]:7.1f} GFLOP per step (fwd+bwd), median {med[gr]:6.2f} s "
-              f"(best {min(times[gr]):.2f}) = {batch_size / med[gr]:6.2f} images/s, "
-              f"{flops[gr] / min(times[gr]):6.1f} GFLOP/s = {100 * flops[gr] / min(times[gr]) / limit:5.1f} % of the "
-              f"limit (network FLOPs of the plain step: {100 * flops.get('plain', flops[gr]) / min(times[gr]) / limit:5.1f} %)")
-    for gr, (m, o) in models.items():
-        with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-            split = time_split(m, o, gr, cfg, loss_cfg, batch, device, recipe)
-        total = sum(split.values())
-        parts = ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in split.items())
-        print(f"    {gr:5s} split of {total:.2f} s (fwd+bwd per section): {parts}")
-    if "fast" in med and "plain" in med:
-        speedup = med["plain"] / med["fast"]
-        print(f"    speed-up fast over plain: {speedup:.2f}x (median step times, timed in turns)")
-        return speedup
-    return None
+    med = sorted(times["step"])[len(times["step"]) // 2]
+    best = min(times["step"])
+    print(f"  {kind} {hw[0]}x{hw[1]} step analysis (random batch of {batch_size}, in turns with the conv probe; "
+          f"conv limit {limit:.1f} GFLOP/s measured now):")
+    print(f"    step: {flops:7.1f} GFLOP (fwd+bwd), median {med:6.2f} s (best {best:.2f}) = "
+          f"{batch_size / med:6.2f} images/s, {flops / best:6.1f} GFLOP/s = {100 * flops / best / limit:5.1f} % of the limit")
+    with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+        split = time_split(model, opt, cfg, loss_cfg, batch, device, recipe)
+    total = sum(split.values())
+    parts = ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in split.items())
+    print(f"    split of {total:.2f} s (fwd+bwd per section): {parts}")
+    return med
