@@ -23,13 +23,15 @@ import dataclasses
 import json
 import logging
 import os
+import signal
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
+from multiprocessing import active_children, get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 
@@ -48,7 +50,7 @@ from mbrig.tools.depth_experiment import SUPERVISED, ModelSpec, TrainBudget, Tra
 from mbrig.train.evaluate import select_scenes
 from mbrig.train.metrics import parse_ranges
 
-__all__ = ["Job", "JobSetup", "CURVE_FILE", "job_list", "job_dir", "default_parallel", "run_jobs", "load_curves", "finished_run"]
+__all__ = ["Job", "JobSetup", "CURVE_FILE", "job_list", "job_dir", "default_parallel", "run_jobs", "in_workers", "JobsStopped", "load_curves", "finished_run"]
 
 log = logging.getLogger(__name__)
 
@@ -182,18 +184,83 @@ def run_jobs(jobs: Sequence[Job], setup: JobSetup, *, workers: int, progress: bo
 def _in_workers(inputs: Sequence[_JobInputs], workers: int) -> list[dict[str, Any]]:
     """The jobs in ``workers`` spawned processes, longest-queued first in the given order."""
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_run_job, i) for i in inputs]
-        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
-        for f in done:
-            exc = f.exception()
-            if exc is not None:
-                for other in futures:
-                    other.cancel()
-                raise exc
-        results = [f.result() for f in futures]
+    results = in_workers(_run_job, inputs, workers, [f"[{i.job.name}]" for i in inputs])
     log.info("%d jobs in %d workers: %.0f s", len(inputs), workers, time.perf_counter() - t0)
     return results
+
+
+_T = TypeVar("_T")
+_R = TypeVar("_R")
+_WORKER: dict[str, Any] = {"busy": False, "stop": None}  # in a worker process: a call running; the pool's stop event
+
+
+class JobsStopped(RuntimeError):
+    """A queued job that did not start because another one failed or the run was interrupted."""
+
+
+def _worker_init(stop: Any) -> None:
+    """A worker ignores SIGINT between calls (so a Ctrl-C or :func:`in_workers`' stop leaves an idle
+    worker be) and raises KeyboardInterrupt on it during one; a training loop's own handler
+    (mbrig.train.trainer) takes over while it trains: it stops after the step, with a checkpoint."""
+    _WORKER["stop"] = stop
+    signal.signal(signal.SIGINT, _on_sigint)
+
+
+def _on_sigint(signum: int, frame: Any) -> None:
+    if _WORKER["busy"]:
+        raise KeyboardInterrupt
+
+
+def _busy_call(fn: Callable[[_T], _R], arg: _T) -> _R:
+    if _WORKER["stop"] is not None and _WORKER["stop"].is_set():
+        raise JobsStopped("not started: another job failed or the run was interrupted")
+    _WORKER["busy"] = True
+    try:
+        return fn(arg)
+    except BaseException:
+        if _WORKER["stop"] is not None:  # before the error reaches the parent, so no queued call starts here
+            _WORKER["stop"].set()
+        raise
+    finally:
+        _WORKER["busy"] = False
+
+
+def in_workers(fn: Callable[[_T], _R], inputs: Sequence[_T], workers: int, names: Sequence[str]) -> list[_R]:
+    """``fn`` on each of ``inputs`` in ``workers`` spawned processes, in the given order; the
+    results in that order. When one call raises, the error is said at once (``names[i]`` and the
+    error, one line on stderr), no queued call starts (:class:`JobsStopped`), the running ones get
+    SIGINT (a training job stops after its step, with its checkpoint, and raises KeyboardInterrupt),
+    and the first error is raised once they have stopped: an error in one job never waits for the
+    others to finish, and nothing they did since their last checkpoint is lost. A Ctrl-C (which the
+    workers get too) starts no queued call either."""
+    ctx = get_context("spawn")
+    stop = ctx.Event()
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(stop,)) as pool:
+        futures = [pool.submit(_busy_call, fn, i) for i in inputs]
+        try:
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        except BaseException:
+            _stop_queued(stop, futures)
+            raise
+        failed = [(names[k], f.exception()) for k, f in enumerate(futures) if f in done and f.exception() is not None]
+        if not failed:
+            return [f.result() for f in futures]
+        name, exc = failed[0]
+        print(f"{name} failed: {type(exc).__name__}: {exc}; stopping the other jobs after their step "
+              "(continue with --resume once it is mended)", file=sys.stderr, flush=True)
+        _stop_queued(stop, futures)
+        for child in active_children():
+            try:
+                os.kill(child.pid, signal.SIGINT)  # type: ignore[arg-type]
+            except (ProcessLookupError, TypeError):
+                pass
+        raise exc  # leaving the block waits for the stopped workers
+
+
+def _stop_queued(stop: Any, futures: Sequence[Any]) -> None:
+    stop.set()  # a call already handed to a worker sees it and does not start
+    for f in futures:
+        f.cancel()  # the ones still pending
 
 
 def load_curves(out: Path, jobs: Sequence[Job]) -> dict[str, list[dict[str, Any]]]:
