@@ -44,7 +44,7 @@ def test_a_built_wheel_holds_and_imports_every_module_of_the_tree(tmp_path):
     in_wheel = {n[:-3].replace("/", ".").removesuffix(".__init__") for n in names if n.endswith(".py")}
     tree = _tree_modules()
     assert tree - in_wheel == set(), "modules of the tree missing from the wheel"
-    assert "mbrig/tools/gpu_check.sh" in names
+    assert "mbrig/tools/gpu_check.sh" in names and "mbrig/tools/gpu_check_part.sh" in names
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-index", "--target", str(target),
                     str(wheel)], check=True, cwd=tmp_path)
