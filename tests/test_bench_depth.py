@@ -10,9 +10,11 @@ import io
 import json
 import math
 import shutil
+from pathlib import Path
 
 import pytest
 
+from mbrig.errors import UsageError
 from mbrig.tools.bench.depth_report import range_value as _range_value
 from mbrig.tools.cli import main
 from mbrig.tools.depth_experiment import full_range_comparison, write_split_file
@@ -285,8 +287,12 @@ def test_tiny_bench_curves_are_scored_on_the_validation_split(tiny_bench):
 
 def test_resume_takes_the_saved_settings_and_never_shrinks_the_budget(tiny_bench, capsys):
     out, _, _ = tiny_bench
-    assert main(["bench", "depth", "--resume", str(out), "--models", "multi"]) == 2
-    assert "saved settings" in capsys.readouterr().err
+    assert main(["bench", "depth", "--resume", str(out), "--models", "multi,single_small"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "holds single_wide, supervised too" in err[0]
+    assert "can only add models" in err[0]
+    assert main(["bench", "depth", "--resume", str(out), "--models", "multi,single_wide,nope"]) == 2
+    assert "'nope' is unknown" in capsys.readouterr().err
     assert main(["bench", "depth", "--resume", str(out), "--lr-mult", "3"]) == 2
     assert "--lr-mult cannot change" in capsys.readouterr().err
     assert main(["bench", "depth", "--resume", str(out), "--epochs", "0"]) == 2
@@ -357,6 +363,30 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
     assert not (out / "unused").exists()
 
 
+def test_resume_adds_the_oracle_to_a_benchmark_saved_without_it(tiny_bench, capsys):
+    """A benchmark run with --no-supervised (its saved models without the oracle) gets the oracle's
+    row by ``--resume OUT --models ...,supervised``: the settings keep it, the table has its row and
+    the finished runs are not trained again."""
+    out, _, _ = tiny_bench
+    marker = out / "bench_depth.json"
+    saved = json.loads(marker.read_text())
+    saved["settings"]["models"] = [m for m in saved["settings"]["models"] if m["kind"] != "supervised"]
+    marker.write_text(json.dumps(saved))
+    stamps = {job: (out / "runs" / job / "model.pt").stat().st_mtime_ns for job in JOBS}
+    summaries = {job: (out / "runs" / job / "summary.json").read_bytes() for job in JOBS}
+    capsys.readouterr()
+    assert main(["bench", "depth", "--resume", str(out), "--score-only", "--no-progress"]) == 0
+    assert not any(line.startswith("| 0.1-2 m | supervised") for line in capsys.readouterr().out.splitlines())
+    assert main(["bench", "depth", "--resume", str(out), "--no-progress", "--threads", "1",
+                 "--models", "multi,single_small,single_wide,supervised"]) == 0
+    text = capsys.readouterr().out
+    assert "models: multi, single(small), single(wide), supervised (oracle)" in text
+    assert any(line.startswith("| 0.1-2 m | supervised") for line in text.splitlines())
+    assert [m["kind"] for m in json.loads(marker.read_text())["models"]][-1] == "supervised"
+    assert {job: (out / "runs" / job / "model.pt").stat().st_mtime_ns for job in JOBS} == stamps
+    assert {job: (out / "runs" / job / "summary.json").read_bytes() for job in JOBS} == summaries  # time, loss kept
+
+
 def test_extending_a_run_continues_at_the_final_rate(tiny_bench):
     """The last test of the fixture's folder: it trains single(wide) on to 2 epochs."""
     from mbrig.tools.depth_curves import extend_run, run_epochs
@@ -390,6 +420,28 @@ def test_score_only_scores_the_finished_seeds_and_names_the_rest(tiny_bench, cap
     assert [m["kind"] for m in saved["models"]][-1] == "supervised"
     assert main(["bench", "depth", "--score-only", "--tiny", "--out", str(out)]) == 2
     assert "give --resume OUT" in capsys.readouterr().err
+
+
+def test_a_resume_adds_models_after_the_saved_ones_and_the_oracle_last():
+    import argparse
+
+    from mbrig.tools.bench import bench_depth, depth_plan
+    from mbrig.tools.depth_experiment import MODELS_ALL, MONODEPTH2_WIDE, SUPERVISED
+
+    saved = list(MODELS_ALL)
+    assert depth_plan._added_models(saved, None, Path("x")) == saved
+    assert depth_plan._added_models(saved, "single_wide,supervised,multi,single_small", Path("x")) == [*saved, SUPERVISED]
+    assert depth_plan._added_models([*saved, SUPERVISED], "monodepth2_wide,multi,single_small,single_wide,supervised",
+                                    Path("x")) == [*saved, MONODEPTH2_WIDE, SUPERVISED]
+    with pytest.raises(UsageError, match="holds supervised too"):  # leaving the oracle out is not adding
+        depth_plan._added_models([*saved, SUPERVISED], "multi,single_small,single_wide", Path("x"))
+    parser = argparse.ArgumentParser()
+    bench_depth.register(parser)
+    args = parser.parse_args(["--models", "multi,single_wide,supervised", "--no-supervised"])
+    with pytest.raises(UsageError, match="give one of them"):
+        depth_plan.settings_plan(args)
+    plan = depth_plan.settings_plan(parser.parse_args(["--models", "supervised,multi,single_wide,single_wide"]))
+    assert plan.models == [MODELS_ALL[0], MODELS_ALL[2], SUPERVISED]
 
 
 def test_a_finished_benchmark_is_replaced_only_with_overwrite(tiny_bench, capsys):

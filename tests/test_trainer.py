@@ -163,6 +163,28 @@ def test_run_folder_contents(reference):
         assert torch.equal(v, last["model"][k]), k
 
 
+def test_resuming_a_finished_run_trains_nothing_and_keeps_its_summary(reference, tmp_path, capsys):
+    """A finished run resumed (as `mbrig bench depth --resume` does with every finished job) keeps
+    summary.json as the call that finished it wrote it (its time, rate and last loss) and model.pt
+    untouched; the returned summary is that one, with this folder's paths."""
+    run, ref = reference
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    saved = (copy / "summary.json").read_bytes()
+    stamps = {n: (copy / n).stat().st_mtime_ns for n in ("model.pt", "last.pt", "log.csv")}
+    summary = resume(copy, progress=False)
+    assert summary.status == "finished" and summary.steps == 8 and summary.out_dir == copy
+    assert summary.seconds == ref.seconds and summary.last_loss == ref.last_loss and summary.last_loss is not None
+    assert summary.model_path == copy / "model.pt" and summary.images_per_s == ref.images_per_s > 0
+    assert (copy / "summary.json").read_bytes() == saved
+    assert {n: (copy / n).stat().st_mtime_ns for n in stamps} == stamps
+    capsys.readouterr()
+    assert main(["train", "--resume", str(copy), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "had already finished; nothing trained" in out and "step 8/8" in out
+    assert (copy / "summary.json").read_bytes() == saved
+
+
 def test_corrupt_or_foreign_checkpoints_are_refused(reference, tmp_path):
     run, _ = reference
     data = (run / "model.pt").read_bytes()

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from mbrig.errors import UsageError
+from mbrig.formats.run import RunFolder
 from mbrig.tools import args as args_mod
 from mbrig.tools.args import image_size_arg
 from mbrig.tools.recipe_flags import add_switches
@@ -261,8 +262,11 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"--resume uses the run's saved settings; drop {', '.join(extra + (['--out'] if args.out else []))}")
         if args.overwrite:
             raise UsageError("--resume continues the run, --overwrite replaces it: give one of them")
+        before = RunFolder(args.resume).summary()
         summary = resume(args.resume, args.data, max_steps=args.max_steps, progress=progress,
                          allow_data_change=args.allow_data_change)
+        if before.get("status") == "finished" and before.get("steps") == summary.steps:
+            print(f"{args.resume}: the run had already finished; nothing trained (its summary, as saved, follows)")
     else:
         if not args.data:
             raise UsageError("give the training data with --data SESSION [SESSION ...] (folders holding rectified/)")

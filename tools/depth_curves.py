@@ -196,6 +196,8 @@ def train_with_curve(run: CurveRun, scoring: CurveScoring, points: list[dict[str
             save()
     assert summary is not None
     points.sort(key=lambda p: p["step"])
+    if trained == 0 and summary.status == "finished":  # finished before this call: nothing trained, no time
+        seconds = 0.0
     rate = trained / seconds if seconds > 0 else 0.0  # setup and checkpoints included
     return TrainedRun(run.spec, run_dir, summary.status, summary.steps, summary.images_seen, seconds, rate,
                       summary.last_loss)

@@ -197,6 +197,9 @@ class TrainedRun:
 
     def line(self) -> str:
         loss = "-" if self.last_loss is None else f"{self.last_loss:.4f}"
+        if self.status == "finished" and self.seconds == 0:  # (a resume of a finished run: nothing trained)
+            return (f"{self.spec.title}: finished before this call, {self.steps} steps, {self.images_seen} images "
+                    f"seen, last loss {loss}; nothing trained; run {self.run_dir}")
         return (f"{self.spec.title}: {self.status}, {self.steps} steps, {self.images_seen} images seen in "
                 f"{self.seconds:.1f} s ({self.images_per_s:.2f} images/s), last loss {loss}; run {self.run_dir}")
 

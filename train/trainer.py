@@ -44,7 +44,16 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from mbrig.fileio import atomic_write_json, refuse_links_out, remove_stale_temps
-from mbrig.formats.run import CONFIG_FILE, LAST_FILE, LOG_FILE, MODEL_FILE, SPLIT_FILE, SUMMARY_FILE, VAL_LOG_FILE
+from mbrig.formats.run import (
+    CONFIG_FILE,
+    LAST_FILE,
+    LOG_FILE,
+    MODEL_FILE,
+    SPLIT_FILE,
+    SUMMARY_FILE,
+    VAL_LOG_FILE,
+    RunFolder,
+)
 from mbrig.formats.session import SessionFolder
 from mbrig.imagesize import ImageSize
 from mbrig.train import data as D
@@ -94,6 +103,16 @@ class RunSummary:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunSummary:
+        """The summary :meth:`to_dict` wrote (summary.json). Raises KeyError/TypeError/ValueError on another."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        values = {k: data[k] for k in fields}
+        for k in ("out_dir", "checkpoint"):
+            values[k] = Path(values[k])
+        values["model_path"] = Path(values["model_path"]) if values["model_path"] else None
+        return cls(**values)
 
 
 @contextlib.contextmanager
@@ -356,11 +375,28 @@ def _read_last(run_dir: Path) -> dict[str, Any]:
     return ckpt
 
 
+def _finished_summary(run_dir: Path, ckpt: dict[str, Any], cfg: TrainConfig) -> RunSummary | None:
+    """The saved summary of a run that has trained all of its epochs (last.pt at the end of the
+    last epoch, model.pt and a finished summary.json of the same step), else None. Resuming such a
+    run trains nothing, so its files, summary.json's time, rate and last loss among them, stay as
+    the call that finished it wrote them."""
+    if int(ckpt.get("epoch", 0)) < cfg.optim.epochs or not (run_dir / MODEL_FILE).is_file():
+        return None
+    try:
+        saved = RunSummary.from_dict(RunFolder(run_dir).summary())
+    except (KeyError, TypeError, ValueError):
+        return None  # (a kill between model.pt and summary.json: the zero-step call writes it)
+    if saved.status != "finished" or saved.steps != int(ckpt.get("step", -1)):
+        return None
+    return dataclasses.replace(saved, out_dir=run_dir, checkpoint=run_dir / LAST_FILE, model_path=run_dir / MODEL_FILE)
+
+
 def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *, max_steps: int | None = None,
            progress: bool = True, allow_data_change: bool = False) -> RunSummary:
     """Continue the run in ``run_dir`` from its last.pt, with its saved config and split.
 
-    ``data_dirs`` default to the sessions the run was started with. last.pt is read once.
+    ``data_dirs`` default to the sessions the run was started with. last.pt is read once. A run
+    that has already finished is left as it is and its saved summary returned.
     """
     run_dir = Path(run_dir)
     ckpt = _read_last(run_dir)
@@ -442,6 +478,10 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
         log.warning("--amp needs CUDA; training in float32 on %s", device)
     run = prepare_run(cfg, data_dirs, info, split_file=options.split_file, rig=options.rig)
     _open_run(out, cfg, run, info, ckpt, options.allow_data_change, options.overwrite)
+    done = _finished_summary(out, ckpt, cfg) if ckpt is not None else None  # (after _open_run's data check)
+    if done is not None:
+        log.info("%s: the run has finished (step %d of %d); nothing to train", out, done.steps, done.total_steps)
+        return done
     state = new_state(cfg, run.total_steps, device, rig=run.rig)
     if ckpt is not None:
         load_state(state, ckpt)

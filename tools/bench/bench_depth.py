@@ -26,8 +26,9 @@ network trained with the same budget on the ground-truth disparity (:mod:`mbrig.
 Learning curves: every model is trained in segments and scored on the validation split at fixed
 points of images seen (:mod:`mbrig.tools.depth_curves`); OUT/eval/learning_curves.png, .csv, .json,
 with per-scene rows. ``--resume OUT`` continues an interrupted benchmark, adds seeds
-(``--train-seeds``), or with ``--epochs N`` extends a finished one (the added steps run at the
-schedule's final rate; the output says so); ``--score-only`` scores the finished seeds.
+(``--train-seeds``) or models (``--models``, ``supervised`` for the oracle), or with ``--epochs N``
+extends a finished one (the added steps run at the schedule's final rate; the output says so);
+``--score-only`` scores the finished seeds.
 
 Targets (goals, never asserted): multi's abs_rel over the full range >= 24 % lower than the best
 single model's; its near-range abs_rel within 5 % of single(small)'s and its far-range abs_rel
@@ -81,6 +82,7 @@ examples:
   mbrig bench depth --resume out/bench-depth --score-only # score the seeds finished so far
   mbrig bench depth --preset street --budget gpu --out bench-street
   mbrig bench depth --resume out/bench-depth --epochs 30  # extend a finished benchmark
+  mbrig bench depth --resume out/bench-depth --models multi,single_small,single_wide,supervised  # add the oracle
 """
 
 
@@ -107,7 +109,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--models", default=None,
                         help="comma list of multi, single_small, single_wide (default all three), and the "
                              "Monodepth2-style stereo baseline monodepth2_wide (or monodepth2_small): a single model "
-                             "with the monodepth2 recipe (full-resolution loss, auto-masking) whatever --recipe")
+                             "with the monodepth2 recipe (full-resolution loss, auto-masking) whatever --recipe; "
+                             "with --resume, the saved models and the ones to add (supervised adds the oracle)")
     parser.add_argument("--no-supervised", action="store_true",
                         help="leave out the supervised (oracle) reference (trained on the ground truth, same budget)")
     parser.add_argument("--near-m", type=float, default=None, metavar="Z",

@@ -80,16 +80,36 @@ class Plan:
 
 
 def _models(text: str | None, supervised: bool) -> list[Any]:
-    by_name = {m.name: m for m in (*MODELS_ALL, *MODELS_EXTRA)}
+    """``--models``: the compared models in the order given, then the oracle when ``supervised`` or
+    when the list names ``supervised``."""
+    by_name = {m.name: m for m in (*MODELS_ALL, *MODELS_EXTRA, SUPERVISED)}
     models = []
     for m in (s.strip() for s in (text or "multi,single_small,single_wide").split(",") if s.strip()):
         if m not in by_name:
             raise UsageError(f"--models: {m!r} is unknown; use {', '.join(by_name)}")
-        models.append(by_name[m])
+        if by_name[m] not in models:
+            models.append(by_name[m])
+    supervised = supervised or SUPERVISED in models
+    models = [m for m in models if m != SUPERVISED]
     if not any(m.kind == "multi" for m in models) or not any(m.kind == "single" and not m.recipe for m in models):
         raise UsageError("--models needs multi and at least one single model, single_small or single_wide (the "
                          "comparison)")
     return models + ([SUPERVISED] if supervised else [])
+
+
+def _added_models(saved: list[Any], text: str | None, out: Path) -> list[Any]:
+    """The models of a resumed benchmark: the saved ones, then those ``--models`` adds (compared
+    models before the oracle). A list that leaves a saved model out is refused."""
+    if text is None:
+        return saved
+    given = _models(text, False)
+    left_out = [m.name for m in saved if m not in given]
+    if left_out:
+        raise UsageError(f"--models {text}: {out} holds {', '.join(left_out)} too; a resume can only add models "
+                         f"(give all of them: {','.join(m.name for m in saved)} and the new ones)")
+    compared = [m for m in (*saved, *given) if m != SUPERVISED]
+    compared = list(dict.fromkeys(compared))
+    return compared + ([SUPERVISED] if SUPERVISED in saved or SUPERVISED in given else [])
 
 
 def _check_budget(budget: Any) -> None:
@@ -129,6 +149,8 @@ def settings_plan(args: argparse.Namespace) -> Plan:
                                  oracle_recipe=args.oracle_recipe or budget.oracle_recipe)
     _check_budget(budget)
     seeds = _seeds(args.train_seeds, budget.seed)
+    if args.no_supervised and "supervised" in (s.strip() for s in (args.models or "").split(",")):
+        raise UsageError("--models names supervised and --no-supervised leaves it out: give one of them")
     return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
                 tiny=bool(args.tiny), val=val, train_seeds=seeds, jobs=_jobs(args.jobs))
 
@@ -153,18 +175,18 @@ def _jobs(jobs: int | None) -> int:
     return int(jobs or 0)
 
 
-_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "val_scenes", "batch", "size", "encoder", "models",
-                 "near_m", "seed", "recipe", "oracle_recipe")
+_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "val_scenes", "batch", "size", "encoder", "near_m", "seed", "recipe", "oracle_recipe")
 
 
 def resume_plan(args: argparse.Namespace) -> Plan:
-    """The saved plan of ``--resume OUT``, with --epochs (never fewer), --threads and --device."""
+    """The saved plan of ``--resume OUT``, with --epochs (never fewer), --threads, --device, and the
+    seeds (``--train-seeds``) and models (``--models``, ``supervised`` for the oracle) it adds."""
     given = [f"--{k.replace('_', '-')}" for k in _RESUME_FIXED if getattr(args, k) is not None]
     given += [s.flag for s in SWITCHES if getattr(args, s.dest, None) is not None]
     given += [f for f, on in (("--tiny", args.tiny), ("--no-supervised", args.no_supervised), ("--amp", args.amp)) if on]
     if given:
         raise UsageError(f"--resume takes the benchmark's saved settings; {', '.join(given)} cannot change them "
-                         "(only --epochs, --train-seeds (to add seeds), --jobs, --threads, --device, --no-progress and "
+                         "(only --epochs, --train-seeds (to add seeds), --models (to add models), --jobs, --threads, --device, --no-progress and "
                          "--score-only may be given)")
     out = Path(args.resume)
     try:
@@ -184,6 +206,7 @@ def resume_plan(args: argparse.Namespace) -> Plan:
         raise UsageError(f"--train-seeds {args.train_seeds}: {out} holds seeds {','.join(map(str, saved_seeds))}; "
                          "a resume can only add seeds (give all of them)")
     seeds = saved_seeds + tuple(x for x in seeds if x not in saved_seeds)
+    models = _added_models(models, args.models, out)
     return Plan(saved["budget"], saved["preset"], int(saved["scenes"]), int(saved["test_scenes"]), budget, models,
                 out, tiny=bool(saved.get("tiny")), resumed=True, val=int(saved.get("val_scenes", 0)),
                 train_seeds=seeds, jobs=_jobs(args.jobs))
