@@ -151,6 +151,7 @@ def test_mbrig_eval_on_a_virtual_rig_set(tmp_path, capsys):
     rows = list(csv.DictReader((out / "eval.csv").open()))
     assert len(rows) == 2 * 2 * 3  # models x (plain, +pp) x ranges
     assert {r["range_min_m"] + "-" + r["range_max_m"] for r in rows} == {"0.1-0.5", "0.5-2", "0.1-2"}
+    assert {r["range_unit"] for r in rows} == {"m"}
     for r in rows:
         assert int(r["n_images"]) <= len(expect)
         if int(r["n_images"]):

@@ -130,6 +130,9 @@ def test_a_disparity_set_evaluates_with_the_same_metrics_and_no_f_b(venus, tmp_p
     assert main(["eval", str(run), "--data", str(venus), "--out", str(tmp_path / "E"), "--references",
                  "--ranges", "2-30", "--no-progress"]) == 0
     rows = list(csv.DictReader((tmp_path / "E" / "eval.csv").open()))
+    assert {(r["range_min_m"], r["range_max_m"], r["range_unit"]) for r in rows} == {("2", "30", "px")}
+    scenes = list(csv.DictReader((tmp_path / "E" / "eval_scenes.csv").open()))
+    assert scenes and {r["range_unit"] for r in scenes} == {"px"}
     prior = next(r for r in rows if r["model"] == "best constant")
     c = float(next(line for line in (tmp_path / "E" / "eval.md").read_text().splitlines()
                    if "prior (best constant)" in line and line.startswith("- ")).rsplit(": ", 1)[1].split()[0])

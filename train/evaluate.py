@@ -437,7 +437,10 @@ def format_markdown(result: EvalResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-CSV_FIELDS: tuple[str, ...] = ("run", "model", "pp", "median_scaling", "range_min_m", "range_max_m",
+#: ``range_min_m`` / ``range_max_m`` are the range's ends in ``range_unit``: m, or px for a set
+#: without metric depth (:mod:`mbrig.train.eval_disparity`); files written before 2026-12-25 have
+#: no ``range_unit`` column (their disparity rows held px all the same).
+CSV_FIELDS: tuple[str, ...] = ("run", "model", "pp", "median_scaling", "range_min_m", "range_max_m", "range_unit",
                                *METRIC_NAMES, "n_images", "checkpoint")
 
 
@@ -448,7 +451,7 @@ def format_csv(result: EvalResult) -> str:
     w.writerow(CSV_FIELDS)
     for row in result.rows:
         w.writerow([row.label, row.model, int(row.pp), int(row.median_scaling), f"{row.depth_range.min_m:g}",
-                    f"{row.depth_range.max_m:g}", *[repr(float(row.metrics.get(m, float("nan")))) for m in METRIC_NAMES],
+                    f"{row.depth_range.max_m:g}", row.depth_range.unit, *[repr(float(row.metrics.get(m, float("nan")))) for m in METRIC_NAMES],
                     row.n_images, row.source])
     return buf.getvalue()
 
@@ -458,8 +461,8 @@ def write_csv(result: EvalResult, path: str | Path) -> Path:
     return atomic_write_text(path, format_csv(result))
 
 
-SCENE_CSV_FIELDS: tuple[str, ...] = ("run", "model", "pp", "median_scaling", "range_min_m", "range_max_m", "scene",
-                                     *METRIC_NAMES, "n_pixels")
+SCENE_CSV_FIELDS: tuple[str, ...] = ("run", "model", "pp", "median_scaling", "range_min_m", "range_max_m", "range_unit",
+                                     "scene", *METRIC_NAMES, "n_pixels")
 
 
 def format_scene_csv(result: EvalResult, extra: dict[str, str] | None = None) -> str:
@@ -472,7 +475,7 @@ def format_scene_csv(result: EvalResult, extra: dict[str, str] | None = None) ->
     w.writerow([*extra, *SCENE_CSV_FIELDS])
     for row in result.scene_rows:
         w.writerow([*extra.values(), row.label, row.model, int(row.pp), int(row.median_scaling),
-                    f"{row.depth_range.min_m:g}", f"{row.depth_range.max_m:g}", row.scene,
+                    f"{row.depth_range.min_m:g}", f"{row.depth_range.max_m:g}", row.depth_range.unit, row.scene,
                     *[repr(float(row.metrics.get(m, float("nan")))) for m in METRIC_NAMES], row.n_pixels])
     return buf.getvalue()
 

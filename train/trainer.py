@@ -44,16 +44,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from mbrig.fileio import atomic_write_json, refuse_links_out, remove_stale_temps
-from mbrig.formats.run import (
-    CONFIG_FILE,
-    LAST_FILE,
-    LOG_FILE,
-    MODEL_FILE,
-    SPLIT_FILE,
-    SUMMARY_FILE,
-    VAL_LOG_FILE,
-    RunFolder,
-)
+from mbrig.formats.run import CONFIG_FILE, LAST_FILE, LOG_FILE, MODEL_FILE, SPLIT_FILE, SUMMARY_FILE, VAL_LOG_FILE
 from mbrig.formats.session import SessionFolder
 from mbrig.imagesize import ImageSize
 from mbrig.train import data as D
@@ -70,6 +61,7 @@ from mbrig.train.run_folder import (
     remove_run_files,
 )
 from mbrig.train.run_options import EpochControl, TrainOptions
+from mbrig.train.run_summary import RunSummary, finished_summary
 from mbrig.train.runlog import RunLogs, disparity_picture, truncate_csv_after_step
 from mbrig.train.train_config import TrainConfig
 from mbrig.train.train_state import TrainState, checkpoint_payload, load_state, new_state, save_state
@@ -77,42 +69,6 @@ from mbrig.train.train_state import TrainState, checkpoint_payload, load_state, 
 __all__ = ["RunSummary", "RunData", "train", "resume", "prepare_run", "train_epoch", "train_step", "validate"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class RunSummary:
-    """What a call to :func:`train` did. status: "finished", "stopped" (max_steps) or "interrupted"
-    (Ctrl-C / SIGTERM: a checkpoint was written); images_per_s and data_share (fraction of step
-    time spent waiting for data) are over the training steps of this call except its first
-    (warm-up), without validation and checkpoints; images_seen counts every process's samples."""
-
-    out_dir: Path
-    status: str
-    epochs_done: int
-    steps: int
-    total_steps: int
-    images_seen: int
-    last_loss: float | None
-    val_loss: float | None
-    checkpoint: Path
-    model_path: Path | None
-    seconds: float
-    images_per_s: float
-    data_share: float
-    rig: dict[str, Any]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RunSummary:
-        """The summary :meth:`to_dict` wrote (summary.json). Raises KeyError/TypeError/ValueError on another."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        values = {k: data[k] for k in fields}
-        for k in ("out_dir", "checkpoint"):
-            values[k] = Path(values[k])
-        values["model_path"] = Path(values["model_path"]) if values["model_path"] else None
-        return cls(**values)
 
 
 @contextlib.contextmanager
@@ -375,22 +331,6 @@ def _read_last(run_dir: Path) -> dict[str, Any]:
     return ckpt
 
 
-def _finished_summary(run_dir: Path, ckpt: dict[str, Any], cfg: TrainConfig) -> RunSummary | None:
-    """The saved summary of a run that has trained all of its epochs (last.pt at the end of the
-    last epoch, model.pt and a finished summary.json of the same step), else None. Resuming such a
-    run trains nothing, so its files, summary.json's time, rate and last loss among them, stay as
-    the call that finished it wrote them."""
-    if int(ckpt.get("epoch", 0)) < cfg.optim.epochs or not (run_dir / MODEL_FILE).is_file():
-        return None
-    try:
-        saved = RunSummary.from_dict(RunFolder(run_dir).summary())
-    except (KeyError, TypeError, ValueError):
-        return None  # (a kill between model.pt and summary.json: the zero-step call writes it)
-    if saved.status != "finished" or saved.steps != int(ckpt.get("step", -1)):
-        return None
-    return dataclasses.replace(saved, out_dir=run_dir, checkpoint=run_dir / LAST_FILE, model_path=run_dir / MODEL_FILE)
-
-
 def resume(run_dir: str | Path, data_dirs: Sequence[str | Path] | None = None, *, max_steps: int | None = None,
            progress: bool = True, allow_data_change: bool = False) -> RunSummary:
     """Continue the run in ``run_dir`` from its last.pt, with its saved config and split.
@@ -478,7 +418,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
         log.warning("--amp needs CUDA; training in float32 on %s", device)
     run = prepare_run(cfg, data_dirs, info, split_file=options.split_file, rig=options.rig)
     _open_run(out, cfg, run, info, ckpt, options.allow_data_change, options.overwrite)
-    done = _finished_summary(out, ckpt, cfg) if ckpt is not None else None  # (after _open_run's data check)
+    done = finished_summary(out, ckpt, cfg) if ckpt is not None else None  # (after _open_run's data check)
     if done is not None:
         log.info("%s: the run has finished (step %d of %d); nothing to train", out, done.steps, done.total_steps)
         return done

@@ -151,7 +151,7 @@ def load_table(paths: Iterable[str | Path]) -> SceneTable:
 
 def _add_row(table: SceneTable, row: dict[str, str], path: Path) -> None:
     lo, hi = float(row["range_min_m"]), float(row["range_max_m"])
-    label = f"{lo:g}-{hi:g} m"
+    label = f"{lo:g}-{hi:g} {row.get('range_unit') or 'm'}"  # (files before the column: m)
     table.ranges[label] = (lo, hi)
     run = row["run"] if not row["run"].startswith(PRIOR_PREFIX) else f"{row['run']} ({row.get('model', '')})"
     key = (run, row["pp"] == "1", row["median_scaling"] == "1", label)
