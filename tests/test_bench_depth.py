@@ -184,7 +184,9 @@ def test_tiny_bench_trains_every_seed_with_one_budget_and_ends_with_the_verdict(
     assert rc == 0, text[-2000:]
     last = text.strip().splitlines()[-1]
     assert last.startswith("SUMMARY depth: full range 0.1-2 m abs_rel multi ") and "ratio" in last
-    assert "vs best prior prior (" in last and "supervised " in last
+    assert "vs best prior prior (" in last and "supervised (oracle) " in last
+    # the models' distance from the best prior over both seeds' test scenes, as the verdict has it
+    assert "ratio over 2 seed(s) multi " in last and "supervised (oracle) " in last and "(seed 0)" in last
     # each of the paper's three goals gets its interval and one word
     for goal in ("goal 24 % lower: ", "near multi/single(small) ", "far multi/single(wide) "):
         assert goal in last, last
@@ -209,6 +211,8 @@ def test_tiny_bench_trains_every_seed_with_one_budget_and_ends_with_the_verdict(
     verdict = (out / "eval" / "verdict.md").read_text()
     assert "| 0 | " in verdict and "| 1 | " in verdict  # a row per training seed
     assert "diagnostic, median-scaled" in verdict and "beats the priors" in verdict
+    multi_vs_prior = next(line for line in verdict.splitlines() if line.startswith("| multi | 0.1-2 m |"))
+    assert f"ratio over 2 seed(s) multi {multi_vs_prior.split('|')[3].split()[0]}," in last
 
 
 def test_the_verdict_compares_two_benchmarks_on_other_scenes(tiny_bench, capsys):

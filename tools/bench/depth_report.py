@@ -13,7 +13,7 @@ from mbrig.errors import UsageError
 from mbrig.fileio import atomic_write_json, atomic_write_text
 from mbrig.tools.bench.depth_jobs import job_list
 from mbrig.tools.bench.depth_plan import MARKER, Plan, command_line, models_text
-from mbrig.tools.bench.depth_verdict import compute_verdict, load_table, summary_words, verdict_markdown
+from mbrig.tools.bench.depth_verdict import TITLES, compute_verdict, load_table, summary_words, verdict_markdown
 from mbrig.tools.cmd_eval import pick_device
 from mbrig.tools.depth_experiment import evaluate_test_split, full_range_comparison, prior_comparison
 from mbrig.train.evaluate import EvalConfig, evaluate_models, format_scene_csv, select_scenes
@@ -50,6 +50,19 @@ def _prior_text(result: Any) -> tuple[str, dict[str, Any] | None]:
         return "", None
     parts = ", ".join(f"{m} {v:.3f}" for m, v in pc["ratios"].items())
     return f"; vs best prior {pc['best_prior_name']} {pc['best_prior']:.4f}: ratio {parts}", pc
+
+
+def _prior_text_over_seeds(pc: dict[str, Any] | None, verdict: Any) -> str:
+    """The SUMMARY's distance of each model from the best prior over the full range, as the
+    verdict has it (every seed's test scenes, not the first seed's table); "" without priors."""
+    full = [p for p in (verdict.priors if verdict is not None else []) if p["role"] == "full"]
+    if pc is None or not full:
+        return ""
+    parts = ", ".join(f"{TITLES.get(p['run'], p['run'])} {p['interval'].value:.3f}"
+                      + ("" if len(p["seeds"]) == len(verdict.seeds) else f" (seed {','.join(map(str, p['seeds']))})")
+                      for p in full)
+    return (f"; vs best prior {pc['best_prior_name']} {pc['best_prior']:.4f}: ratio over {len(verdict.seeds)} "
+            f"seed(s) {parts}")
 
 
 def _near_far(result: Any) -> list[str]:
@@ -152,6 +165,7 @@ def report(plan: Plan, outcome: Any, runs: list[Any], notes: list[str], times: t
         print(f"SUMMARY depth: no comparison (no finite full-range abs_rel){prior_text}; budget {plan.name}, {plan.preset}")
         return 1
     full = verdict.cell("full")
+    prior_text = _prior_text_over_seeds(pc, verdict) or prior_text
     pct = 100.0 * (1.0 - full.interval.value)
     change = f"{pct:.1f} % lower" if pct >= 0 else f"{-pct:.1f} % higher"
     print(f"SUMMARY depth: full range {full.range_label} abs_rel multi {full.means[0]:.4f} vs best single "

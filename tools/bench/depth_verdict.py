@@ -280,7 +280,7 @@ def _priors(table: SceneTable, seeds: Sequence[int], n_boot: int) -> list[dict[s
             refs = {p: table.values(p, label, "abs_rel", run_seeds, scenes=keys)[0] for p in priors}
             iv, best = best_of_ratio_interval(a, refs, n_boot=n_boot)
             out.append({"run": run, "range": label, "role": role, "best_prior": best, "interval": iv,
-                        "word": gain_word(iv)})
+                        "word": gain_word(iv), "seeds": list(run_seeds)})
     return out
 
 
