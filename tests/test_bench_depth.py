@@ -367,6 +367,7 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
     assert not (out / "unused").exists()
 
 
+@pytest.mark.timeout(900)  # two scorings of 7 runs: 1-2 min alone, over 300 s beside two benchmark workers
 def test_resume_adds_the_oracle_to_a_benchmark_saved_without_it(tiny_bench, capsys):
     """A benchmark run with --no-supervised (its saved models without the oracle) gets the oracle's
     row by ``--resume OUT --models ...,supervised``: the settings keep it, the table has its row and
