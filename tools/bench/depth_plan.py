@@ -149,9 +149,10 @@ def settings_plan(args: argparse.Namespace) -> Plan:
                                  oracle_recipe=args.oracle_recipe or budget.oracle_recipe)
     _check_budget(budget)
     seeds = _seeds(args.train_seeds, budget.seed)
-    if args.no_supervised and "supervised" in (s.strip() for s in (args.models or "").split(",")):
+    models = _models(args.models, not args.no_supervised)
+    if args.no_supervised and SUPERVISED in models:  # (only when --models names it)
         raise UsageError("--models names supervised and --no-supervised leaves it out: give one of them")
-    return Plan(name, preset, scenes, test, budget, _models(args.models, not args.no_supervised), Path(args.out),
+    return Plan(name, preset, scenes, test, budget, models, Path(args.out),
                 tiny=bool(args.tiny), val=val, train_seeds=seeds, jobs=_jobs(args.jobs))
 
 
@@ -175,7 +176,8 @@ def _jobs(jobs: int | None) -> int:
     return int(jobs or 0)
 
 
-_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "val_scenes", "batch", "size", "encoder", "near_m", "seed", "recipe", "oracle_recipe")
+_RESUME_FIXED = ("preset", "budget", "scenes", "test_scenes", "val_scenes", "batch", "size", "encoder", "near_m",
+                 "seed", "recipe", "oracle_recipe")
 
 
 def resume_plan(args: argparse.Namespace) -> Plan:
@@ -186,7 +188,8 @@ def resume_plan(args: argparse.Namespace) -> Plan:
     given += [f for f, on in (("--tiny", args.tiny), ("--no-supervised", args.no_supervised), ("--amp", args.amp)) if on]
     if given:
         raise UsageError(f"--resume takes the benchmark's saved settings; {', '.join(given)} cannot change them "
-                         "(only --epochs, --train-seeds (to add seeds), --models (to add models), --jobs, --threads, --device, --no-progress and "
+                         "(only --epochs, --train-seeds (to add seeds), --models (to add models), --jobs, --threads, "
+                         "--device, --no-progress and "
                          "--score-only may be given)")
     out = Path(args.resume)
     try:
