@@ -368,10 +368,11 @@ def test_snapshot_train_flags_rebuild_the_benchmarks_own_train_configs(tiny_benc
 
 
 @pytest.mark.timeout(900)  # two scorings of 7 runs: 1-2 min alone, over 300 s beside two benchmark workers
-def test_resume_adds_the_oracle_to_a_benchmark_saved_without_it(tiny_bench, capsys):
+def test_resume_adds_the_oracle_to_a_benchmark_saved_without_it(tiny_bench, capfd):
     """A benchmark run with --no-supervised (its saved models without the oracle) gets the oracle's
     row by ``--resume OUT --models ...,supervised``: the settings keep it, the table has its row and
-    the finished runs are not trained again."""
+    the finished runs are not trained again (their lines, which the worker processes print, give
+    the training time their summary.json recorded)."""
     out, _, _ = tiny_bench
     marker = out / "bench_depth.json"
     saved = json.loads(marker.read_text())
@@ -379,14 +380,18 @@ def test_resume_adds_the_oracle_to_a_benchmark_saved_without_it(tiny_bench, caps
     marker.write_text(json.dumps(saved))
     stamps = {job: (out / "runs" / job / "model.pt").stat().st_mtime_ns for job in JOBS}
     summaries = {job: (out / "runs" / job / "summary.json").read_bytes() for job in JOBS}
-    capsys.readouterr()
+    capfd.readouterr()
     assert main(["bench", "depth", "--resume", str(out), "--score-only", "--no-progress"]) == 0
-    assert not any(line.startswith("| 0.1-2 m | supervised") for line in capsys.readouterr().out.splitlines())
+    assert not any(line.startswith("| 0.1-2 m | supervised") for line in capfd.readouterr().out.splitlines())
     assert main(["bench", "depth", "--resume", str(out), "--no-progress", "--threads", "1",
                  "--models", "multi,single_small,single_wide,supervised"]) == 0
-    text = capsys.readouterr().out
+    text = capfd.readouterr().out
     assert "models: multi, single(small), single(wide), supervised (oracle)" in text
     assert any(line.startswith("| 0.1-2 m | supervised") for line in text.splitlines())
+    for job in JOBS:  # the finished runs' lines give the training time summary.json recorded
+        took = f"its training took {json.loads(summaries[job])['seconds_total']:.0f} s over its calls"
+        assert any(line.startswith(f"[{job}]") and "finished before this call" in line and took in line
+                   for line in text.splitlines()), job
     assert [m["kind"] for m in json.loads(marker.read_text())["models"]][-1] == "supervised"
     assert {job: (out / "runs" / job / "model.pt").stat().st_mtime_ns for job in JOBS} == stamps
     assert {job: (out / "runs" / job / "summary.json").read_bytes() for job in JOBS} == summaries  # time, loss kept

@@ -31,6 +31,7 @@ from mbrig.train.errors import CheckpointError, TrainError
 from mbrig.train.runlog import read_csv
 from mbrig.train.train_config import DataConfig, OptimConfig, TrainConfig, lr_factor
 from mbrig.train.run_options import TrainOptions
+from mbrig.train.run_summary import RunSummary
 from mbrig.train.trainer import resume, train
 
 #: several seconds or more in all: left out of `make test-fast`
@@ -135,6 +136,23 @@ def test_run_killed_mid_epoch_resumes_exactly(killed_and_resumed, reference):
     assert [r["step"] for r in rows_run] == [str(s) for s in range(1, 9)]
     assert [r["loss"] for r in rows_run] == [r["loss"] for r in rows_ref]
     assert [float(r["learning_rate"]) for r in rows_run] == [1e-4] * 5 + [5e-5] * 2 + [2.5e-5] * 1
+
+
+def test_a_resumed_run_counts_the_time_of_every_call(killed_and_resumed, reference, capsys):
+    """summary.json's seconds_total: this call's time plus that of the calls before it, up to the
+    checkpoint it resumed from (the killed call's work after it is lost, so not counted); an
+    uninterrupted run's is its one call's time; the CLI prints both."""
+    run, at_kill, _, _ = killed_and_resumed
+    _, ref = reference
+    saved = json.loads((run / "summary.json").read_text())
+    assert at_kill["train_seconds"] > 0
+    assert saved["seconds_total"] == pytest.approx(at_kill["train_seconds"] + saved["seconds"], abs=0.05)
+    assert saved["seconds_total"] > saved["seconds"] > 0
+    assert ref.seconds_total == pytest.approx(ref.seconds, abs=0.05)
+    assert 0 < read_checkpoint(run / "model.pt")["train_seconds"] <= saved["seconds_total"]
+    old = {k: v for k, v in saved.items() if k != "seconds_total"}  # a summary.json from before it was kept
+    assert RunSummary.from_dict(old).seconds_total is None
+    assert RunSummary.from_dict(saved).seconds_total == saved["seconds_total"]
 
 
 def test_run_folder_contents(reference):

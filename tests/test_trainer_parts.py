@@ -89,6 +89,25 @@ def test_save_and_load_state_resume_bit_exactly(layered_set6, tmp_path):
         load_state(other, ckpt)
 
 
+def test_the_training_time_goes_on_from_the_checkpoint_or_is_unknown_without_it(layered_set6):
+    """last.pt carries the run's training seconds so far; a state loaded from it counts on from
+    them; one loaded from a checkpoint written before they were recorded says None (unknown), and
+    so do the checkpoints it writes."""
+    cfg = _cfg()
+    run = prepare_run(cfg, [layered_set6], INFO)
+    state = new_state(cfg, run.total_steps, INFO.device)
+    state.call_start -= 100.0  # (as if the call had begun 100 s ago)
+    payload = checkpoint_payload(cfg, state, run.rig_meta, run.data_meta)
+    assert 100.0 <= payload["train_seconds"] < 110.0
+    resumed = load_state(new_state(cfg, run.total_steps, INFO.device), payload)
+    assert resumed.seconds_before == payload["train_seconds"]
+    assert payload["train_seconds"] <= resumed.seconds_total() < payload["train_seconds"] + 10.0
+    older = {k: v for k, v in payload.items() if k != "train_seconds"}
+    unknown = load_state(new_state(cfg, run.total_steps, INFO.device), older)
+    assert unknown.seconds_total() is None
+    assert checkpoint_payload(cfg, unknown, run.rig_meta, run.data_meta, kind="model")["train_seconds"] is None
+
+
 def test_a_cosine_run_trains_at_the_cosine_rates_and_resumes_with_them(layered_set6, tmp_path):
     """--lr-decay cosine reaches the optimiser: 4 steps at 1, (1 + 1/4)/2 + ..., and a resumed state
     keeps the decay from its checkpoint."""

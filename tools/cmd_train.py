@@ -288,8 +288,10 @@ def run(args: argparse.Namespace) -> int:
     # the rate is measured over this call's steps after the first: none when it ran one step or none
     rate = (f"{summary.images_per_s:.2f} images/s, data share {100 * summary.data_share:.1f} %"
             if summary.images_per_s > 0 else "no speed measured (fewer than 2 steps in this call)")
+    took = f"{summary.seconds:.0f} s in this call" + (
+        "" if summary.seconds_total is None else f", {summary.seconds_total:.0f} s over all calls")
     print(f"{summary.status}: {summary.epochs_done} epoch(s), step {summary.steps}/{summary.total_steps}, "
-          f"{summary.images_seen} images seen, {rate}; last loss {last}{val}")
+          f"{summary.images_seen} images seen ({took}), {rate}; last loss {last}{val}")
     print(f"run: {summary.out_dir} (log.csv, samples/, last.pt{', model.pt' if summary.model_path else ''})")
     if summary.status != "finished":
         print(f"continue with: mbrig train --resume {summary.out_dir}")

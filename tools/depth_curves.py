@@ -200,7 +200,7 @@ def train_with_curve(run: CurveRun, scoring: CurveScoring, points: list[dict[str
         seconds = 0.0
     rate = trained / seconds if seconds > 0 else 0.0  # setup and checkpoints included
     return TrainedRun(run.spec, run_dir, summary.status, summary.steps, summary.images_seen, seconds, rate,
-                      summary.last_loss)
+                      summary.last_loss, summary.seconds_total)
 
 
 def _csv(curves: dict[str, list[dict[str, Any]]], refs: dict[str, dict[str, dict[str, float]]]) -> str:

@@ -184,7 +184,9 @@ class TrainBudget:
 
 @dataclass(frozen=True)
 class TrainedRun:
-    """A finished training run of one model."""
+    """A training run of one model as one call left it: seconds and images_per_s are this call's;
+    seconds_total is the training time of every call that trained it (summary.json's; None when
+    not recorded)."""
 
     spec: ModelSpec
     run_dir: Path
@@ -194,12 +196,19 @@ class TrainedRun:
     seconds: float
     images_per_s: float
     last_loss: float | None
+    seconds_total: float | None = None
 
     def line(self) -> str:
         loss = "-" if self.last_loss is None else f"{self.last_loss:.4f}"
+        total = self.seconds_total
         if self.status == "finished" and self.seconds == 0:  # (a resume of a finished run: nothing trained)
+            took = "" if total is None else f" (its training took {total:.0f} s over its calls)"
             return (f"{self.spec.title}: finished before this call, {self.steps} steps, {self.images_seen} images "
-                    f"seen, last loss {loss}; nothing trained; run {self.run_dir}")
+                    f"seen, last loss {loss}; nothing trained{took}; run {self.run_dir}")
+        if total is not None and total > self.seconds + 1.0:  # resumed: earlier calls trained it too
+            return (f"{self.spec.title}: {self.status}, {self.steps} steps, {self.images_seen} images seen in "
+                    f"{total:.1f} s over all calls ({self.seconds:.1f} s and {self.images_per_s:.2f} images/s in "
+                    f"this one), last loss {loss}; run {self.run_dir}")
         return (f"{self.spec.title}: {self.status}, {self.steps} steps, {self.images_seen} images seen in "
                 f"{self.seconds:.1f} s ({self.images_per_s:.2f} images/s), last loss {loss}; run {self.run_dir}")
 
@@ -264,7 +273,7 @@ def train_models(specs: Sequence[ModelSpec], budget: TrainBudget, sessions: Sequ
         t0 = time.perf_counter()
         summary = train(cfg, [str(s) for s in sessions], run_dir, TrainOptions(split_file=split_file, progress=progress))
         run = TrainedRun(spec, run_dir, summary.status, summary.steps, summary.images_seen,
-                         time.perf_counter() - t0, summary.images_per_s, summary.last_loss)
+                         time.perf_counter() - t0, summary.images_per_s, summary.last_loss, summary.seconds_total)
         say("  " + run.line())
         out.append(run)
         if summary.status == "interrupted":  # Ctrl-C: the trainer checkpointed; stop the comparison too

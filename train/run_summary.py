@@ -21,7 +21,11 @@ class RunSummary:
     """What a call to :func:`mbrig.train.trainer.train` did. status: "finished", "stopped" (max_steps) or "interrupted"
     (Ctrl-C / SIGTERM: a checkpoint was written); images_per_s and data_share (fraction of step
     time spent waiting for data) are over the training steps of this call except its first
-    (warm-up), without validation and checkpoints; images_seen counts every process's samples."""
+    (warm-up), without validation and checkpoints; images_seen counts every process's samples.
+    seconds: this call's wall-clock time; seconds_total: that of every call that trained the run
+    (each earlier one up to the checkpoint the next resumed from: work a kill lost after its last
+    checkpoint is not counted), None when the run was resumed from a checkpoint written before
+    mbrig recorded it (and in a summary.json written then)."""
 
     out_dir: Path
     status: str
@@ -37,6 +41,7 @@ class RunSummary:
     images_per_s: float
     data_share: float
     rig: dict[str, Any]
+    seconds_total: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(self).items()}
@@ -44,8 +49,9 @@ class RunSummary:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunSummary:
         """The summary :meth:`to_dict` wrote (summary.json). Raises KeyError/TypeError/ValueError on another."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        values = {k: data[k] for k in fields}
+        optional = {"seconds_total"}  # (not in a summary.json written before it was recorded)
+        fields = {f.name for f in dataclasses.fields(cls)} - optional
+        values: dict[str, Any] = {k: data[k] for k in fields} | {k: data[k] for k in optional if k in data}
         for k in ("out_dir", "checkpoint"):
             values[k] = Path(values[k])
         values["model_path"] = Path(values["model_path"]) if values["model_path"] else None

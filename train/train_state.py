@@ -13,8 +13,9 @@ back into a state, RNG states included, so a resumed run goes on bit for bit.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +52,10 @@ class TrainState:
 
     epoch and step_in_epoch say where training goes on (an epoch just finished has
     step_in_epoch 0 and the next epoch's number); step counts optimiser steps in all;
-    images_seen counts every process's samples; rng: the RNG states of the last load or save.
+    images_seen counts every process's samples; rng: the RNG states of the last load or save;
+    seconds_before: the wall-clock seconds of the earlier calls that trained the run, up to the
+    checkpoint this call resumed from (None: that checkpoint was written before mbrig recorded
+    them); call_start: this call's start (``time.perf_counter``).
     """
 
     model: torch.nn.Module
@@ -67,6 +71,14 @@ class TrainState:
     last_loss: float | None = None
     val_loss: float | None = None
     rng: dict[str, Any] | None = None
+    seconds_before: float | None = 0.0
+    call_start: float = field(default_factory=time.perf_counter)
+
+    def seconds_total(self) -> float | None:
+        """Seconds of every call that trained the run, this one to now; None when unknown."""
+        if self.seconds_before is None:
+            return None
+        return self.seconds_before + (time.perf_counter() - self.call_start)
 
 
 def new_state(cfg: TrainConfig, total_steps: int, device: torch.device, rig: Any = None) -> TrainState:
@@ -101,7 +113,8 @@ def checkpoint_payload(cfg: TrainConfig, state: TrainState, rig_meta: dict[str, 
         raise ValueError(f"checkpoint kind {kind!r}: use 'train' or 'model'")
     common = {"epoch": state.epoch, "step": state.step,
               "step_in_epoch": state.step_in_epoch if kind == "train" else 0,
-              "total_steps": state.total_steps, "images_seen": state.images_seen, "loss": state.last_loss}
+              "total_steps": state.total_steps, "images_seen": state.images_seen, "loss": state.last_loss,
+              "train_seconds": state.seconds_total()}
     if kind == "model":
         return {"kind": "model", "config": cfg.to_dict(), "weights": "inference",
                 "model": inference_state_dict(state.model.state_dict(), cfg.model.kind),
@@ -154,4 +167,6 @@ def load_state(state: TrainState, ckpt: dict[str, Any]) -> TrainState:
     state.rng = ckpt["rng"]
     state.epoch, state.step_in_epoch, state.step = int(ckpt["epoch"]), int(ckpt["step_in_epoch"]), int(ckpt["step"])
     state.images_seen = int(ckpt.get("images_seen", 0))  # last_loss stays None until a step of this call
+    before = ckpt.get("train_seconds")  # (absent from a checkpoint written before it was recorded)
+    state.seconds_before = None if before is None else float(before)
     return state

@@ -423,6 +423,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
         log.info("%s: the run has finished (step %d of %d); nothing to train", out, done.steps, done.total_steps)
         return done
     state = new_state(cfg, run.total_steps, device, rig=run.rig)
+    state.call_start = t_start  # (the run's time counts this call's setup too)
     if ckpt is not None:
         load_state(state, ckpt)
         if info.is_main:
@@ -456,7 +457,7 @@ def _run(cfg: TrainConfig, data_dirs: Sequence[str | Path], out: Path, info: Dis
     images_per_s, data_share = logs.rates()
     summary = RunSummary(out, status, state.epoch, state.step, run.total_steps, state.images_seen, state.last_loss,
                          state.val_loss, out / LAST_FILE, model_path, time.perf_counter() - t_start, images_per_s,
-                         data_share, run.rig_meta)
+                         data_share, run.rig_meta, seconds_total=state.seconds_total())
     if info.is_main:
         atomic_write_json(out / SUMMARY_FILE, summary.to_dict())
     barrier(info)

@@ -286,4 +286,5 @@ def finished_run(out: Path, job: Job) -> TrainedRun | None:
         return None
     data = run.summary()
     return TrainedRun(job.spec, run.path, "finished", int(data.get("steps", 0)), int(data.get("images_seen", 0)),
-                      float(data.get("seconds", 0.0)), float(data.get("images_per_s", 0.0)), data.get("last_loss"))
+                      float(data.get("seconds", 0.0)), float(data.get("images_per_s", 0.0)), data.get("last_loss"),
+                      data.get("seconds_total"))
