@@ -5,6 +5,9 @@ one after another (2026-12-25, a full /tmp under the street benchmark)."""
 
 from __future__ import annotations
 
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -58,3 +61,30 @@ def test_a_failed_job_stops_the_others_and_starts_no_queued_one(tmp_path, capfd)
 def test_without_a_failure_every_result_comes_back_in_order(tmp_path):
     jobs = [(k, str(tmp_path)) for k in ("a", "b", "c")]
     assert in_workers(_job, jobs, 2, ["[a]", "[b]", "[c]"]) == ["a", "b", "c"]
+
+
+@pytest.mark.timeout(120)
+def test_a_sigterm_to_the_parent_stops_the_running_job_after_its_step_and_starts_no_queued_one(tmp_path):
+    """`kill PID` of a benchmark (or of a background job of a script, which ignores SIGINT): the
+    running worker stops as on a Ctrl-C, no queued job starts, and the parent ends with
+    KeyboardInterrupt; before, the parent died and the worker trained on."""
+    here = str(Path(__file__).resolve().parent)
+    script = (f"import sys; sys.path.insert(0, {here!r})\n"
+              "from test_bench_depth_workers import _job\n"
+              "from mbrig.tools.bench.depth_jobs import in_workers\n"
+              "try:\n"
+              f"    in_workers(_job, [('long', {str(tmp_path)!r}), ('queued', {str(tmp_path)!r})], 1, ['[long]', '[queued]'])\n"
+              "except KeyboardInterrupt:\n"
+              "    print('interrupted', flush=True)\n"
+              "    sys.exit(130)\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(tmp_path / "long.started", 60)
+        assert proc.poll() is None, proc.communicate()[1][-800:]
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted" in out, err[-800:]
+    assert (tmp_path / "long.stopped").exists() and not (tmp_path / "long.finished").exists()
+    assert not (tmp_path / "queued.started").exists()

@@ -19,14 +19,16 @@ records its own (train_config.json) and a run repeats bit for bit only with the 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
 import os
 import signal
 import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import active_children, get_context
@@ -232,13 +234,17 @@ def in_workers(fn: Callable[[_T], _R], inputs: Sequence[_T], workers: int, names
     SIGINT (a training job stops after its step, with its checkpoint, and raises KeyboardInterrupt),
     and the first error is raised once they have stopped: an error in one job never waits for the
     others to finish, and nothing they did since their last checkpoint is lost. A Ctrl-C (which the
-    workers get too) starts no queued call either."""
+    workers get too) starts no queued call either. Nor does a SIGTERM to this process alone (`kill
+    PID`, a scheduler; a background job of a script, which ignores SIGINT, is stopped so): the
+    running workers get SIGINT and stop after their step, and KeyboardInterrupt is raised once they
+    have. Before, this process died and its workers trained on, unseen, to their jobs' end."""
     ctx = get_context("spawn")
     stop = ctx.Event()
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(stop,)) as pool:
         futures = [pool.submit(_busy_call, fn, i) for i in inputs]
         try:
-            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+            with _sigterm_stops_the_workers():
+                done, _ = wait(futures, return_when=FIRST_EXCEPTION)
         except BaseException:
             _stop_queued(stop, futures)
             raise
@@ -249,12 +255,37 @@ def in_workers(fn: Callable[[_T], _R], inputs: Sequence[_T], workers: int, names
         print(f"{name} failed: {type(exc).__name__}: {exc}; stopping the other jobs after their step "
               "(continue with --resume once it is mended)", file=sys.stderr, flush=True)
         _stop_queued(stop, futures)
-        for child in active_children():
-            try:
-                os.kill(child.pid, signal.SIGINT)  # type: ignore[arg-type]
-            except (ProcessLookupError, TypeError):
-                pass
+        _interrupt_workers()
         raise exc  # leaving the block waits for the stopped workers
+
+
+def _interrupt_workers() -> None:
+    """SIGINT to every worker process: a training job stops after its step, with its checkpoint."""
+    for child in active_children():
+        try:
+            os.kill(child.pid, signal.SIGINT)  # type: ignore[arg-type]
+        except (ProcessLookupError, TypeError):
+            pass
+
+
+@contextlib.contextmanager
+def _sigterm_stops_the_workers() -> Iterator[None]:
+    """While waiting on the workers: a SIGTERM interrupts them (SIGINT, which a Ctrl-C sends them
+    itself) and raises KeyboardInterrupt here. Only the main thread can set a handler: elsewhere
+    SIGTERM keeps its own."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_term(signum: int, frame: Any) -> None:
+        _interrupt_workers()
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _stop_queued(stop: Any, futures: Sequence[Any]) -> None:
