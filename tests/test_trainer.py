@@ -138,10 +138,10 @@ def test_run_killed_mid_epoch_resumes_exactly(killed_and_resumed, reference):
     assert [float(r["learning_rate"]) for r in rows_run] == [1e-4] * 5 + [5e-5] * 2 + [2.5e-5] * 1
 
 
-def test_a_resumed_run_counts_the_time_of_every_call(killed_and_resumed, reference, capsys):
+def test_a_resumed_run_counts_the_time_of_every_call(killed_and_resumed, reference):
     """summary.json's seconds_total: this call's time plus that of the calls before it, up to the
     checkpoint it resumed from (the killed call's work after it is lost, so not counted); an
-    uninterrupted run's is its one call's time; the CLI prints both."""
+    uninterrupted run's is its one call's time (the CLI's line: the finished-run test below)."""
     run, at_kill, _, _ = killed_and_resumed
     _, ref = reference
     saved = json.loads((run / "summary.json").read_text())
@@ -200,6 +200,7 @@ def test_resuming_a_finished_run_trains_nothing_and_keeps_its_summary(reference,
     assert main(["train", "--resume", str(copy), "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "had already finished; nothing trained" in out and "step 8/8" in out
+    assert f"({ref.seconds:.0f} s in this call, {ref.seconds_total:.0f} s over all calls)" in out
     assert (copy / "summary.json").read_bytes() == saved
 
 
